@@ -1,0 +1,1 @@
+"""Suspension physics: parameters, network builder, frequency and time domain, roads."""

@@ -1,0 +1,438 @@
+"""Time domain: exact fixed-step simulation of a suspension network with SBDS end stops.
+
+Between steps the road displacement is linear (first-order hold) and the road velocity,
+external absorber force and damping are held; each step is then the exact solution of
+the linear network (matrix exponential), so the only approximation is where an end stop
+engages: the contact state is decided at step boundaries. Past +-Mh the SBDS meets a stiff
+spring + damper contact (``stop_k``, ``stop_c``): three linear regimes (free, upper, lower).
+
+Two ways to run the same discrete systems:
+
+- :meth:`Plant.step` advances one step (the firmware process co-simulates the actuator
+  circuit this way, with the absorber force as an input);
+- :func:`simulate` runs a whole excitation, propagating blocks of steps in modal
+  coordinates with ``scipy.signal.lfilter`` (a C loop) until the contact state changes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import numpy as np
+from scipy.linalg import expm
+from scipy.signal import lfilter
+
+from firmware_sim.physics.network import ROAD, Element, Network, build_network
+from firmware_sim.physics.parameters import SuspensionParameters
+from protocols.errors import ConfigError
+
+#: Default integration step [s] (PHYSICS.md: fixed step 1e-4 s, the DAQ's 10 kHz).
+DEFAULT_DT_S = 1e-4
+
+#: Input vector of every discrete system.
+INPUTS = ("zr", "vr", "absorber_force", "one")
+
+#: Largest eigenvector condition number for which modal block propagation is trusted;
+#: above it :func:`simulate` steps directly.
+MAX_MODAL_CONDITION = 1e7
+
+
+@dataclasses.dataclass(frozen=True)
+class ContinuousModel:
+    """``dx/dt = A x + B u``, ``y = C x + D u`` with ``u = [zr, vr, absorber_force, 1]``.
+
+    State ``x = [q, dq/dt]`` over the network's free nodes.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    outputs: tuple[str, ...]
+    nodes: tuple[str, ...]
+
+
+def _regime_network(net: Network, regime: int, stop_k: float, stop_c: float) -> Network:
+    if regime == 0 or net.sbds is None:
+        return net
+    h, lower = net.sbds
+    return net.extended([Element("spring", "stop_k", h, lower, stop_k),
+                         Element("damper", "stop_c", h, lower, stop_c)])
+
+
+def continuous_model(net: Network, *, regime: int = 0, stop_k: float = 0.0, stop_c: float = 0.0,
+                     stroke_m: float = np.inf, outputs: tuple[str, ...] | None = None) -> ContinuousModel:
+    """State-space model of ``net`` in one contact regime.
+
+    Parameters
+    ----------
+    net : Network
+    regime : {0, 1, -1}
+        SBDS free, against the upper stop (deformation > Mh), against the lower stop.
+    stop_k, stop_c : float
+        Contact stiffness [N/m] and damping [N*s/m] of the end stops.
+    stroke_m : float
+        Mh [m], where contact starts.
+    outputs : tuple of str, optional
+        Output names (default all of the network's).
+
+    Returns
+    -------
+    ContinuousModel
+
+    Raises
+    ------
+    ConfigError
+        An inerter to the road node (needs road acceleration, not an input here).
+    """
+    rnet = _regime_network(net, regime, stop_k, stop_c)
+    mats = rnet.matrices()
+    n = len(net.nodes)
+    if np.any(mats["M"][:n, n] != 0):
+        raise ConfigError("an inerter to the road node is not supported in the time domain")
+    m_inv = np.linalg.inv(mats["M"][:n, :n])
+    k, c = mats["K"][:n, :n], mats["C"][:n, :n]
+    # Generalised forces from the inputs [zr, vr, absorber force, 1].
+    f = np.zeros((n, len(INPUTS)))
+    f[:, 0] = -mats["K"][:n, n]
+    f[:, 1] = -mats["C"][:n, n]
+    f[:, 2] = net.pair_vector(*net.absorber)
+    if regime != 0 and net.sbds is not None:
+        h, lower = net.sbds
+        # Contact spring force on h is -k (d - regime*Mh): its constant part.
+        f[:, 3] = -regime * stop_k * stroke_m * net.pair_vector(h, lower)
+    a = np.zeros((2 * n, 2 * n))
+    a[:n, n:] = np.eye(n)
+    a[n:, :n] = -m_inv @ k
+    a[n:, n:] = -m_inv @ c
+    b = np.zeros((2 * n, len(INPUTS)))
+    b[n:, :] = m_inv @ f
+    names = tuple(net.outputs) if outputs is None else outputs
+    cy = np.zeros((len(names), 2 * n))
+    dy = np.zeros((len(names), len(INPUTS)))
+    for row, name in enumerate(names):
+        for t in net.outputs[name]:
+            coeff = net.term_coefficient(t)
+            if t.node == ROAD:
+                if t.order > 1:
+                    raise ConfigError(f"output {name!r} needs road acceleration; not an input here")
+                dy[row, t.order] += coeff
+                continue
+            i = net.nodes.index(t.node)
+            if t.order == 0:
+                cy[row, i] += coeff
+            elif t.order == 1:
+                cy[row, n + i] += coeff
+            else:
+                cy[row] += coeff * a[n + i]
+                dy[row] += coeff * b[n + i]
+    return ContinuousModel(a, b, cy, dy, names, net.nodes)
+
+
+@dataclasses.dataclass(frozen=True)
+class DiscreteSystem:
+    """One step of one regime: ``x+ = Phi x + G u + G1 (zr+ - zr)``; ``y = C x + D u``."""
+
+    Phi: np.ndarray
+    G: np.ndarray
+    G1: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    regime: int
+    cs: float
+
+    @property
+    def modal(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        return _modal(self)
+
+
+def discretise(model: ContinuousModel, dt_s: float, regime: int = 0, cs: float = 0.0) -> DiscreteSystem:
+    """Exact discretisation with a first-order hold on ``zr`` and a zero-order hold on the rest."""
+    n, m = model.B.shape
+    big = np.zeros((n + 2 * m, n + 2 * m))
+    big[:n, :n] = model.A * dt_s
+    big[:n, n:n + m] = model.B * dt_s
+    big[n:n + m, n + m:] = np.eye(m)
+    e = expm(big)
+    phi = e[:n, :n]
+    g = e[:n, n:n + m]
+    g1 = e[:n, n + m]  # response to a unit rise of zr over the step (first input's ramp)
+    return DiscreteSystem(phi, g, g1, model.C, model.D, regime, cs)
+
+
+def _modal(sys: DiscreteSystem) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    lam, vec = np.linalg.eig(sys.Phi)
+    return lam, vec, np.linalg.inv(vec), float(np.linalg.cond(vec))
+
+
+@dataclasses.dataclass
+class SimulationResult:
+    """Channels of a time-domain run, one sample per step (``rate_hz`` = 1/dt).
+
+    Attributes
+    ----------
+    t_s : ndarray
+    channels : dict
+        Every output of the network (``sprung_acc`` [m/s^2], ``dynamic_load`` [-],
+        ``deflection`` [m], ``inertial_acc`` [m/s^2], ``inertial_force`` [N],
+        ``absorber_force`` [N], ``sbds_deformation`` [m]), node displacements ``z_<node>``
+        and velocities ``v_<node>``, the road ``zr``/``vr`` and ``contact`` (-1, 0, 1).
+    configuration : str
+    dt_s : float
+    stop_engagements : int
+        How many times an end stop engaged.
+    """
+
+    t_s: np.ndarray
+    channels: dict[str, np.ndarray]
+    configuration: str
+    dt_s: float
+    stop_engagements: int = 0
+
+    @property
+    def rate_hz(self) -> float:
+        return 1.0 / self.dt_s
+
+    def rms(self, names: tuple[str, ...] = ("inertial_force", "sprung_acc", "dynamic_load", "deflection"),
+            skip_s: float = 0.0) -> dict[str, float]:
+        """RMS of channels after ``skip_s`` seconds (zero-mean not enforced)."""
+        i0 = int(round(skip_s / self.dt_s))
+        return {k: float(np.sqrt(np.mean(self.channels[k][i0:] ** 2))) for k in names}
+
+
+class Plant:
+    """Discrete-time plant of one suspension network, with SBDS end stops.
+
+    Parameters
+    ----------
+    net : Network
+    dt_s : float
+        Step [s].
+    stroke_m, stop_k, stop_c : float
+        SBDS stroke Mh [m] and contact stiffness/damping; ignored without an SBDS.
+    end_stops : bool
+        Whether the SBDS stroke is limited (False: linear network throughout).
+    """
+
+    def __init__(self, net: Network, dt_s: float = DEFAULT_DT_S, *, stroke_m: float = np.inf,
+                 stop_k: float = 0.0, stop_c: float = 0.0, end_stops: bool = True) -> None:
+        if not (np.isfinite(dt_s) and 0 < dt_s <= 0.01):
+            raise ConfigError(f"time step {dt_s} s; allowed: (0, 0.01] s")
+        self.net = net
+        self.dt_s = float(dt_s)
+        self.stroke_m = float(stroke_m)
+        self.stop_k = float(stop_k)
+        self.stop_c = float(stop_c)
+        self.end_stops = bool(end_stops and net.sbds is not None and np.isfinite(stroke_m))
+        self.outputs = tuple(net.outputs)
+        self.cs_nominal = net.element_value("cs")
+        self._cache: dict[tuple[int, float], DiscreteSystem] = {}
+        n = len(net.nodes)
+        self._n = n
+        if net.sbds is not None:
+            self._d_row = np.zeros(2 * n)
+            self._d_row[net.nodes.index(net.sbds[0])] = 1.0
+            if net.sbds[1] in net.nodes:
+                self._d_row[net.nodes.index(net.sbds[1])] = -1.0
+        else:
+            self._d_row = None
+        self.reset()
+
+    @classmethod
+    def from_parameters(cls, params: SuspensionParameters, configuration: str, dt_s: float = DEFAULT_DT_S,
+                        end_stops: bool = True) -> Plant:
+        """Plant of one configuration with the parameters' stroke and end-stop contact."""
+        return cls(build_network(params, configuration), dt_s, stroke_m=params.Mh, stop_k=params.stop_k,
+                   stop_c=params.stop_c, end_stops=end_stops)
+
+    # -- systems --------------------------------------------------------------------------
+    def system(self, regime: int = 0, cs: float | None = None) -> DiscreteSystem:
+        """The discrete system of a contact regime at damping ``cs`` (cached)."""
+        c = self.cs_nominal if cs is None else float(cs)
+        key = (regime, c)
+        sys = self._cache.get(key)
+        if sys is None:
+            if not (np.isfinite(c) and c >= 0):
+                raise ConfigError(f"damping cs {cs} N*s/m; allowed: finite, >= 0")
+            net = self.net if c == self.cs_nominal else self.net.with_element("cs", c)
+            model = continuous_model(net, regime=regime, stop_k=self.stop_k, stop_c=self.stop_c,
+                                     stroke_m=self.stroke_m, outputs=self.outputs)
+            sys = discretise(model, self.dt_s, regime, c)
+            if len(self._cache) > 4096:  # bounded: a controller may ask for many values
+                self._cache.clear()
+            self._cache[key] = sys
+        return sys
+
+    def contact(self, x: np.ndarray, current: int = 0) -> int:
+        """Contact regime for state ``x``: 1 past +Mh, -1 past -Mh, else 0."""
+        if not self.end_stops:
+            return 0
+        d = float(self._d_row @ x)
+        return 1 if d > self.stroke_m else (-1 if d < -self.stroke_m else 0)
+
+    # -- stepping ------------------------------------------------------------------------
+    def reset(self, zr0_m: float = 0.0) -> None:
+        """Rest at static equilibrium on a road at height ``zr0_m`` (all nodes translated)."""
+        self.x = np.concatenate([np.full(self._n, float(zr0_m)), np.zeros(self._n)])
+        self.zr = float(zr0_m)
+        self.vr = 0.0
+        self.force_n = 0.0
+        self.regime = 0
+        self.cs = self.cs_nominal
+        self.steps = 0
+
+    def step(self, zr_next_m: float, force_n: float = 0.0, cs: float | None = None) -> None:
+        """Advance one step to road height ``zr_next_m`` with absorber force ``force_n`` held.
+
+        ``force_n`` is the external absorber force (same sign as ``cs * (v_upper - v_lower)``);
+        ``cs`` the damping of the network's own absorber damper over this step.
+        """
+        sys = self.system(self.regime, cs)
+        dz = zr_next_m - self.zr
+        self.vr = dz / self.dt_s
+        self.force_n = float(force_n)
+        self.cs = sys.cs
+        u = np.array((self.zr, self.vr, self.force_n, 1.0))
+        self.x = sys.Phi @ self.x + sys.G @ u + sys.G1 * dz
+        self.zr = float(zr_next_m)
+        self.regime = self.contact(self.x, self.regime)
+        self.steps += 1
+
+    def outputs_now(self) -> dict[str, float]:
+        """Outputs at the present state (inputs held from the last step)."""
+        sys = self.system(self.regime, self.cs)
+        y = sys.C @ self.x + sys.D @ np.array((self.zr, self.vr, self.force_n, 1.0))
+        return dict(zip(self.outputs, y.tolist()))
+
+    def node(self, name: str, derivative: int = 0) -> float:
+        """Displacement (0) or velocity (1) of a node at the present state."""
+        i = self.net.nodes.index(name)
+        return float(self.x[i + derivative * self._n])
+
+
+def _propagate_block(sys: DiscreteSystem, x0: np.ndarray, u: np.ndarray, dz: np.ndarray) -> np.ndarray:
+    """States x_1..x_N from x_0 under ``sys`` for inputs ``u`` (N, 4) and zr ramps ``dz`` (N,)."""
+    g = u @ sys.G.T + dz[:, None] * sys.G1[None, :]
+    lam, vec, vinv, cond = sys.modal
+    if cond > MAX_MODAL_CONDITION:
+        out = np.empty((len(u), len(x0)))
+        x = x0
+        for k in range(len(u)):
+            x = sys.Phi @ x + g[k]
+            out[k] = x
+        return out
+    w = g @ vinv.T
+    z0 = vinv @ x0
+    z = np.empty_like(w)
+    for i, li in enumerate(lam):
+        z[:, i] = lfilter([1.0], [1.0, -li], w[:, i], zi=[li * z0[i]])[0]
+    return (z @ vec.T).real
+
+
+def simulate(plant: Plant, zr_m: np.ndarray, *, force_n: np.ndarray | float = 0.0,
+             cs: np.ndarray | float | None = None, progress: bool = False) -> SimulationResult:
+    """Run ``plant`` over a road displacement history sampled at the plant step.
+
+    Parameters
+    ----------
+    plant : Plant
+        Reset to rest at ``zr_m[0]`` first.
+    zr_m : ndarray
+        Road displacement at t = 0, dt, 2 dt, ... [m].
+    force_n : float or ndarray
+        External absorber force per step [N] (held over each step).
+    cs : float or ndarray, optional
+        Absorber damping per step [N*s/m] (default: the network's ``cs``).
+
+    Returns
+    -------
+    SimulationResult
+        One sample per road sample.
+    """
+    zr = np.asarray(zr_m, dtype=float)
+    if zr.ndim != 1 or len(zr) < 2 or not np.all(np.isfinite(zr)):
+        raise ConfigError("road displacement must be a finite 1-D array of at least 2 samples")
+    n_s = len(zr)
+    f = np.broadcast_to(np.asarray(force_n, dtype=float), (n_s,)).copy()
+    c = np.broadcast_to(np.asarray(plant.cs_nominal if cs is None else cs, dtype=float), (n_s,)).copy()
+    if not np.all(np.isfinite(f)):
+        raise ConfigError("absorber force must be finite")
+    if not (np.all(np.isfinite(c)) and np.all(c >= 0)):
+        raise ConfigError("damping cs must be finite and >= 0")
+    dt = plant.dt_s
+    dz = np.diff(zr)
+    vr = np.append(dz / dt, dz[-1] / dt)
+    u = np.column_stack([zr, vr, f, np.ones(n_s)])
+    nx = 2 * plant._n
+    x = np.empty((n_s, nx))
+    regime = np.zeros(n_s, dtype=np.int8)
+    plant.reset(zr[0])
+    x[0] = plant.x
+    # Block boundaries where the damping changes.
+    change = np.flatnonzero(np.diff(c[:-1]) != 0) + 1
+    seg_ends = np.append(change, n_s - 1)
+    k, block, engagements = 0, 512, 0
+    reg = 0
+    seg = 0
+    while k < n_s - 1:
+        while seg_ends[seg] <= k:
+            seg += 1
+        end = min(k + block, seg_ends[seg])
+        sys = plant.system(reg, float(c[k]))
+        xs = _propagate_block(sys, x[k], u[k:end], dz[k:end])
+        if plant.end_stops:
+            d = xs @ plant._d_row
+            new = np.where(d > plant.stroke_m, 1, np.where(d < -plant.stroke_m, -1, 0))
+            bad = np.flatnonzero(new != reg)
+            if bad.size:
+                j = int(bad[0])
+                x[k + 1:k + j + 2] = xs[:j + 1]
+                regime[k + 1:k + j + 1] = reg
+                if reg == 0:
+                    engagements += 1
+                reg = int(new[j])
+                regime[k + j + 1] = reg
+                k = k + j + 1
+                block = max(64, 2 * (j + 1))
+                continue
+        x[k + 1:end + 1] = xs
+        regime[k + 1:end + 1] = reg
+        k = end
+        block = min(block * 2, 1 << 16)
+    # Outputs per (regime, cs) group.
+    y = np.empty((n_s, len(plant.outputs)))
+    for r, cv in np.unique(np.column_stack([regime, c]), axis=0):
+        r, cv = int(r), float(cv)
+        mask = (regime == r) & (c == cv)
+        sys = plant.system(r, cv)
+        y[mask] = x[mask] @ sys.C.T + u[mask] @ sys.D.T
+    channels: dict[str, np.ndarray] = {name: y[:, i] for i, name in enumerate(plant.outputs)}
+    n = plant._n
+    for i, node in enumerate(plant.net.nodes):
+        channels[f"z_{node}"] = x[:, i]
+        channels[f"v_{node}"] = x[:, n + i]
+    channels["zr"] = zr
+    channels["vr"] = vr
+    channels["contact"] = regime
+    plant.x = x[-1].copy()
+    plant.zr = float(zr[-1])
+    plant.regime = int(regime[-1])
+    t = np.arange(n_s) * dt
+    return SimulationResult(t, channels, plant.net.name, dt, engagements)
+
+
+def steady_state_amplitude(result: SimulationResult, name: str, freq_hz: float, cycles: int = 4) -> float:
+    """Amplitude of the fundamental of channel ``name`` over the last ``cycles`` periods."""
+    n_per = int(round(result.rate_hz / freq_hz))
+    seg = result.channels[name][-cycles * n_per:]
+    t = result.t_s[-cycles * n_per:]
+    w = 2 * np.pi * freq_hz
+    basis = np.column_stack([np.cos(w * t), np.sin(w * t), np.ones_like(t)])
+    coef, *_ = np.linalg.lstsq(basis, seg, rcond=None)
+    return float(np.hypot(coef[0], coef[1]))
+
+
+def as_mapping(result: SimulationResult) -> Mapping[str, np.ndarray]:
+    """Channels with the time base, ready for recording."""
+    return {"t_s": result.t_s, **result.channels}

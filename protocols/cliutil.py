@@ -1,0 +1,57 @@
+"""What every console script shares: one-line errors with exit code 2, ``--debug``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from protocols.errors import SbdsError
+
+EXIT_USAGE = 2
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse that ends bad usage in one line and exit code 2 (no usage dump)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def add_debug_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--debug`` (show tracebacks instead of one-line errors)."""
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+
+
+def run_main(body: Callable[[argparse.Namespace], int | None], parser: argparse.ArgumentParser,
+             argv: Sequence[str] | None) -> int:
+    """Parse ``argv``, run ``body`` and turn user errors into one line and exit code 2.
+
+    Parameters
+    ----------
+    body : callable
+        Receives the parsed namespace; returns an exit code or None for 0.
+    parser : argparse.ArgumentParser
+        The parser; should have ``--debug`` (see :func:`add_debug_argument`).
+    argv : sequence of str, optional
+        Arguments without the program name; ``sys.argv[1:]`` when None.
+
+    Returns
+    -------
+    int
+        The exit code.
+    """
+    args = parser.parse_args(argv)
+    try:
+        code = body(args)
+    except (SbdsError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        if getattr(args, "debug", False):
+            raise
+        name = type(exc).__name__ if not isinstance(exc, SbdsError) else "error"
+        text = str(exc) if isinstance(exc, SbdsError) else f"{name}: {exc}"
+        print(f"{parser.prog}: {text}".splitlines()[0], file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{parser.prog}: interrupted", file=sys.stderr)
+        return 130
+    return int(code or 0)
