@@ -30,7 +30,7 @@ PARAMETER_SPECS: dict[str, QuantitySpec] = {
     "cs": QuantitySpec("N*s/m", 0.0, 1e7, lo_open=False, doc="absorber damping coefficient"),
     "ku": QuantitySpec("N/m", 0.0, 1e10, doc="wheel/track vertical stiffness"),
     "cu": QuantitySpec("N*s/m", 0.0, 1e7, lo_open=False, doc="wheel/track damping"),
-    "kh": QuantitySpec("N/m", 0.0, 1e10, doc="SBDS stiffness at the suspension coordinate"),
+    "kh": QuantitySpec("N/m", 0.0, 1e13, doc="SBDS stiffness at the suspension coordinate"),
     "ch": QuantitySpec("N*s/m", 0.0, 1e7, lo_open=False, doc="SBDS damping at the suspension coordinate"),
     "mh": QuantitySpec("kg", 0.0, 1e4, doc="SBDS node mass"),
     "Mh": QuantitySpec("m", 0.0, 1.0, doc="SBDS stroke limit (each way)"),

@@ -1,0 +1,88 @@
+"""Figures shared by the theory tools and the bench reports (matplotlib, Agg backend)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+#: One colour per suspension, the same in every figure.
+COLOURS = {"ideal": "tab:green", "original": "tab:red", "sbds": "tab:blue", "sbds2": "tab:purple"}
+
+LABELS = {
+    "sprung_acc": "sprung mass acceleration",
+    "dynamic_load": "relative dynamic load",
+    "deflection": "dynamic deflection",
+    "inertial_acc": "inertial mass acceleration",
+    "inertial_force": "inertial force",
+    "absorber_force": "absorber force",
+    "sbds_deformation": "SBDS deformation",
+}
+
+
+def curves(path: Path, freq_hz: np.ndarray, series: Mapping[str, np.ndarray], *, title: str, ylabel: str,
+           marks: Mapping[str, Sequence[float]] | None = None, crossings: Sequence[float] = (),
+           logy: bool = True) -> Path:
+    """Overlay amplitude (or PSD) curves on log axes, marking peaks and crossings.
+
+    Parameters
+    ----------
+    path : Path
+        PNG to write.
+    freq_hz : ndarray
+    series : mapping
+        Label -> values (labels that name a suspension get its colour).
+    marks : mapping, optional
+        Label -> frequencies to mark on that curve (main frequencies).
+    crossings : sequence of float
+        Frequencies where curves cross, marked with vertical dotted lines.
+    """
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    for label, y in series.items():
+        colour = COLOURS.get(label.split(" ")[0])
+        ax.plot(freq_hz, y, label=label, color=colour, lw=1.4)
+        for f in (marks or {}).get(label, ()):
+            yi = np.interp(f, freq_hz, y)
+            ax.plot([f], [yi], "o", color=colour, ms=5)
+            ax.annotate(f"{f:.2f} Hz", (f, yi), textcoords="offset points", xytext=(4, 6), fontsize=7,
+                        color=colour)
+    for f in crossings:
+        ax.axvline(f, color="0.5", ls=":", lw=1)
+        ax.annotate(f"{f:.2f} Hz", (f, 0.02), xycoords=("data", "axes fraction"), xytext=(2, 0),
+                    textcoords="offset points", fontsize=7, color="0.3", rotation=90)
+    ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def xy(path: Path, series: Mapping[str, tuple[np.ndarray, np.ndarray]], *, title: str, xlabel: str,
+       ylabel: str, styles: Mapping[str, str] | None = None) -> Path:
+    """Plain x-y figure (force-displacement loops, damping against duty, time traces)."""
+    fig, ax = plt.subplots(figsize=(7.0, 4.5))
+    for label, (x, y) in series.items():
+        ax.plot(x, y, (styles or {}).get(label, "-"), label=label, color=COLOURS.get(label.split(" ")[0]), lw=1.3)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,388 @@
+"""``sbds-theory``: frequency response, sweeps, time-domain simulation, calibration, duty sweep.
+
+Each subcommand prints a readable table, writes PNG figures and CSV to ``--out DIR`` and,
+with ``--json``, prints machine-readable results to stdout instead of the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench import plots
+from firmware_sim.physics import calibration as cal
+from firmware_sim.physics import frequency as fr
+from firmware_sim.physics.network import build_network
+from firmware_sim.physics.parameters import PUBLIC_KEYS, SuspensionParameters, load_parameters
+from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
+from protocols.errors import ConfigError
+
+SUSPENSIONS = ("ideal", "original", "sbds")
+SWEEP_PARAMS = ("kh_ratio", "ch_ratio", "mh_ratio", "Mh")
+UNITS = {"sprung_acc": "(m/s^2)/(m/s)", "dynamic_load": "1/(m/s)", "deflection": "m/(m/s)",
+         "inertial_acc": "(m/s^2)/(m/s)"}
+
+
+# -- helpers ---------------------------------------------------------------------------------
+
+
+def _emit(args: argparse.Namespace, payload: Mapping[str, Any], text: str) -> None:
+    if args.json:
+        json.dump(payload, sys.stdout, allow_nan=False, default=float)
+        sys.stdout.write("\n")
+    else:
+        print(text)
+
+
+def _out(args: argparse.Namespace) -> Path:
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError("--out must be a directory", file=str(out))
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> Path:
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        w.writerows(rows)
+    return path
+
+
+def _table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
+    cells = [[str(h) for h in header]] + [[c if isinstance(c, str) else f"{c:.4g}" for c in r] for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))) for r in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def _positive(name: str) -> Callable[[str], float]:
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not np.isfinite(v) or v <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
+        return v
+    return conv
+
+
+def _params(args: argparse.Namespace) -> SuspensionParameters:
+    return load_parameters(args.params)
+
+
+def _velocity(args: argparse.Namespace) -> float:
+    v = getattr(args, "velocity_amplitude", None)
+    return cal.load_velocity_amplitude() if v is None else v
+
+
+# -- subcommands -----------------------------------------------------------------------------
+
+
+def cmd_params(args: argparse.Namespace) -> int:
+    p = _params(args)
+    q = p.as_quantities()
+    payload = {k: {"value": q[k].value, "unit": q[k].unit, "source": q[k].source} for k in PUBLIC_KEYS}
+    rows = [(k, q[k].value, q[k].unit, q[k].source, q[k].note) for k in PUBLIC_KEYS]
+    _emit(args, payload, _table(rows, ("key", "value", "unit", "source", "note")))
+    return 0
+
+
+def freq_payload(p: SuspensionParameters, v: float, n: int = 1000) -> dict[str, Any]:
+    """Amplitude-frequency curves, main frequencies and crossings (JSON-ready)."""
+    f = fr.log_grid(n)
+    resp = fr.amplitude_response(p, f, v)
+    mains = {s: fr.main_frequencies(p, s) for s in SUSPENSIONS}
+    crossings = {out: {"ideal_original": fr.crossing_frequencies(f, resp.amplitude["ideal"][out],
+                                                                 resp.amplitude["original"][out]),
+                       "original_sbds": fr.crossing_frequencies(f, resp.amplitude["original"][out],
+                                                                resp.amplitude["sbds"][out])}
+                 for out in fr.TABLE_OUTPUTS}
+    payload: dict[str, Any] = {"freq_hz": f.tolist()}
+    for s in SUSPENSIONS:
+        payload[s] = {out: resp.amplitude[s][out].tolist() for out in fr.TABLE_OUTPUTS}
+    payload["main_frequencies_hz"] = mains
+    payload["crossings_hz"] = crossings
+    payload["velocity_amplitude_mps"] = v
+    return payload
+
+
+def write_freq_figures(out: Path, payload: Mapping[str, Any], suffix: str = "") -> list[Path]:
+    f = np.asarray(payload["freq_hz"])
+    paths = []
+    for name in fr.TABLE_OUTPUTS:
+        series = {s: np.asarray(payload[s][name]) for s in SUSPENSIONS}
+        cross = payload["crossings_hz"][name]["ideal_original"] + payload["crossings_hz"][name]["original_sbds"]
+        marks = {s: payload["main_frequencies_hz"][s] for s in SUSPENSIONS} if name == "sprung_acc" else None
+        paths.append(plots.curves(out / f"freq_{name}{suffix}.png", f, series,
+                                  title=f"{plots.LABELS[name]} per unit road velocity "
+                                        f"(V = {payload['velocity_amplitude_mps']:.3g} m/s)",
+                                  ylabel=f"|H| [{UNITS[name]}]", marks=marks, crossings=cross))
+        _write_csv(out / f"freq_{name}{suffix}.csv", ["freq_hz", *SUSPENSIONS],
+                   [(fi, *(payload[s][name][i] for s in SUSPENSIONS)) for i, fi in enumerate(f)])
+    return paths
+
+
+def cmd_freq(args: argparse.Namespace) -> int:
+    p, v = _params(args), _velocity(args)
+    payload = freq_payload(p, v)
+    write_freq_figures(_out(args), payload)
+    rows = [(s, *payload["main_frequencies_hz"][s]) for s in SUSPENSIONS]
+    cross = payload["crossings_hz"]["sprung_acc"]["ideal_original"]
+    text = (_table(rows, ("suspension", "f1 [Hz]", "f2 [Hz]"))
+            + f"\nsprung mass acceleration, ideal/original crossings: {', '.join(f'{c:.2f} Hz' for c in cross)}"
+            + f"\nfigures and CSV in {args.out}")
+    _emit(args, payload, text)
+    return 0
+
+
+def _table_rows(table: Mapping[str, Mapping[str, float]]) -> list[tuple[Any, ...]]:
+    return [(out, t["sbds_vs_original_pct"], cal.TABLE6_PCT[out][0], t["sbds_vs_ideal_pct"], cal.TABLE6_PCT[out][1])
+            for out, t in table.items()]
+
+
+TABLE_HEADER = ("output", "vs original [%]", "paper", "vs ideal [%]", "paper")
+
+
+def cmd_table(args: argparse.Namespace) -> int:
+    p, v = _params(args), _velocity(args)
+    table = fr.mean_amplitude_table(p, v)
+    out = _out(args)
+    _write_csv(out / "table.csv", ("output", "sbds_vs_original_pct", "sbds_vs_ideal_pct"),
+               [(k, t["sbds_vs_original_pct"], t["sbds_vs_ideal_pct"]) for k, t in table.items()])
+    text = (f"mean amplitude over a uniform 0.1-100 Hz grid, V = {v:.4g} m/s\n"
+            + _table(_table_rows(table), TABLE_HEADER))
+    _emit(args, {"velocity_amplitude_mps": v, "outputs": table}, text)
+    return 0
+
+
+def _parse_values(text: str) -> list[float]:
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--values must be comma-separated numbers, got {text!r}") from None
+    if not vals or any(not np.isfinite(x) or x <= 0 for x in vals):
+        raise argparse.ArgumentTypeError(f"--values must be positive finite numbers, got {text!r}")
+    return vals
+
+
+def swept(p: SuspensionParameters, param: str, value: float) -> SuspensionParameters:
+    """``p`` with one sweep parameter set (ratios refer to ks, cu and mu)."""
+    if param == "kh_ratio":
+        return p.replace(kh=value * p.ks)
+    if param == "ch_ratio":
+        return p.replace(ch=value * p.cu)
+    if param == "mh_ratio":
+        return p.replace(mh=value * p.mu)
+    if param == "Mh":
+        return p.replace(Mh=value)
+    raise ConfigError(f"unknown sweep parameter {param!r}; allowed: {', '.join(SWEEP_PARAMS)}")
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    p, v = _params(args), _velocity(args)
+    out = _out(args)
+    f = fr.log_grid(800)
+    rows, text_rows = [], []
+    overlay: dict[str, dict[str, np.ndarray]] = {name: {} for name in fr.TABLE_OUTPUTS}
+    for value in args.values:
+        q = swept(p, args.param, value)
+        table = fr.mean_amplitude_table(q, v)
+        mains = {s: fr.main_frequencies(q, s) for s in SUSPENSIONS}
+        rows.append({"value": value, "outputs": table, "main_frequencies_hz": mains})
+        resp = fr.amplitude_response(q, f, v)
+        for name in fr.TABLE_OUTPUTS:
+            overlay[name][f"sbds {args.param}={value:g}"] = resp.amplitude["sbds"][name]
+            overlay[name].setdefault("original", resp.amplitude["original"][name])
+        text_rows += [(f"{value:g}", out_name, t["sbds_vs_original_pct"], t["sbds_vs_ideal_pct"])
+                      for out_name, t in table.items()]
+    for name, series in overlay.items():
+        plots.curves(out / f"sweep_{args.param}_{name}.png", f, series,
+                     title=f"{plots.LABELS[name]}: sweep of {args.param}", ylabel=f"|H| [{UNITS[name]}]")
+    _write_csv(out / f"sweep_{args.param}.csv", ("value", "output", "sbds_vs_original_pct", "sbds_vs_ideal_pct"),
+               text_rows)
+    _emit(args, {"param": args.param, "rows": rows},
+          _table(text_rows, (args.param, "output", "vs original [%]", "vs ideal [%]")))
+    return 0
+
+
+def simulate_payload(p: SuspensionParameters, road: str, speed_kmh: float, duration_s: float, seed: int,
+                     out: Path | None = None) -> dict[str, Any]:
+    """Time-domain runs of the three suspensions on one ISO road (RMS + PSD figures)."""
+    from scipy.signal import welch
+
+    from firmware_sim.physics.roads import RoadSpec, generate_road
+    from firmware_sim.physics.timedomain import Plant, simulate
+
+    profile = generate_road(RoadSpec(road_class=road, speed_kmh=speed_kmh, duration_s=duration_s, seed=seed))
+    rms, psd = {}, {}
+    names = ("inertial_force", "sprung_acc", "dynamic_load", "deflection")
+    for s in SUSPENSIONS:
+        res = simulate(Plant.from_parameters(p, s), profile.zr_m)
+        rms[s] = res.rms(names)
+        for ch in ("sprung_acc", "inertial_force"):
+            fpsd, pxx = welch(res.channels[ch], fs=res.rate_hz, nperseg=int(res.rate_hz * 4))
+            psd.setdefault(ch, {})[s] = pxx
+    if out is not None:
+        band = (fpsd > 0.2) & (fpsd <= 100)
+        for ch, series in psd.items():
+            plots.curves(out / f"psd_{ch}.png", fpsd[band], {s: v[band] for s, v in series.items()},
+                         title=f"PSD of {plots.LABELS[ch]}, road {road} {speed_kmh:g} km/h {duration_s:g} s",
+                         ylabel="PSD [unit^2/Hz]")
+            _write_csv(out / f"psd_{ch}.csv", ["freq_hz", *SUSPENSIONS],
+                       [(fi, *(series[s][i] for s in SUSPENSIONS)) for i, fi in enumerate(fpsd) if band[i]])
+        _write_csv(out / "rms.csv", ["suspension", *names], [(s, *(rms[s][n] for n in names)) for s in SUSPENSIONS])
+    return {"rms": rms, "road": {"class": road, "speed_kmh": speed_kmh, "duration_s": duration_s, "seed": seed}}
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    p = _params(args)
+    payload = simulate_payload(p, args.road, args.speed_kmh, args.duration_s, args.seed, _out(args))
+    names = ("inertial_force", "sprung_acc", "dynamic_load", "deflection")
+    rows = [(s, *(payload["rms"][s][n] for n in names)) for s in SUSPENSIONS]
+    text = (f"RMS on road {args.road} at {args.speed_kmh:g} km/h for {args.duration_s:g} s (seed {args.seed})\n"
+            + _table(rows, ("suspension", "inertial force [N]", "sprung acc [m/s^2]", "dyn. load [-]",
+                            "deflection [m]")))
+    _emit(args, {"rms": payload["rms"]}, text)
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    base = _params(args)
+    if args.check:
+        v = _velocity(args)
+        rows = cal.evaluate(base, v)
+        payload = {"velocity_amplitude_mps": v, "targets": cal.rows_as_mapping(rows),
+                   "max_abs_residual": max(abs(r.residual) for r in rows)}
+        table = [(r.name, r.target, r.model, r.residual, r.residual_unit) for r in rows]
+        text = (f"shipped defaults (V = {v:.4g} m/s) against the study's figures\n"
+                + _table(table, ("target", "paper", "model", "residual", "in"))
+                + f"\nlargest residual: {payload['max_abs_residual']:.2f}")
+        _emit(args, payload, text)
+        return 0
+    start = time.monotonic()
+
+    def progress(i: int, best: float) -> None:
+        if i % 5 == 0:
+            print(f"  generation {i}: largest residual {best:.3f} ({time.monotonic() - start:.0f} s)",
+                  file=sys.stderr, flush=True)
+
+    result = cal.calibrate(base, seed=args.seed, maxiter=args.maxiter, progress=progress)
+    target_dir = Path(args.write_to) if args.write_to else None
+    params_path = (target_dir / "suspension.toml") if target_dir else Path(args.params or
+                                                                            cal.default_calibration_path().parent
+                                                                            / "suspension.toml")
+    cal_path = (target_dir / "calibration.toml") if target_dir else cal.default_calibration_path()
+    if target_dir:
+        target_dir.mkdir(parents=True, exist_ok=True)
+    cal.write_calibration(result, base, params_path, cal_path)
+    table = [(r.name, r.target, r.model, r.residual, r.residual_unit) for r in result.rows]
+    payload = {"velocity_amplitude_mps": result.velocity_amplitude_mps, "targets": cal.rows_as_mapping(result.rows),
+               "max_abs_residual": result.max_abs_residual, "written": [str(params_path), str(cal_path)],
+               "params": {k: getattr(result.params, k) for k in PUBLIC_KEYS}}
+    _emit(args, payload, _table(table, ("target", "paper", "model", "residual", "in"))
+          + f"\nlargest residual {result.max_abs_residual:.2f} after {result.evaluations} evaluations"
+          + f"\nwrote {params_path} and {cal_path}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from bench.theory_report import write_theory_report
+
+    path = write_theory_report(_params(args), _velocity(args), _out(args), road=args.road,
+                               speed_kmh=args.speed_kmh, duration_s=args.duration_s, seed=args.seed,
+                               params_file=args.params)
+    _emit(args, {"report": str(path)}, f"report: {path}")
+    return 0
+
+
+def cmd_duty_sweep(args: argparse.Namespace) -> int:
+    from bench.duty import duty_sweep_payload, write_duty_figure
+
+    payload = duty_sweep_payload(points=args.points, velocity_amplitude_mps=args.velocity_amplitude_mps,
+                                 freq_hz=args.freq_hz, ideal_diodes=args.ideal_diodes)
+    out = _out(args)
+    write_duty_figure(out, payload)
+    rows = [(d, m, s, s - m) for d, m, s in zip(payload["duty"], payload["model_c"], payload["measured_c"])]
+    text = (_table(rows, ("duty", "model c [N*s/m]", "measured c [N*s/m]", "difference"))
+            + f"\npassive c(Rb) = {payload['c_passive']:.1f} N*s/m, c0 = {payload['c0']:.1f} N*s/m"
+            + f"\nfigure and CSV in {out}")
+    _emit(args, payload, text)
+    return 0
+
+
+# -- parser ----------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``sbds-theory`` argument parser."""
+    parser = ArgumentParser(prog="sbds-theory", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
+
+    def common(name: str, help_: str, *, velocity: bool = False) -> argparse.ArgumentParser:
+        sp = sub.add_parser(name, help=help_, description=help_)
+        sp.add_argument("--params", metavar="TOML", help="parameter file (default: the shipped one)")
+        sp.add_argument("--out", default="out/theory", metavar="DIR", help="where figures and CSV go")
+        sp.add_argument("--json", action="store_true", help="print machine-readable results to stdout")
+        if velocity:
+            sp.add_argument("--velocity-amplitude", type=_positive("--velocity-amplitude"), metavar="V",
+                            help="road velocity amplitude of the probability method [m/s] (default: calibrated)")
+        add_debug_argument(sp)
+        return sp
+
+    common("params", "list the suspension parameters with unit and provenance").set_defaults(func=cmd_params)
+    common("freq", "amplitude-frequency curves 0.1-100 Hz", velocity=True).set_defaults(func=cmd_freq)
+    common("table", "mean amplitude over 0.1-100 Hz, SBDS vs original and ideal (Table 6)",
+           velocity=True).set_defaults(func=cmd_table)
+    sp = common("sweep", "Table 6 and curves for several values of one SBDS parameter", velocity=True)
+    sp.add_argument("--param", required=True, choices=SWEEP_PARAMS)
+    sp.add_argument("--values", required=True, type=_parse_values, metavar="A,B,C")
+    sp.set_defaults(func=cmd_sweep)
+
+    def road_args(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--road", default="E", choices=tuple("ABCDEFGH"), help="ISO 8608 class")
+        sp.add_argument("--speed-kmh", type=_positive("--speed-kmh"), default=30.0)
+        sp.add_argument("--duration-s", type=_positive("--duration-s"), default=20.0)
+        sp.add_argument("--seed", type=int, default=0)
+
+    sp = common("simulate", "time-domain runs on an ISO 8608 road: RMS and PSDs")
+    road_args(sp)
+    sp.set_defaults(func=cmd_simulate)
+    sp = common("calibrate", "fit the unknown parameters to the study's figures", velocity=True)
+    sp.add_argument("--check", action="store_true", help="only compare the shipped defaults with the targets")
+    sp.add_argument("--maxiter", type=int, default=150, help="differential evolution generations")
+    sp.add_argument("--seed", type=int, default=1)
+    sp.add_argument("--write-to", metavar="DIR", help="write suspension.toml and calibration.toml here "
+                                                      "(default: over the shipped files)")
+    sp.set_defaults(func=cmd_calibrate)
+    sp = common("report", "everything above in one report.md with its figures", velocity=True)
+    road_args(sp)
+    sp.set_defaults(func=cmd_report)
+    sp = common("duty-sweep", "damping against PWM duty: controller model versus firmware truth")
+    sp.add_argument("--points", type=int, default=21, help="duty values from 0 to 1")
+    sp.add_argument("--velocity-amplitude-mps", type=_positive("--velocity-amplitude-mps"), default=0.2)
+    sp.add_argument("--freq-hz", type=_positive("--freq-hz"), default=2.0)
+    sp.add_argument("--ideal-diodes", action="store_true", help="measure with ideal diodes (no forward drop)")
+    sp.set_defaults(func=cmd_duty_sweep)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``sbds-theory``."""
+    parser = build_parser()
+    return run_main(lambda a: a.func(a), parser, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
