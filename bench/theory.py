@@ -232,7 +232,7 @@ def simulate_payload(p: SuspensionParameters, road: str, speed_kmh: float, durat
         res = simulate(Plant.from_parameters(p, s), profile.zr_m)
         rms[s] = res.rms(names)
         for ch in ("sprung_acc", "inertial_force"):
-            fpsd, pxx = welch(res.channels[ch], fs=res.rate_hz, nperseg=int(res.rate_hz * 4))
+            fpsd, pxx = welch(res.channels[ch], fs=res.rate_hz, nperseg=min(len(res.t_s), int(res.rate_hz * 4)))
             psd.setdefault(ch, {})[s] = pxx
     if out is not None:
         band = (fpsd > 0.2) & (fpsd <= 100)

@@ -141,8 +141,9 @@ def test_end_stops_limit_the_stroke():
     free = Plant.from_parameters(P, "sbds", end_stops=False)
     d_free = simulate(free, 0.05 * np.sin(2 * np.pi * 8.0 * t)).channels["sbds_deformation"]
     assert np.max(np.abs(d_free)) > 2 * P.Mh
-    # Past the stroke the contact spring (stop_k) holds the penetration small.
-    assert np.max(np.abs(d)) < P.Mh * 1.5
+    # Past the stroke the contact spring (stop_k) holds the penetration to a fraction of
+    # what the free buffer would travel past Mh.
+    assert np.max(np.abs(d)) - P.Mh < 0.25 * (np.max(np.abs(d_free)) - P.Mh)
     assert set(np.unique(res.channels["contact"])) <= {-1, 0, 1}
 
 

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The whole test suite, as on a fresh machine: install the project, then run
+#   1. the host tier (unit tests + multi-process HIL over the python-can-remote bridge);
+#   2. the socketcan tier inside Debian's user-mode-linux kernel on a real vcan0
+#      (installs user-mode-linux, kmod and can-utils with apt where it runs as root;
+#      elsewhere that tier says it was skipped and why).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+
+echo "== installing the project and its test dependencies"
+"$PY" -m pip install --quiet --disable-pip-version-check -e '.[test]'
+
+echo "== host tier (bridge bus)"
+set +e
+"$PY" -m pytest -q -m "not socketcan" "$@"
+host=$?
+set -e
+[ $host -eq 5 ] && host=0   # no tests collected is not a failure of this tier
+
+uml=0
+if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+  need=""
+  dpkg -s user-mode-linux >/dev/null 2>&1 || need="$need user-mode-linux"
+  dpkg -s kmod >/dev/null 2>&1 || need="$need kmod"
+  dpkg -s can-utils >/dev/null 2>&1 || need="$need can-utils"
+  if [ -n "$need" ]; then
+    echo "== installing Debian packages for the socketcan tier:$need"
+    apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $need >/dev/null
+  fi
+fi
+if command -v linux.uml >/dev/null 2>&1 && [ -x scripts/uml-vcan.sh ]; then
+  echo "== socketcan tier (real vcan0 inside user-mode-linux)"
+  set +e
+  scripts/uml-vcan.sh "$PY" -m pytest -q -m socketcan -p no:cacheprovider
+  uml=$?
+  set -e
+  [ $uml -eq 5 ] && { echo "socketcan tier: no tests collected"; uml=1; }
+else
+  echo "== socketcan tier skipped: user-mode-linux is not installed (needs root and apt-get) or scripts/uml-vcan.sh is missing"
+fi
+echo "== host tier exit $host, socketcan tier exit $uml"
+[ $host -eq 0 ] && [ $uml -eq 0 ]

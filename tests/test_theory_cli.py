@@ -1,0 +1,119 @@
+"""sbds-theory: JSON shapes, files written, and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bench.theory import main
+
+KEYS = {"ms", "mu", "mr", "ks", "cs", "ku", "cu", "kh", "ch", "mh", "Mh"}
+OUTS = {"sprung_acc", "dynamic_load", "deflection", "inertial_acc"}
+
+
+def run_json(capsys, *argv):
+    assert main([*argv, "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_params_json(capsys, tmp_path):
+    data = run_json(capsys, "params", "--out", str(tmp_path))
+    assert set(data) == KEYS
+    assert data["mr"] == {"value": 526.0, "unit": "kg", "source": "paper"}
+    assert all(v["source"] in ("paper", "derived", "calibrated", "assumed") for v in data.values())
+
+
+def test_freq_json_and_figures(capsys, tmp_path):
+    data = run_json(capsys, "freq", "--out", str(tmp_path))
+    n = len(data["freq_hz"])
+    assert n > 100 and data["freq_hz"][0] == pytest.approx(0.1) and data["freq_hz"][-1] == pytest.approx(100)
+    for s in ("ideal", "original", "sbds"):
+        assert set(data[s]) == OUTS and all(len(v) == n for v in data[s].values())
+        f1, f2 = data["main_frequencies_hz"][s]
+        assert f1 < f2
+    for name in OUTS:
+        assert (tmp_path / f"freq_{name}.png").stat().st_size > 1000
+        assert (tmp_path / f"freq_{name}.csv").read_text().startswith("freq_hz,ideal,original,sbds")
+
+
+def test_table_json_reacts_to_velocity_amplitude(capsys, tmp_path):
+    a = run_json(capsys, "table", "--out", str(tmp_path), "--velocity-amplitude", "0.05")
+    b = run_json(capsys, "table", "--out", str(tmp_path), "--velocity-amplitude", "0.5")
+    assert a["velocity_amplitude_mps"] == 0.05 and set(a["outputs"]) == OUTS
+    assert set(a["outputs"]["deflection"]) == {"sbds_vs_original_pct", "sbds_vs_ideal_pct"}
+    # A larger excitation locks the SBDS more often: closer to the original suspension.
+    assert abs(b["outputs"]["inertial_acc"]["sbds_vs_original_pct"]) < abs(
+        a["outputs"]["inertial_acc"]["sbds_vs_original_pct"])
+
+
+def test_sweep_json(capsys, tmp_path):
+    data = run_json(capsys, "sweep", "--param", "kh_ratio", "--values", "1,3", "--out", str(tmp_path))
+    assert data["param"] == "kh_ratio" and [r["value"] for r in data["rows"]] == [1.0, 3.0]
+    assert set(data["rows"][0]["outputs"]) == OUTS
+    assert data["rows"][0]["outputs"] != data["rows"][1]["outputs"]
+    assert (tmp_path / "sweep_kh_ratio_sprung_acc.png").exists()
+
+
+def test_simulate_json(capsys, tmp_path):
+    data = run_json(capsys, "simulate", "--road", "E", "--speed-kmh", "30", "--duration-s", "2", "--seed", "3",
+                    "--out", str(tmp_path))
+    assert set(data["rms"]) == {"ideal", "original", "sbds"}
+    for s, r in data["rms"].items():
+        assert set(r) == {"inertial_force", "sprung_acc", "dynamic_load", "deflection"}
+        assert all(np.isfinite(v) and v > 0 for v in r.values()) or s == "ideal"
+    assert data["rms"]["ideal"]["inertial_force"] == 0.0
+    assert data["rms"]["sbds"]["inertial_force"] < data["rms"]["original"]["inertial_force"]
+    assert (tmp_path / "psd_sprung_acc.png").exists()
+
+
+def test_calibrate_check_lists_every_target(capsys, tmp_path):
+    data = run_json(capsys, "calibrate", "--check", "--out", str(tmp_path))
+    names = [t["name"] for t in data["targets"]]
+    assert len(names) == 10 and any("fz" in n for n in names) and any("RMS" in n for n in names)
+    assert data["max_abs_residual"] == max(abs(t["residual"]) for t in data["targets"])
+
+
+BAD = [
+    ["freq", "--velocity-amplitude", "-1"],
+    ["freq", "--velocity-amplitude", "nan"],
+    ["table", "--params", "/nonexistent/params.toml"],
+    ["sweep", "--param", "stiffness", "--values", "1"],
+    ["sweep", "--param", "Mh", "--values", "a,b"],
+    ["sweep", "--param", "Mh", "--values", "-0.01"],
+    ["simulate", "--road", "Z"],
+    ["simulate", "--speed-kmh", "0"],
+    ["simulate", "--duration-s", "-3"],
+    ["simulate", "--seed", "x"],
+    ["calibrate", "--maxiter", "many"],
+    ["report", "--velocity-amplitude", "0"],
+    ["duty-sweep", "--freq-hz", "-2"],
+    ["nosuchcommand"],
+    [],
+]
+
+
+@pytest.mark.parametrize("argv", BAD, ids=lambda a: " ".join(a) or "empty")
+def test_bad_inputs_give_one_line_and_exit_2(argv, capsys, tmp_path):
+    with pytest.raises(SystemExit) as ex:
+        code = main(argv + ["--out", str(tmp_path)] if argv and argv[0] != "nosuchcommand" else argv)
+        raise SystemExit(code)
+    assert ex.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err and len(err.splitlines()) == 1, err
+
+
+def test_bad_parameter_file_is_one_line(capsys, tmp_path):
+    bad = tmp_path / "p.toml"
+    bad.write_text("[ms]\nvalue = -5\nunit = \"kg\"\nsource = \"paper\"\n")
+    assert main(["table", "--params", str(bad), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "ms" in err and "allowed" in err
+
+
+def test_out_must_be_a_directory(capsys, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["table", "--out", str(f)]) == 2
+    assert "--out" in capsys.readouterr().err
