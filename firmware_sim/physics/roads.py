@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from pathlib import Path
 from typing import Literal
 
@@ -310,6 +311,11 @@ class RoadProfile:
         Band in which the profile claims the ISO 8608 spectrum (random roads only).
     steady_from_s : float
         Time from which the excitation is stationary (end of a sine's ramp-in) [s].
+
+    Raises
+    ------
+    ValueError
+        The three arrays differ in length (a programming error, not user input).
     """
 
     t_s: FloatArray
@@ -493,7 +499,9 @@ def _read_csv(p: Path) -> tuple[FloatArray | None, FloatArray]:
     if names not in (("t_s", "zr_m"), ("zr_m",)):
         raise ConfigError(f"header {header!r} not allowed; allowed: 't_s,zr_m' or 'zr_m'", file=str(p), line=1)
     try:
-        data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2, dtype=float)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "no data": reported below as too short
+            data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2, dtype=float)
     except ValueError as exc:
         # numpy names the row; keep its first clause only, so the message stays one line.
         raise ConfigError(f"unreadable value: {str(exc).splitlines()[0].split(';')[0]} (after the header)",
@@ -519,6 +527,16 @@ def _read_npy(p: Path) -> tuple[FloatArray | None, FloatArray]:
         return arr[:, 0], arr[:, 1]
     raise ConfigError(f"shape {arr.shape} not allowed; allowed: (N,) displacement or (N, 2) [t_s, zr_m]",
                       file=str(p))
+
+
+def _optional_rate(name: str, value: float | None, where: str) -> float | None:
+    """A rate argument checked against the allowed range, or None; errors name the file."""
+    if value is None:
+        return None
+    try:
+        return check_quantity(name, value, _RATE)
+    except ConfigError as exc:
+        raise ConfigError(exc.message, file=where, key=name) from None
 
 
 def load_time_history(path: str | Path, rate_hz: float | None = None, *,
@@ -566,17 +584,8 @@ def load_time_history(path: str | Path, rate_hz: float | None = None, *,
         t, z = _read_npy(p)
     else:
         raise ConfigError(f"suffix {p.suffix!r} not supported; allowed: .csv, .npy", file=where)
-
-    def rate(name: str, value: float | None) -> float | None:
-        if value is None:
-            return None
-        try:
-            return check_quantity(name, value, _RATE)
-        except ConfigError as exc:
-            exc.file = where
-            raise
-
-    out_rate, in_rate = rate("rate_hz", rate_hz), rate("file_rate_hz", file_rate_hz)
+    out_rate = _optional_rate("rate_hz", rate_hz, where)
+    in_rate = _optional_rate("file_rate_hz", file_rate_hz, where)
     if len(z) < MIN_FILE_SAMPLES:
         raise ConfigError(f"{len(z)} sample(s); allowed: at least {MIN_FILE_SAMPLES}", file=where)
     bad = np.flatnonzero(~np.isfinite(z) if t is None else ~(np.isfinite(z) & np.isfinite(t)))
