@@ -117,3 +117,16 @@ def test_out_must_be_a_directory(capsys, tmp_path):
     f.write_text("x")
     assert main(["table", "--out", str(f)]) == 2
     assert "--out" in capsys.readouterr().err
+
+
+def test_duty_sweep_json_model_and_truth(capsys, tmp_path):
+    data = run_json(capsys, "duty-sweep", "--points", "6", "--out", str(tmp_path))
+    assert set(data) >= {"duty", "model_c", "measured_c", "c_passive", "c0"}
+    duty, model, measured = (np.asarray(data[k]) for k in ("duty", "model_c", "measured_c"))
+    assert duty[0] == 0 and duty[-1] == 1 and len(measured) == 6
+    assert model[0] == pytest.approx(data["c0"]) and np.all(np.diff(model) > 0)
+    # Real diodes: the truth gives less damping than the model, never more.
+    assert np.all(measured[1:] < model[1:]) and np.all(measured[1:] > 0.8 * model[1:])
+    ideal = run_json(capsys, "duty-sweep", "--points", "6", "--ideal-diodes", "--out", str(tmp_path))
+    np.testing.assert_allclose(ideal["measured_c"], ideal["model_c"], rtol=0.01)
+    assert (tmp_path / "duty_sweep.png").exists()
