@@ -133,17 +133,18 @@ def test_probability_is_a_probability_and_monotone_in_stroke(stroke, v):
 
 
 def test_end_stops_limit_the_stroke():
-    plant = Plant.from_parameters(P, "sbds")
+    q = P.replace(Mh=0.015)
+    plant = Plant.from_parameters(q, "sbds")
     t = np.arange(0, 3.0, plant.dt_s)
     res = simulate(plant, 0.05 * np.sin(2 * np.pi * 8.0 * t))
     assert res.stop_engagements > 0
     d = res.channels["sbds_deformation"]
-    free = Plant.from_parameters(P, "sbds", end_stops=False)
+    free = Plant.from_parameters(q, "sbds", end_stops=False)
     d_free = simulate(free, 0.05 * np.sin(2 * np.pi * 8.0 * t)).channels["sbds_deformation"]
-    assert np.max(np.abs(d_free)) > 2 * P.Mh
+    assert np.max(np.abs(d_free)) > 2 * q.Mh
     # Past the stroke the contact spring (stop_k) holds the penetration to a fraction of
     # what the free buffer would travel past Mh.
-    assert np.max(np.abs(d)) - P.Mh < 0.25 * (np.max(np.abs(d_free)) - P.Mh)
+    assert np.max(np.abs(d)) - q.Mh < 0.25 * (np.max(np.abs(d_free)) - q.Mh)
     assert set(np.unique(res.channels["contact"])) <= {-1, 0, 1}
 
 

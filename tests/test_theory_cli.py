@@ -40,12 +40,13 @@ def test_freq_json_and_figures(capsys, tmp_path):
 
 def test_table_json_reacts_to_velocity_amplitude(capsys, tmp_path):
     a = run_json(capsys, "table", "--out", str(tmp_path), "--velocity-amplitude", "0.05")
-    b = run_json(capsys, "table", "--out", str(tmp_path), "--velocity-amplitude", "0.5")
+    b = run_json(capsys, "table", "--out", str(tmp_path), "--velocity-amplitude", "1000")
     assert a["velocity_amplitude_mps"] == 0.05 and set(a["outputs"]) == OUTS
     assert set(a["outputs"]["deflection"]) == {"sbds_vs_original_pct", "sbds_vs_ideal_pct"}
-    # A larger excitation locks the SBDS more often: closer to the original suspension.
-    assert abs(b["outputs"]["inertial_acc"]["sbds_vs_original_pct"]) < abs(
-        a["outputs"]["inertial_acc"]["sbds_vs_original_pct"])
+    # A huge excitation keeps the SBDS locked for most of each cycle: nearly the original.
+    for out in OUTS:
+        assert abs(b["outputs"][out]["sbds_vs_original_pct"]) < 5.0
+        assert abs(a["outputs"][out]["sbds_vs_original_pct"]) > abs(b["outputs"][out]["sbds_vs_original_pct"])
 
 
 def test_sweep_json(capsys, tmp_path):

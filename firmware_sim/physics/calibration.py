@@ -28,6 +28,7 @@ from scipy.optimize import differential_evolution, minimize
 
 from firmware_sim.physics import frequency as fr
 from firmware_sim.physics.network import build_network
+from firmware_sim.physics.roads import RoadSpec, velocity_psd
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters, write_parameters
 from protocols.config import Quantity, QuantitySpec, dump_quantities, load_quantities
 
@@ -43,8 +44,6 @@ TURNING_FREQUENCY_HZ = 4.06
 #: RMS inertial force, original suspension, E class 30 km/h 20 s [N] (paper).
 RMS_INERTIAL_FORCE_N = 34763.0
 RMS_ROAD = ("E", 30.0)
-#: Road band over which the RMS expectation is integrated [Hz] (the road generator's band).
-RMS_BAND_HZ = (0.1, 100.0)
 
 #: Fitted quantities and their bounds (PHYSICS.md, plausible for a road-wheel station).
 BOUNDS: dict[str, tuple[float, float]] = {
@@ -63,9 +62,6 @@ CH_PER_CU = 0.5
 #: Settings shipped beside the parameters: the calibrated V of the probability method.
 CALIBRATION_SPECS = {"velocity_amplitude_mps": QuantitySpec("m/s", 0.0, 10.0)}
 
-ISO_GD_N0_M3 = {"A": 16e-6, "B": 64e-6, "C": 256e-6, "D": 1024e-6, "E": 4096e-6, "F": 16384e-6,
-                "G": 65536e-6, "H": 262144e-6}
-ISO_N0_PER_M = 0.1
 
 
 def default_calibration_path() -> Path:
@@ -93,14 +89,19 @@ class TargetRow:
 
 def expected_rms(params: SuspensionParameters, configuration: str, output: str,
                  road_class: str = RMS_ROAD[0], speed_kmh: float = RMS_ROAD[1],
-                 band_hz: tuple[float, float] = RMS_BAND_HZ, n: int = 20000) -> float:
+                 band_hz: tuple[float, float] | None = None, n: int = 20000) -> float:
     """Expected RMS of an output on an ISO 8608 road (white road velocity PSD).
 
-    ``rms^2 = integral |H_y/v(f)|^2 Gv df`` with ``Gv = (2 pi n0)^2 Gd(n0) u`` (one-sided).
+    ``rms^2 = integral |H_y/v(f)|^2 Gv df`` with ``Gv = (2 pi n0)^2 Gd(n0) u`` (one-sided),
+    over the band the road generator produces at that speed (ISO 0.011-2.83 cycle/m) unless
+    ``band_hz`` is given, so the figure is what a time-domain run shows on average.
     """
+    if band_hz is None:
+        spec = RoadSpec(road_class=road_class, speed_kmh=speed_kmh, duration_s=1.0)
+        band_hz = (spec.f_low_hz, spec.f_high_hz)
     f = np.linspace(band_hz[0], band_hz[1], n)
     h = fr.frequency_response(build_network(params, configuration), f, [output])[output]
-    gv = (2 * np.pi * ISO_N0_PER_M) ** 2 * ISO_GD_N0_M3[road_class] * speed_kmh / 3.6
+    gv = velocity_psd(road_class, speed_kmh / 3.6)
     return float(np.sqrt(np.trapezoid(np.abs(h) ** 2 * gv, f)))
 
 
