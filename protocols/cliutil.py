@@ -44,7 +44,7 @@ def run_main(body: Callable[[argparse.Namespace], int | None], parser: argparse.
     args = parser.parse_args(argv)
     try:
         code = body(args)
-    except (SbdsError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+    except (SbdsError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, PermissionError) as exc:
         if getattr(args, "debug", False):
             raise
         name = type(exc).__name__ if not isinstance(exc, SbdsError) else "error"
