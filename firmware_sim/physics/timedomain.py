@@ -2,9 +2,12 @@
 
 Between steps the road displacement is linear (first-order hold) and the road velocity,
 external absorber force and damping are held; each step is then the exact solution of
-the linear network (matrix exponential), so the only approximation is where an end stop
-engages: the contact state is decided at step boundaries. Past +-Mh the SBDS meets a stiff
-spring + damper contact (``stop_k``, ``stop_c``): three linear regimes (free, upper, lower).
+the linear network (matrix exponential). Past +-Mh the SBDS meets a stiff spring + damper
+contact (``stop_k``, ``stop_c``): three linear regimes (free, upper, lower). A step across
+which the regime changes is redone with the contact instant located inside it (closed-form
+intra-step solution, Brent's method on the SBDS deformation), so the piecewise-linear
+system is solved to round-off, end stops included (``scripts/bench_sim.py`` checks it
+against event-located DOP853).
 
 Two ways to run the same discrete systems:
 
@@ -17,10 +20,12 @@ Two ways to run the same discrete systems:
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping
 
 import numpy as np
 from scipy.linalg import expm
+from scipy.optimize import brentq
 from scipy.signal import lfilter
 
 from firmware_sim.physics.network import ROAD, Element, Network, build_network
@@ -36,6 +41,10 @@ INPUTS = ("zr", "vr", "absorber_force", "one")
 #: Largest eigenvector condition number for which modal block propagation is trusted;
 #: above it :func:`simulate` steps directly.
 MAX_MODAL_CONDITION = 1e7
+
+#: Most contact switches located inside one step; past it the rest of the step keeps the
+#: regime decided at its end (a contact grazing the stroke back and forth within 1e-4 s).
+MAX_SWITCHES_PER_STEP = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,7 +141,10 @@ def continuous_model(net: Network, *, regime: int = 0, stop_k: float = 0.0, stop
 
 @dataclasses.dataclass(frozen=True)
 class DiscreteSystem:
-    """One step of one regime: ``x+ = Phi x + G u + G1 (zr+ - zr)``; ``y = C x + D u``."""
+    """One step of one regime: ``x+ = Phi x + G u + G1 (zr+ - zr)``; ``y = C x + D u``.
+
+    ``A``, ``B`` are the continuous model, used to locate contact instants inside a step.
+    """
 
     Phi: np.ndarray
     G: np.ndarray
@@ -141,10 +153,28 @@ class DiscreteSystem:
     D: np.ndarray
     regime: int
     cs: float
+    A: np.ndarray | None = None
+    B: np.ndarray | None = None
 
-    @property
+    @functools.cached_property
     def modal(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         return _modal(self)
+
+    @functools.cached_property
+    def intrastep(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(lam, V, V^-1, A^-1, -A^-1 b_zr)`` of the continuous model, or None if ill-conditioned.
+
+        With the road linear over a step (``u = u0 + e_zr vr t``) the state inside it is
+        ``x(t) = p0 + p1 t + V exp(lam t) V^-1 (x0 - p0)``, ``p1 = -A^-1 b_zr vr``,
+        ``p0 = A^-1 (p1 - B u0)``.
+        """
+        if self.A is None or self.B is None or np.linalg.cond(self.A) > 1e12:
+            return None
+        lam, vec = np.linalg.eig(self.A)
+        if np.linalg.cond(vec) > MAX_MODAL_CONDITION:
+            return None
+        a_inv = np.linalg.inv(self.A)
+        return lam, vec, np.linalg.inv(vec), a_inv, -a_inv @ self.B[:, 0]
 
 
 def discretise(model: ContinuousModel, dt_s: float, regime: int = 0, cs: float = 0.0) -> DiscreteSystem:
@@ -158,7 +188,7 @@ def discretise(model: ContinuousModel, dt_s: float, regime: int = 0, cs: float =
     phi = e[:n, :n]
     g = e[:n, n:n + m]
     g1 = e[:n, n + m]  # response to a unit rise of zr over the step (first input's ramp)
-    return DiscreteSystem(phi, g, g1, model.C, model.D, regime, cs)
+    return DiscreteSystem(phi, g, g1, model.C, model.D, regime, cs, model.A, model.B)
 
 
 def _modal(sys: DiscreteSystem) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -294,10 +324,83 @@ class Plant:
         self.force_n = float(force_n)
         self.cs = sys.cs
         u = np.array((self.zr, self.vr, self.force_n, 1.0))
-        self.x = sys.Phi @ self.x + sys.G @ u + sys.G1 * dz
+        x0 = self.x
+        self.x = sys.Phi @ x0 + sys.G @ u + sys.G1 * dz
         self.zr = float(zr_next_m)
-        self.regime = self.contact(self.x, self.regime)
+        new = self.contact(self.x, self.regime)
+        if new != self.regime:
+            self.x, new, _ = self.contact_step(x0, u, self.regime, sys.cs, self.x)
+        self.regime = new
         self.steps += 1
+
+    def contact_step(self, x0: np.ndarray, u: np.ndarray, regime: int, cs: float,
+                     x_end: np.ndarray) -> tuple[np.ndarray, int, int]:
+        """Redo a step across which the contact regime changes, switching where it changes.
+
+        Inside the step the state of a regime is known in closed form (see
+        :attr:`DiscreteSystem.intrastep`); the instant the SBDS deformation crosses the
+        stroke is found by Brent's method on it, and the rest of the step runs in the new
+        regime from there (repeated if it switches again).
+
+        Parameters
+        ----------
+        x0 : ndarray
+            State at the start of the step.
+        u : ndarray
+            Inputs ``[zr, vr, absorber_force, 1]`` at the start of the step.
+        regime : int
+            Regime at the start of the step.
+        cs : float
+            Absorber damping over the step.
+        x_end : ndarray
+            End state without switching (returned as is if the systems are ill-conditioned).
+
+        Returns
+        -------
+        x : ndarray
+            State at the end of the step.
+        regime : int
+            Regime at the end of the step.
+        engagements : int
+            How many times an end stop engaged within the step.
+        """
+        t, x, u = 0.0, x0, np.array(u, dtype=float)
+        engagements = 0
+        for i in range(MAX_SWITCHES_PER_STEP + 1):
+            sys = self.system(regime, cs)
+            data = sys.intrastep
+            if data is None:  # fall back on the decision at the step boundary
+                new = self.contact(x_end)
+                return x_end, new, int(regime == 0 and new != 0)
+            lam, vec, vinv, a_inv, q1 = data
+            p1 = q1 * u[1]
+            p0 = a_inv @ (p1 - sys.B @ u)
+            z = vinv @ (x - p0)
+            rem = self.dt_s - t
+            x_end = p0 + p1 * rem + (vec @ (np.exp(lam * rem) * z)).real
+            target = self.contact(x_end)
+            if target == regime or i == MAX_SWITCHES_PER_STEP:
+                return x_end, target, engagements + int(regime == 0 and target != 0)
+            bound = self.stroke_m * (target if regime == 0 else regime)
+            w = (self._d_row @ vec) * z
+            d0 = float(self._d_row @ p0) - bound
+            d1 = float(self._d_row @ p1)
+
+            def gap(s: float) -> float:
+                return d0 + d1 * s + float((w @ np.exp(lam * s)).real)
+
+            s = 0.0  # already past the stroke at the start (round-off at the boundary)
+            if (gap(0.0) > 0) != (gap(rem) > 0):
+                s = brentq(gap, 0.0, rem, xtol=1e-18, rtol=4 * np.finfo(float).eps)
+            x = p0 + p1 * s + (vec @ (np.exp(lam * s) * z)).real
+            u[0] += u[1] * s
+            t += s
+            if regime == 0:
+                engagements += 1
+                regime = target
+            else:
+                regime = 0
+        raise AssertionError("unreachable")
 
     def outputs_now(self) -> dict[str, float]:
         """Outputs at the present state (inputs held from the last step)."""
@@ -322,7 +425,7 @@ def _propagate_block(sys: DiscreteSystem, x0: np.ndarray, u: np.ndarray, dz: np.
             x = sys.Phi @ x + g[k]
             out[k] = x
         return out
-    w = g @ vinv.T
+    w = g.astype(complex) @ vinv.T  # cast first: the mixed real @ complex product is slower
     z0 = vinv @ x0
     z = np.empty_like(w)
     for i, li in enumerate(lam):
@@ -386,12 +489,12 @@ def simulate(plant: Plant, zr_m: np.ndarray, *, force_n: np.ndarray | float = 0.
             new = np.where(d > plant.stroke_m, 1, np.where(d < -plant.stroke_m, -1, 0))
             bad = np.flatnonzero(new != reg)
             if bad.size:
+                # The regime changes within step k+j: redo it switching where it changes.
                 j = int(bad[0])
-                x[k + 1:k + j + 2] = xs[:j + 1]
+                x[k + 1:k + j + 1] = xs[:j]
                 regime[k + 1:k + j + 1] = reg
-                if reg == 0:
-                    engagements += 1
-                reg = int(new[j])
+                x[k + j + 1], reg, entered = plant.contact_step(x[k + j], u[k + j], reg, float(c[k]), xs[j])
+                engagements += entered
                 regime[k + j + 1] = reg
                 k = k + j + 1
                 block = max(64, 2 * (j + 1))
@@ -402,11 +505,14 @@ def simulate(plant: Plant, zr_m: np.ndarray, *, force_n: np.ndarray | float = 0.
         block = min(block * 2, 1 << 16)
     # Outputs per (regime, cs) group.
     y = np.empty((n_s, len(plant.outputs)))
-    for r, cv in np.unique(np.column_stack([regime, c]), axis=0):
-        r, cv = int(r), float(cv)
-        mask = (regime == r) & (c == cv)
-        sys = plant.system(r, cv)
-        y[mask] = x[mask] @ sys.C.T + u[mask] @ sys.D.T
+    c_values, c_index = np.unique(c, return_inverse=True)
+    group = c_index.ravel() * 3 + (regime + 1)
+    order = np.argsort(group, kind="stable")
+    cuts = np.flatnonzero(np.diff(group[order])) + 1
+    for idx in np.split(order, cuts):
+        g = int(group[idx[0]])
+        sys = plant.system(g % 3 - 1, float(c_values[g // 3]))
+        y[idx] = x[idx] @ sys.C.T + u[idx] @ sys.D.T
     channels: dict[str, np.ndarray] = {name: y[:, i] for i, name in enumerate(plant.outputs)}
     n = plant._n
     for i, node in enumerate(plant.net.nodes):
