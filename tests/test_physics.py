@@ -213,3 +213,16 @@ def test_main_frequencies_and_turning_frequency_are_ordered():
         assert 0.3 < f1 < f2 < 40
     fz = fr.turning_frequency(P)
     assert 1.0 < fz < 10.0
+
+
+def test_peak_frequencies_pick_the_most_prominent_resonances():
+    f = np.geomspace(0.1, 100, 3000)
+
+    def resonance(fn, zeta):
+        r = f / fn
+        return 1.0 / np.sqrt((1 - r**2) ** 2 + (2 * zeta * r) ** 2)
+
+    # Two sharp resonances and a shallow bump between them.
+    curve = resonance(1.3, 0.1) + resonance(20.0, 0.05) + 0.3 * resonance(4.0, 0.6)
+    f1, f2 = fr.peak_frequencies(f, curve)
+    assert f1 == pytest.approx(1.3, rel=0.02) and f2 == pytest.approx(20.0, rel=0.02)

@@ -131,3 +131,14 @@ def test_duty_sweep_json_model_and_truth(capsys, tmp_path):
     ideal = run_json(capsys, "duty-sweep", "--points", "6", "--ideal-diodes", "--out", str(tmp_path))
     np.testing.assert_allclose(ideal["measured_c"], ideal["model_c"], rtol=0.01)
     assert (tmp_path / "duty_sweep.png").exists()
+
+
+def test_report_writes_markdown_with_every_section(capsys, tmp_path):
+    assert main(["report", "--out", str(tmp_path), "--duration-s", "2"]) == 0
+    text = (tmp_path / "report.md").read_text()
+    for heading in ("## Parameters", "## Frequency response", "Table 6", "## Sweep", "## Time domain",
+                    "## Calibration targets"):
+        assert heading in text
+    for link in ("freq_sprung_acc.png", "psd_sprung_acc.png"):
+        assert f"({link})" in text and (tmp_path / link).exists()
+    assert json.loads((tmp_path / "results.json").read_text())["rms"]["original"]["inertial_force"] > 0

@@ -198,23 +198,26 @@ def mean_amplitude_table(params: SuspensionParameters,
 
 def peak_frequencies(freq_hz: np.ndarray, amplitude: np.ndarray, count: int = 2,
                      min_prominence: float = 0.02) -> list[float]:
-    """Frequencies of the ``count`` lowest local maxima of an amplitude curve [Hz].
+    """Frequencies of the ``count`` most prominent local maxima of a curve, ascending [Hz].
 
-    A peak counts when it stands out by ``min_prominence`` (relative) from the curve's
-    neighbouring minima, which discards numerical ripples. The location is refined by a
-    parabola through the three grid points around the maximum (on a log-frequency axis).
+    Prominence is measured on the log amplitude, so a resonance counts by how far it
+    stands out of its neighbouring minima, not by its height; a peak must stand out by
+    ``min_prominence`` (relative), which discards numerical ripples and shoulders. The
+    location is refined by a parabola through the three grid points around the maximum
+    (on a log-frequency axis).
     """
     from scipy.signal import find_peaks
 
     a = np.asarray(amplitude, dtype=float)
     loga = np.log(np.maximum(a, 1e-300))
-    idx, _ = find_peaks(loga, prominence=np.log1p(min_prominence))
+    idx, props = find_peaks(loga, prominence=np.log1p(min_prominence))
+    chosen = sorted(idx[np.argsort(props["prominences"])[::-1][:count]])
     out = []
     lf = np.log(freq_hz)
-    for i in idx[:count]:
+    for i in chosen:
         if 0 < i < len(a) - 1:
             y0, y1, y2 = loga[i - 1:i + 2]
-            x0, x1, x2 = lf[i - 1:i + 2]
+            x1, x2 = lf[i], lf[i + 1]
             denom = (y0 - 2 * y1 + y2)
             shift = 0.5 * (y0 - y2) / denom if denom != 0 else 0.0
             out.append(float(np.exp(x1 + shift * (x2 - x1))))
