@@ -37,3 +37,35 @@ def no_leaks():
         threading.Event().wait(0.02)
     assert not leaked, f"leaked threads: {[t.name for t in leaked]}"
     assert not kids, f"leaked child processes: {sorted(kids)}"
+
+
+# --- bus leak check -------------------------------------------------------------------
+# Every python-can bus created in a test must be shut down by it (BusABC.shutdown is
+# idempotent; buses are context managers). Creation is tracked by wrapping
+# BusABC.__init__ once for the session.
+
+import weakref  # noqa: E402
+
+import can  # noqa: E402
+
+_live_buses: "weakref.WeakSet[can.BusABC]" = weakref.WeakSet()
+_bus_init = can.BusABC.__init__
+
+
+def _tracking_bus_init(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+    _bus_init(self, *args, **kwargs)
+    _live_buses.add(self)
+
+
+can.BusABC.__init__ = _tracking_bus_init  # type: ignore[method-assign]
+
+
+@pytest.fixture(autouse=True)
+def no_bus_leaks():
+    """Fail a test that leaves a python-can bus open (and close it for the next test)."""
+    before = set(_live_buses)
+    yield
+    leaked = [b for b in list(_live_buses) if b not in before and not getattr(b, "_is_shutdown", True)]
+    for bus in leaked:
+        bus.shutdown()
+    assert not leaked, f"buses not shut down: {[type(b).__name__ + ' ' + str(b.channel_info) for b in leaked]}"

@@ -1,0 +1,182 @@
+"""Bus factory, precedence, the loopback bridge, and the bus-parametrised exchange."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+
+import can
+import pytest
+
+from protocols.bus import (RemoteBridge, add_bus_arguments, open_bus, resolve_bus_config, socketcan_available,
+                           socketcan_problem)
+from protocols.can_codec import Codec, Mode
+from protocols.errors import BusUnavailableError
+from tests.buses import bus_pair, bus_spec, remote_bridge  # noqa: F401  (fixtures)
+
+ENV_KEYS = ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG")
+
+
+@pytest.fixture
+def clean_env(monkeypatch, tmp_path):
+    """No CAN_* variables and an empty home, so only what a test sets counts."""
+    for key in ENV_KEYS:
+        monkeypatch.delenv(key, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setattr(can, "rc", {})
+    return tmp_path
+
+
+def _parse(argv):
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def test_defaults_are_socketcan_vcan0(clean_env):
+    config = resolve_bus_config(_parse([]), config_path=clean_env / "none.ini")
+    assert (config["interface"], config["channel"]) == ("socketcan", "vcan0")
+
+
+def test_precedence_flags_over_env_over_file_over_defaults(clean_env, monkeypatch):
+    canrc = clean_env / "canrc"
+    canrc.write_text("[default]\ninterface = virtual\nchannel = from-file\nbitrate = 250000\n")
+    from_file = resolve_bus_config(_parse([]), config_path=canrc)
+    assert (from_file["interface"], from_file["channel"], from_file["bitrate"]) == ("virtual", "from-file", 250000)
+    monkeypatch.setenv("CAN_CHANNEL", "from-env")
+    from_env = resolve_bus_config(_parse([]), config_path=canrc)
+    assert (from_env["interface"], from_env["channel"]) == ("virtual", "from-env")
+    from_flags = resolve_bus_config(_parse(["-c", "from-flag", "-b", "500000"]), config_path=canrc)
+    assert (from_flags["channel"], from_flags["bitrate"]) == ("from-flag", 500000)
+    assert resolve_bus_config(None, config_path=canrc, channel="kw")["channel"] == "kw"
+
+
+def test_home_canrc_is_read(clean_env):
+    (clean_env / ".canrc").write_text("[default]\ninterface = virtual\nchannel = home\n")
+    config = resolve_bus_config()
+    assert (config["interface"], config["channel"]) == ("virtual", "home")
+
+
+def test_prefixed_arguments_for_a_second_bus(clean_env):
+    parser = argparse.ArgumentParser()
+    add_bus_arguments(parser, prefix="rig")
+    args = parser.parse_args(["--rig-interface", "virtual", "--rig-channel", "x"])
+    assert resolve_bus_config(args, prefix="rig", config_path=clean_env / "n")["channel"] == "x"
+
+
+def test_unknown_interface_from_env_is_one_clear_line(clean_env, monkeypatch):
+    monkeypatch.setenv("CAN_INTERFACE", "sockcan")
+    with pytest.raises(BusUnavailableError, match="unknown CAN interface 'sockcan'; allowed: .*socketcan"):
+        open_bus(config_path=clean_env / "n")
+
+
+def test_remote_without_channel_says_what_is_needed(clean_env):
+    with pytest.raises(BusUnavailableError, match="remote bus needs a channel; allowed: -c ws://127.0.0.1:PORT/"):
+        open_bus(interface="remote", config_path=clean_env / "n")
+
+
+@pytest.mark.skipif(socketcan_available("vcan0"), reason="vcan0 exists here")
+def test_missing_socketcan_is_one_line_with_the_way_out(clean_env):
+    with pytest.raises(BusUnavailableError) as info:
+        open_bus(config_path=clean_env / "n")
+    text = str(info.value)
+    assert text.startswith("socketcan vcan0 not available: ") and "\n" not in text
+    assert "scripts/setup-vcan.sh" in text and "-i remote -c ws://127.0.0.1:PORT/" in text
+    assert socketcan_problem("vcan0")
+
+
+def test_socketcan_problem_names_a_missing_device():
+    problem = socketcan_problem("nosuchcan9")
+    assert problem is not None and not socketcan_available("nosuchcan9")
+
+
+def test_unreachable_remote_is_bus_unavailable(clean_env):
+    with RemoteBridge() as bridge:
+        url = bridge.url
+    with pytest.raises(BusUnavailableError, match=f"remote {url} not available"):
+        open_bus(interface="remote", channel=url, config_path=clean_env / "n")
+
+
+def test_virtual_bus_opens_through_the_factory(clean_env):
+    with open_bus(interface="virtual", channel="t-factory", config_path=clean_env / "n") as bus:
+        assert isinstance(bus, can.BusABC)
+
+
+# --- the loopback bridge ----------------------------------------------------------------
+
+def _frame(i: int) -> can.Message:
+    return can.Message(arbitration_id=0x200 + i, data=bytes([i] * 4), is_extended_id=False)
+
+
+def test_bridge_binds_localhost_and_stops_without_leaks():
+    bridge = RemoteBridge()
+    url = bridge.start()
+    assert url.startswith("ws://127.0.0.1:") and url.endswith("/")
+    assert bridge.start() == url  # idempotent
+    bridge.stop()
+    bridge.stop()
+    with pytest.raises(BusUnavailableError, match="not running"):
+        _ = bridge.url
+
+
+def test_bridge_reports_a_port_in_use():
+    with RemoteBridge() as first:
+        port = int(first.url.rsplit(":", 1)[1].strip("/"))
+        with pytest.raises(BusUnavailableError, match="failed to start: .*(in use|Errno 98)"):
+            RemoteBridge(port=port).start()
+
+
+def test_two_remote_clients_see_each_others_frames_but_not_their_own(remote_bridge):
+    with remote_bridge.open() as a, remote_bridge.open() as b:
+        a.send(_frame(1))
+        got = b.recv(5.0)
+        assert got is not None and got.arbitration_id == 0x201 and bytes(got.data) == bytes([1] * 4)
+        b.send(_frame(2))
+        assert a.recv(5.0).arbitration_id == 0x202
+        # Nothing echoed back: receive_own_messages defaults to False.
+        assert a.recv(0.2) is None and b.recv(0.2) is None
+
+
+def test_receive_own_messages_reflects_only_to_the_sender_that_asked(remote_bridge):
+    with remote_bridge.open(receive_own_messages=True) as a, remote_bridge.open() as b:
+        a.send(_frame(3))
+        own, other = a.recv(5.0), b.recv(5.0)
+        assert own.arbitration_id == other.arbitration_id == 0x203
+        b.send(_frame(4))
+        assert a.recv(5.0).arbitration_id == 0x204 and b.recv(0.2) is None
+
+
+def test_bridge_serves_a_child_process(remote_bridge):
+    code = ("import can, sys; b = can.Bus(interface='remote', channel=sys.argv[1]);"
+            "b.send(can.Message(arbitration_id=0x321, data=b'\\x01', is_extended_id=False)); b.shutdown()")
+    with remote_bridge.open() as bus:
+        subprocess.run([sys.executable, "-c", code, remote_bridge.url], check=True, timeout=60)
+        got = bus.recv(10.0)
+    assert got is not None and got.arbitration_id == 0x321
+
+
+# --- the same exchange over every bus kind ----------------------------------------------
+
+def test_bus_pair_exchanges_frames_in_order(bus_pair):
+    a, b = bus_pair
+    for i in range(50):
+        a.send(_frame(i))
+    got = [b.recv(5.0) for _ in range(50)]
+    assert [m.arbitration_id for m in got] == [0x200 + i for i in range(50)]
+
+
+def test_bus_pair_codec_round_trip_and_error_frame(bus_pair):
+    a, b = bus_pair
+    tx, rx = Codec(), Codec(receives=["ControllerCommand"])
+    for step in range(10):
+        a.send(tx.encode("ControllerCommand", {"RequestedMode": Mode.ENERGY, "ControllerFault": 0,
+                                               "Duty": 0.1 * step, "TargetDamping": 100 * step,
+                                               "PlantStep": step}))
+    verdicts = [rx.decode(b.recv(5.0)) for _ in range(10)]
+    assert [v.signals["PlantStep"] for v in verdicts] == list(range(10))
+    assert verdicts[-1].usable
+    # Error frames reach every receiver (vcan carries a sent one, like a controller's report).
+    a.send(can.Message(is_error_frame=True, arbitration_id=0x4, is_extended_id=False, data=bytes(8)))
+    error = b.recv(5.0)
+    assert error.is_error_frame and rx.decode(error) is None and rx.counters["error_frame"] == 1
