@@ -1,0 +1,148 @@
+"""The actuator ECU's firmware logic: command acceptance, watchdog and fail-safe.
+
+The ECU boots in PASSIVE (Db on Rb) and stays there until the command stream is VALID
+(E2E state machine of ``protocols.e2e``). With no usable command for
+``command_timeout_s`` (default 50 ms, RELIABILITY.md) it falls to PASSIVE and latches
+there until the stream is VALID again with fresh, incrementing counters. The watchdog
+runs on the wall clock in real-time and lockstep alike.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+from firmware_sim.actuator.circuit import Actuator
+from firmware_sim.actuator.modes import Fault, Mode, Refusal
+from protocols.can_codec import ActuatorFaultBits, DecodedFrame
+from protocols.e2e import E2EState
+
+#: Command timeout after which the actuator falls to PASSIVE [s] (RELIABILITY.md).
+COMMAND_TIMEOUT_S = 0.05
+#: Consecutive usable commands (fresh, incrementing counters in a VALID stream) needed to
+#: leave the PASSIVE latch; a lone frame after a freeze or a replay does not unlatch.
+UNLATCH_FRAMES = 3
+
+
+@dataclasses.dataclass
+class EcuCounters:
+    """What the ECU saw, for status frames, logs and tests."""
+
+    applied: int = 0
+    rejected: int = 0
+    refused: int = 0
+    timeouts: int = 0
+    latched_passive_s: float = 0.0
+
+
+class ActuatorEcu:
+    """Command acceptance and watchdog around the actuator circuit.
+
+    The latch (at boot and after a trip) opens only after ``unlatch_frames`` consecutive
+    usable commands; any unusable frame in between starts the count again.
+
+    Parameters
+    ----------
+    actuator : Actuator
+        The circuit the ECU switches.
+    command_timeout_s : float
+        No usable command for this long -> PASSIVE, latched.
+    clock : callable
+        Wall clock [s] (injected for tests).
+    """
+
+    def __init__(self, actuator: Actuator, *, command_timeout_s: float = COMMAND_TIMEOUT_S,
+                 unlatch_frames: int = UNLATCH_FRAMES, clock: Callable[[], float] = time.monotonic) -> None:
+        if not command_timeout_s > 0:
+            raise ValueError(f"command_timeout_s {command_timeout_s}; allowed: > 0")
+        self.actuator = actuator
+        self.command_timeout_s = float(command_timeout_s)
+        self.unlatch_frames = max(1, int(unlatch_frames))
+        self._fresh = 0
+        self.clock = clock
+        self.latched = True  # boot: PASSIVE until the stream is VALID
+        self.last_valid_s: float | None = None
+        self.last_refusal: Refusal | None = None
+        self.counters = EcuCounters()
+        self.faults = Fault.NONE
+        self.actuator.command(Mode.PASSIVE, 0.0, Fault.COMMAND_INVALID)
+        self.passive_since_s: float | None = clock()
+
+    @property
+    def mode(self) -> Mode:
+        return Mode(self.actuator.mode)
+
+    def on_command(self, frame: DecodedFrame, now_s: float | None = None) -> bool:
+        """Handle a decoded ControllerCommand; apply it only if it is usable.
+
+        Returns
+        -------
+        bool
+            True when the command was applied (possibly with a refused mode edge).
+        """
+        now = self.clock() if now_s is None else now_s
+        if not frame.usable or frame.state is not E2EState.VALID:
+            self.counters.rejected += 1
+            self._fresh = 0
+            return False
+        if self.latched:
+            self._fresh += 1
+            if self._fresh < self.unlatch_frames:
+                self.counters.rejected += 1
+                return False
+        self.last_valid_s = now
+        self.latched = False
+        sig = frame.signals
+        faults = self.faults | (Fault.CONTROLLER if sig.get("ControllerFault") else Fault.NONE)
+        refusal = self.actuator.command(int(sig["RequestedMode"]), float(sig["Duty"]), faults)
+        self.last_refusal = refusal
+        if refusal is not None:
+            self.counters.refused += 1
+        self.counters.applied += 1
+        if self.mode is not Mode.PASSIVE:
+            self.passive_since_s = None
+        elif self.passive_since_s is None:
+            self.passive_since_s = now
+        return True
+
+    def tick(self, now_s: float | None = None) -> bool:
+        """Run the watchdog; return True when it has just tripped to PASSIVE."""
+        now = self.clock() if now_s is None else now_s
+        if self.latched:
+            return False
+        if self.last_valid_s is None or now - self.last_valid_s > self.command_timeout_s:
+            self.trip(now)
+            return True
+        return False
+
+    def trip(self, now_s: float) -> None:
+        """Fall to PASSIVE and latch (stream invalid or command timeout)."""
+        self.latched = True
+        self._fresh = 0
+        self.counters.timeouts += 1
+        self.actuator.command(Mode.PASSIVE, 0.0, Fault.COMMAND_INVALID)
+        self.passive_since_s = now_s
+
+    def on_stream_invalid(self, now_s: float | None = None) -> None:
+        """The command stream's E2E state left VALID: fail safe at once."""
+        if not self.latched:
+            self.trip(self.clock() if now_s is None else now_s)
+
+    def fault_bits(self, codec_counters: dict[str, int] | None = None) -> ActuatorFaultBits:
+        """ActuatorStatus.FaultBits from the ECU state (and the codec's error counters)."""
+        bits = ActuatorFaultBits(0)
+        if self.latched:
+            bits |= ActuatorFaultBits.COMMAND_TIMEOUT_LATCHED
+        if self.actuator.storage_full:
+            bits |= ActuatorFaultBits.STORAGE_FULL
+        if self.faults & Fault.OVER_CURRENT:
+            bits |= ActuatorFaultBits.OVER_CURRENT
+        if self.faults & Fault.OVER_VOLTAGE:
+            bits |= ActuatorFaultBits.OVER_VOLTAGE
+        if codec_counters:
+            if codec_counters.get("wrong_crc", 0):
+                bits |= ActuatorFaultBits.COMMAND_CRC_ERROR
+            if codec_counters.get("wrong_sequence", 0) or codec_counters.get("repeated", 0):
+                bits |= ActuatorFaultBits.COMMAND_COUNTER_ERROR
+        return bits

@@ -1,0 +1,167 @@
+"""The simulated rig as one object, free of any bus: plant + actuator + sensors + ECU.
+
+``FirmwareSim`` is what the ``sbds-firmware`` process drives over CAN; tests and the
+one-process reference run drive the very same object directly, so a closed loop over CAN
+and the same loop in one process differ only by what crosses the bus.
+
+Co-simulation per plant step (1e-4 s): the absorber's relative velocity goes to the
+actuator circuit, whose force (held over the step) goes back into the plant. The plant's
+own damper is set to zero: all damping comes from the circuit (friction c0 included); the
+rotor inertia stays in the plant as the inerter mr.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import numpy as np
+
+from firmware_sim.actuator.circuit import Actuator
+from firmware_sim.actuator.datasheet import Datasheet, load_datasheet
+from firmware_sim.ecu import ActuatorEcu
+from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
+from firmware_sim.physics.timedomain import DEFAULT_DT_S, Plant
+from firmware_sim.sensors import Reading, Sensors
+
+#: Channels logged at every plant step (the DAQ's view of the rig).
+LOG_CHANNELS = ("t_s", "zr_m", "sprung_acc", "deflection", "dynamic_load", "inertial_acc", "inertial_force",
+                "absorber_force", "sbds_deformation", "v_rel", "mode", "duty", "current_a", "soc")
+
+
+@dataclasses.dataclass
+class StepLog:
+    """Per-step channels of a run, grown in chunks (bounded by ``max_samples``)."""
+
+    max_samples: int = 50_000_000
+    _chunks: list[np.ndarray] = dataclasses.field(default_factory=list)
+    _rows: list[tuple[float, ...]] = dataclasses.field(default_factory=list)
+
+    def append(self, row: tuple[float, ...]) -> None:
+        self._rows.append(row)
+        if len(self._rows) >= 65536:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._rows:
+            self._chunks.append(np.asarray(self._rows, dtype=float))
+            self._rows = []
+            total = sum(len(c) for c in self._chunks)
+            while total > self.max_samples and self._chunks:
+                total -= len(self._chunks.pop(0))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        self.flush()
+        data = np.concatenate(self._chunks) if self._chunks else np.zeros((0, len(LOG_CHANNELS)))
+        return {name: data[:, i] for i, name in enumerate(LOG_CHANNELS)}
+
+
+class FirmwareSim:
+    """Plant, actuator circuit, sensors and ECU of one rig, stepped by its owner.
+
+    Parameters
+    ----------
+    zr_m : ndarray
+        Road (exciter) displacement at the plant step [m].
+    params : SuspensionParameters, optional
+        Suspension (default: shipped).
+    configuration : {'sbds', 'original'}
+        SBDS fitted or removed.
+    datasheet : Datasheet, optional
+        Actuator truth (default: shipped).
+    dt_s : float
+        Plant step [s].
+    repeat : bool
+        Replay the road from the start when it ends (a live HIL runs forever).
+    sensors : Sensors, optional
+        Sensor front end (default: 1 kHz, noise, seed 0).
+    soc0 : float
+        Initial storage state of charge.
+    log : bool
+        Keep per-step channels (:attr:`log`).
+    ecu_clock : callable, optional
+        The ECU watchdog's wall clock.
+    """
+
+    def __init__(self, zr_m: np.ndarray, *, params: SuspensionParameters | None = None,
+                 configuration: str = "sbds", datasheet: Datasheet | None = None, dt_s: float = DEFAULT_DT_S,
+                 repeat: bool = True, sensors: Sensors | None = None, soc0: float = 0.5, log: bool = True,
+                 ecu_clock=None, command_timeout_s: float | None = None) -> None:
+        self.params = params or load_parameters()
+        self.configuration = configuration
+        self.plant = Plant.from_parameters(self.params, configuration, dt_s)
+        self.dt_s = self.plant.dt_s
+        self.zr = np.asarray(zr_m, dtype=float)
+        if self.zr.ndim != 1 or len(self.zr) < 2:
+            raise ValueError("road must be a 1-D array of at least 2 samples")
+        self.repeat = repeat
+        self.actuator = Actuator(datasheet or load_datasheet(), soc=soc0)
+        kwargs = {} if command_timeout_s is None else {"command_timeout_s": command_timeout_s}
+        self.ecu = ActuatorEcu(self.actuator, **kwargs, **({"clock": ecu_clock} if ecu_clock else {}))
+        self.sensors = sensors or Sensors()
+        self.step_index = 0
+        self._road_index = 0
+        self.plant.reset(self.zr[0])
+        self.log = StepLog() if log else None
+        self._upper, self._lower = self.plant.net.absorber
+        self._out_names = self.plant.outputs
+        self.last_current_a = 0.0
+        self.last_dc_voltage_v = 0.0
+        self.finished = False
+
+    @property
+    def time_s(self) -> float:
+        return self.step_index * self.dt_s
+
+    def advance(self, n_steps: int) -> None:
+        """Advance the plant and actuator ``n_steps`` steps (the road wraps if ``repeat``)."""
+        plant, act, dt = self.plant, self.actuator, self.dt_s
+        iu = plant.net.nodes.index(self._upper)
+        il = plant.net.nodes.index(self._lower)
+        n = len(plant.net.nodes)
+        for _ in range(n_steps):
+            nxt = self._road_index + 1
+            if nxt >= len(self.zr):
+                if not self.repeat:
+                    self.finished = True
+                    return
+                nxt = 0
+                # Restart the road from where the plant stands: keep continuity.
+                self.zr = self.zr - self.zr[0] + self.zr[-1]
+            v_rel = float(plant.x[n + iu] - plant.x[n + il])
+            out = act.step(v_rel, dt)
+            plant.step(self.zr[nxt], force_n=out.force_n, cs=0.0)
+            self._road_index = nxt
+            self.step_index += 1
+            self.last_current_a = out.current_a
+            self.last_dc_voltage_v = out.dc_link_voltage_v
+            if self.log is not None:
+                y = plant.outputs_now()
+                self.log.append((self.time_s, plant.zr, y["sprung_acc"], y["deflection"], y["dynamic_load"],
+                                 y["inertial_acc"], y["inertial_force"], out.force_n + y["inertial_force"],
+                                 y.get("sbds_deformation", 0.0), v_rel, float(out.mode), out.duty,
+                                 out.current_a, out.soc))
+
+    def outputs(self) -> Mapping[str, float]:
+        """True plant outputs at the present state."""
+        return self.plant.outputs_now()
+
+    def read_sensors(self) -> Reading:
+        """Sample the sensors now (sprung mass acceleration and suspension travel zs - zu)."""
+        y = self.plant.outputs_now()
+        return self.sensors.sample(y["sprung_acc"], y["deflection"], self.step_index)
+
+    def sensor_signals(self, plant_step: int) -> dict[str, float | int]:
+        """SensorFrame signals (DBC names) for the present state."""
+        r = self.read_sensors()
+        return {"Travel": r.travel_m, "SprungAcc": r.sprung_acc_mps2, "AccClipped": int(r.acc_clipped),
+                "TravelClipped": int(r.travel_clipped), "SensorFault": 0, "PlantStep": plant_step & 0xFFFF}
+
+    def status_signals(self, codec_counters: Mapping[str, int] | None = None) -> dict[str, float | int]:
+        """ActuatorStatus signals (DBC names)."""
+        act = self.actuator
+        v_rel = self.plant.node(self._upper, 1) - self.plant.node(self._lower, 1)
+        return {"Mode": int(act.mode), "FaultBits": int(self.ecu.fault_bits(dict(codec_counters or {}))),
+                "AppliedDuty": act.duty, "MotorSpeed": act.datasheet.motion_ratio * v_rel,
+                "MotorCurrent": self.last_current_a, "DcVoltage": self.last_dc_voltage_v,
+                "StorageSoc": act.soc}

@@ -1,0 +1,239 @@
+"""``sbds-firmware``: the rig + actuator ECU + physics as one process on the CAN bus.
+
+Two clocks (SYSTEM.md):
+
+- ``lockstep`` (default for tests and campaigns): the plant is time master. Each control
+  period it sends the SensorFrame of period k and advances only when the command for k
+  arrives (or the watchdog trips: then it goes on in PASSIVE at wall-clock pace).
+- ``realtime``: the plant runs at wall-clock speed; SensorFrames go out every 1 ms and the
+  latest valid command applies.
+
+In both the ECU watchdog runs on the wall clock (50 ms command timeout -> PASSIVE latched).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from firmware_sim.hil import FirmwareSim
+from firmware_sim.physics.parameters import load_parameters
+from firmware_sim.physics.roads import RoadSpec, generate_road, load_time_history
+from firmware_sim.sensors import Sensors
+from protocols.bus import add_bus_arguments, open_bus
+from protocols.can_codec import Codec
+from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
+from protocols.e2e import E2EState
+from protocols.errors import ConfigError
+from protocols.logfmt import get_logger
+
+#: ActuatorStatus period [s] (DBC cycle time).
+STATUS_PERIOD_S = 0.01
+#: SensorFrame period in real time [s] (DBC cycle time).
+SENSOR_PERIOD_S = 0.001
+
+log = get_logger("firmware")
+
+
+class Stop:
+    """Set by SIGTERM/SIGINT; checked by the loops."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        self.requested = True
+
+
+def _road(args: argparse.Namespace) -> np.ndarray:
+    if args.road_file:
+        return load_time_history(args.road_file, rate_hz=1.0 / args.dt_s).zr_m
+    spec = RoadSpec(road_class=args.road, speed_kmh=args.speed_kmh, duration_s=args.road_duration_s,
+                    rate_hz=1.0 / args.dt_s, seed=args.seed)
+    return generate_road(spec).zr_m
+
+
+def build_sim(args: argparse.Namespace) -> FirmwareSim:
+    """The rig of the command line (parameters, road, sensors)."""
+    params = load_parameters(args.params)
+    sensors = Sensors(rate_hz=1.0 / SENSOR_PERIOD_S, seed=args.seed, noise=not args.no_noise)
+    return FirmwareSim(_road(args), params=params, configuration=args.suspension, dt_s=args.dt_s,
+                       repeat=not args.once, sensors=sensors, log=bool(args.log_npz), soc0=args.soc,
+                       command_timeout_s=args.command_timeout_ms / 1000.0)
+
+
+class FirmwareLink:
+    """The firmware's CAN side: decode commands into the ECU, send sensors and status."""
+
+    def __init__(self, sim: FirmwareSim, bus: Any, codec: Codec | None = None) -> None:
+        self.sim = sim
+        self.bus = bus
+        self.codec = codec or Codec(receives=("ControllerCommand", "ControllerHeartbeat"))
+        self.last_command_step: int | None = None
+        self.commands = 0
+
+    def drain(self, timeout_s: float) -> bool:
+        """Receive frames until ``timeout_s`` passes or a usable command arrives."""
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        got = False
+        while True:
+            remaining = deadline - time.monotonic()
+            msg = self.bus.recv(timeout=max(remaining, 0.0)) if remaining > 0 else self.bus.recv(timeout=0.0)
+            if msg is None:
+                break
+            frame = self.codec.decode(msg)
+            if frame is None or frame.name != "ControllerCommand":
+                continue
+            if self.sim.ecu.on_command(frame):
+                self.commands += 1
+                self.last_command_step = int(frame.signals["PlantStep"])
+                got = True
+                break
+            if frame.state is not E2EState.VALID:
+                self.sim.ecu.on_stream_invalid()
+        for name, result in self.codec.poll().items():
+            if name == "ControllerCommand" and result.state is not E2EState.VALID:
+                self.sim.ecu.on_stream_invalid()
+        if self.sim.ecu.tick():
+            log.warning("watchdog", mode="PASSIVE", latched=True, plant_time_s=round(self.sim.time_s, 4))
+        return got
+
+    def send_sensors(self, plant_step: int) -> None:
+        self.bus.send(self.codec.encode("SensorFrame", self.sim.sensor_signals(plant_step), saturate=True))
+
+    def send_status(self) -> None:
+        self.bus.send(self.codec.encode("ActuatorStatus", self.sim.status_signals(self.codec.counters),
+                                        saturate=True))
+
+
+def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: Stop) -> None:
+    """Plant as time master: sensors k -> wait for command k -> advance one period."""
+    sim = link.sim
+    steps = max(1, int(round(period_s / sim.dt_s)))
+    status_every = max(1, int(round(STATUS_PERIOD_S / period_s)))
+    k = 0
+    while not stop.requested and sim.time_s < run_s and not sim.finished:
+        link.send_sensors(k)
+        if k % status_every == 0:
+            link.send_status()
+        want = k & 0xFFFF
+        # Wait for command k; bounded by the watchdog (wall clock); once latched, at most one
+        # period so the rig goes on in PASSIVE at real-time pace.
+        limit = time.monotonic() + (period_s if sim.ecu.latched and link.commands else sim.ecu.command_timeout_s)
+        while not stop.requested:
+            got = link.drain(limit - time.monotonic())
+            if got and link.last_command_step == want:
+                break
+            if time.monotonic() >= limit:
+                break
+        sim.advance(steps)
+        k += 1
+
+
+def run_realtime(link: FirmwareLink, run_s: float, stop: Stop) -> None:
+    """Plant at wall-clock speed on absolute deadlines; sensors every 1 ms."""
+    sim = link.sim
+    steps = max(1, int(round(SENSOR_PERIOD_S / sim.dt_s)))
+    status_every = int(round(STATUS_PERIOD_S / SENSOR_PERIOD_S))
+    start = time.monotonic()
+    k = 0
+    while not stop.requested and sim.time_s < run_s and not sim.finished:
+        deadline = start + (k + 1) * SENSOR_PERIOD_S
+        link.drain(0.0)
+        sim.advance(steps)
+        link.send_sensors(k)
+        if k % status_every == 0:
+            link.send_status()
+        k += 1
+        now = time.monotonic()
+        if now < deadline:
+            link.drain(deadline - now)
+            while time.monotonic() < deadline:
+                link.drain(deadline - time.monotonic())
+        else:
+            # Missed periods are skipped, not caught up: the plant keeps real time.
+            k = max(k, int((now - start) / SENSOR_PERIOD_S))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``sbds-firmware`` argument parser."""
+    p = ArgumentParser(prog="sbds-firmware", description="actuator ECU + plant + rig on the CAN bus")
+    add_bus_arguments(p)
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--rate-hz", type=float, default=500.0, help="control rate (lockstep period) [Hz]")
+    p.add_argument("--suspension", choices=("sbds", "original"), default="sbds", help="SBDS fitted or removed")
+    p.add_argument("--params", metavar="TOML", help="suspension parameters (default: shipped)")
+    p.add_argument("--road", default="E", choices=tuple("ABCDEFGH"))
+    p.add_argument("--speed-kmh", type=float, default=40.0)
+    p.add_argument("--road-duration-s", type=float, default=20.0, help="length of the road before it repeats")
+    p.add_argument("--road-file", help="displacement time history (CSV t_s,zr_m or .npy) instead of a road class")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--once", action="store_true", help="stop at the end of the road instead of repeating it")
+    p.add_argument("--run-s", type=float, default=float("inf"), help="plant time to run [s] (default: forever)")
+    p.add_argument("--dt-s", type=float, default=1e-4, help="plant step [s]")
+    p.add_argument("--soc", type=float, default=0.5, help="initial storage state of charge")
+    p.add_argument("--no-noise", action="store_true", help="ideal sensors (quantisation only)")
+    p.add_argument("--command-timeout-ms", type=float, default=50.0)
+    p.add_argument("--log-npz", metavar="FILE", help="write the per-step channels here at exit")
+    add_debug_argument(p)
+    return p
+
+
+def _check(args: argparse.Namespace) -> None:
+    if not 50 <= args.rate_hz <= 2000:
+        raise ConfigError(f"--rate-hz {args.rate_hz}; allowed: 50..2000 Hz")
+    if not 0 < args.speed_kmh <= 150:
+        raise ConfigError(f"--speed-kmh {args.speed_kmh}; allowed: (0, 150]")
+    if not 0 < args.command_timeout_ms <= 1000:
+        raise ConfigError(f"--command-timeout-ms {args.command_timeout_ms}; allowed: (0, 1000]")
+    if not 0 <= args.soc <= 1:
+        raise ConfigError(f"--soc {args.soc}; allowed: [0, 1]")
+    if not args.run_s > 0:
+        raise ConfigError(f"--run-s {args.run_s}; allowed: > 0")
+
+
+def _body(args: argparse.Namespace) -> int:
+    _check(args)
+    sim = build_sim(args)
+    stop = Stop()
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    with open_bus(args) as bus:
+        link = FirmwareLink(sim, bus)
+        log.info("start", clock=args.clock, suspension=args.suspension, rate_hz=args.rate_hz,
+                 bus=f"{bus.channel_info}")
+        try:
+            if args.clock == "lockstep":
+                run_lockstep(link, 1.0 / args.rate_hz, args.run_s, stop)
+            else:
+                run_realtime(link, args.run_s, stop)
+        finally:
+            # Fail safe on the way out too.
+            sim.ecu.trip(time.monotonic())
+            if args.log_npz and sim.log is not None:
+                path = Path(args.log_npz)
+                tmp = path.with_suffix(".tmp.npz")
+                np.savez(tmp, **sim.log.arrays(), counters=np.array([sim.ecu.counters.applied,
+                                                                      sim.ecu.counters.rejected,
+                                                                      sim.ecu.counters.timeouts]))
+                tmp.replace(path)
+            log.info("stop", plant_time_s=round(sim.time_s, 4), commands=link.commands,
+                     rejected=sim.ecu.counters.rejected, timeouts=sim.ecu.counters.timeouts,
+                     codec=dict(link.codec.counters))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``sbds-firmware``."""
+    return run_main(_body, build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

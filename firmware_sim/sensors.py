@@ -1,0 +1,89 @@
+"""Sensor models of the rig: noise, ADC quantisation and sample-and-hold at the sensor rate.
+
+What the controller sees of the plant: the sprung-mass accelerometer and the suspension
+travel (wire displacement / rocker angle), sampled at ``rate_hz`` (held between samples),
+with white noise and the quantisation of a ``bits``-bit ADC over its range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Channel:
+    """One analogue sensor channel.
+
+    Attributes
+    ----------
+    noise_rms : float
+        White noise RMS in the channel's unit (assumed figures below).
+    full_scale : float
+        ADC range is +-full_scale; readings clip there.
+    bits : int
+        ADC resolution.
+    """
+
+    noise_rms: float
+    full_scale: float
+    bits: int = 16
+
+    @property
+    def lsb(self) -> float:
+        return 2.0 * self.full_scale / (2**self.bits)
+
+
+#: Accelerometer: 0.02 m/s^2 RMS noise, +-200 m/s^2 (assumed: an industrial MEMS sensor).
+ACCELEROMETER = Channel(noise_rms=0.02, full_scale=200.0)
+#: Travel sensor: 20 um RMS noise, +-0.5 m (assumed: a wire potentiometer over the 400 mm travel).
+TRAVEL = Channel(noise_rms=20e-6, full_scale=0.5)
+
+
+@dataclasses.dataclass
+class Reading:
+    """One sample of the sensors: values, clip flags and the plant step it was taken at."""
+
+    sprung_acc_mps2: float
+    travel_m: float
+    acc_clipped: bool
+    travel_clipped: bool
+    plant_step: int
+
+
+class Sensors:
+    """Sample-and-hold sensor front end with seeded noise.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Sampling rate; the plant must step at an integer multiple of it.
+    seed : int
+        Noise seed (runs are reproducible).
+    noise : bool
+        False: ideal sensors (only ADC quantisation), for comparisons with theory.
+    """
+
+    def __init__(self, rate_hz: float = 1000.0, *, seed: int = 0, noise: bool = True,
+                 accelerometer: Channel = ACCELEROMETER, travel: Channel = TRAVEL) -> None:
+        if not rate_hz > 0:
+            raise ValueError(f"sensor rate {rate_hz} Hz; allowed: > 0")
+        self.rate_hz = float(rate_hz)
+        self.noise = noise
+        self.acc = accelerometer
+        self.travel = travel
+        self._rng = np.random.default_rng(seed)
+
+    def _convert(self, value: float, ch: Channel) -> tuple[float, bool]:
+        if self.noise and ch.noise_rms > 0:
+            value += float(self._rng.normal(0.0, ch.noise_rms))
+        clipped = abs(value) >= ch.full_scale
+        value = min(max(value, -ch.full_scale), ch.full_scale - ch.lsb)
+        return round(value / ch.lsb) * ch.lsb, clipped
+
+    def sample(self, sprung_acc_mps2: float, travel_m: float, plant_step: int) -> Reading:
+        """Convert true plant values into a reading."""
+        a, a_clip = self._convert(sprung_acc_mps2, self.acc)
+        x, x_clip = self._convert(travel_m, self.travel)
+        return Reading(a, x, a_clip, x_clip, plant_step)

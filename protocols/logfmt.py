@@ -1,0 +1,44 @@
+"""Structured log lines (logfmt: ``ts=... proc=... level=... event=... key=value``) on stderr."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any, TextIO
+
+
+def _fmt(value: Any) -> str:
+    text = f"{value:.6g}" if isinstance(value, float) else str(value)
+    return f'"{text}"' if (" " in text or "=" in text or not text) else text
+
+
+class StructuredLogger:
+    """A tiny logfmt logger: one line per event, machine- and human-readable."""
+
+    def __init__(self, proc: str, stream: TextIO | None = None) -> None:
+        self.proc = proc
+        self.stream = stream
+
+    def _emit(self, level: str, event: str, fields: dict[str, Any]) -> None:
+        parts = [f"ts={time.time():.6f}", f"proc={self.proc}", f"level={level}", f"event={event}"]
+        parts += [f"{k}={_fmt(v)}" for k, v in fields.items()]
+        stream = self.stream or sys.stderr
+        try:
+            stream.write(" ".join(parts) + "\n")
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe must not kill a safety loop
+            pass
+
+    def info(self, event: str, **fields: Any) -> None:
+        self._emit("info", event, fields)
+
+    def warning(self, event: str, **fields: Any) -> None:
+        self._emit("warning", event, fields)
+
+    def error(self, event: str, **fields: Any) -> None:
+        self._emit("error", event, fields)
+
+
+def get_logger(proc: str) -> StructuredLogger:
+    """Logger for process ``proc``."""
+    return StructuredLogger(proc)

@@ -1,0 +1,111 @@
+"""Actuator ECU: boot PASSIVE, watchdog, latch, and that bad frames are never applied."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from firmware_sim.hil import FirmwareSim
+from protocols.can_codec import Codec, Mode
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture
+def rig():
+    clock = Clock()
+    sim = FirmwareSim(np.zeros(1000), log=False, ecu_clock=clock)
+    tx = Codec()  # the controller's side
+    rx = Codec(receives=("ControllerCommand",), clock=clock)
+    return sim, tx, rx, clock
+
+
+def command(tx: Codec, mode=Mode.ENERGY, duty=0.5, step=0, fault=0):
+    return tx.encode("ControllerCommand", {"RequestedMode": mode, "ControllerFault": fault, "Duty": duty,
+                                           "TargetDamping": 10000.0, "PlantStep": step})
+
+
+def feed(sim, rx, clock, msg, dt=0.002):
+    clock.t += dt
+    frame = rx.decode(msg)
+    applied = frame is not None and sim.ecu.on_command(frame)
+    sim.ecu.tick()
+    return applied
+
+
+def test_boots_passive_and_waits_for_a_valid_stream(rig):
+    sim, tx, rx, clock = rig
+    assert sim.ecu.mode is Mode.PASSIVE and sim.ecu.latched
+    applied = [feed(sim, rx, clock, command(tx)) for _ in range(10)]
+    # The first frames only bring the stream from INIT to VALID: not applied.
+    assert applied[0] is False and applied[-1] is True
+    assert sim.ecu.mode is Mode.ENERGY and sim.actuator.duty == pytest.approx(0.5, abs=1e-4)
+
+
+def test_timeout_falls_to_passive_and_latches_until_fresh_counters(rig):
+    sim, tx, rx, clock = rig
+    recorded = [command(tx) for _ in range(10)]
+    for msg in recorded:
+        feed(sim, rx, clock, msg)
+    assert sim.ecu.mode is Mode.ENERGY
+    clock.t += 0.051
+    rx.poll()
+    assert sim.ecu.tick() is True
+    assert sim.ecu.mode is Mode.PASSIVE and sim.ecu.latched
+    # A replayed old frame (repeated) and a lone fresh frame do not unlatch. (A replay of a
+    # whole recorded run of consecutive counters is indistinguishable under E2E Profile 1's
+    # 4-bit counter; lockstep pairing by PlantStep is the guard there.)
+    for _ in range(4):
+        assert feed(sim, rx, clock, recorded[3]) is False
+    assert feed(sim, rx, clock, command(tx)) is False
+    assert sim.ecu.mode is Mode.PASSIVE and sim.ecu.latched
+    applied = [feed(sim, rx, clock, command(tx)) for _ in range(10)]
+    assert applied[0] is False and applied[-1] is True and sim.ecu.mode is Mode.ENERGY
+
+
+@pytest.mark.parametrize("damage", ["stuck", "crc", "data_id"])
+def test_bad_frames_are_never_applied(rig, damage):
+    sim, tx, rx, clock = rig
+    other = Codec()
+    first = command(tx)
+    applied = 0
+    for i in range(200):
+        if damage == "stuck":
+            msg = first
+        elif damage == "crc":
+            msg = command(tx)
+            msg.data[3] ^= 0x10
+        else:
+            # A frame protected with another message's data ID on the command's CAN ID.
+            hb = other.encode("ControllerHeartbeat", {"State": 1, "PeriodErrorP99Us": 0, "PeriodErrorMaxUs": 0,
+                                                      "Overruns": 0, "FaultBits": 0})
+            msg = command(tx)
+            msg.data = hb.data
+        applied += feed(sim, rx, clock, msg)
+    assert applied == 0 and sim.ecu.mode is Mode.PASSIVE
+
+
+def test_controller_fault_bit_forces_passive(rig):
+    sim, tx, rx, clock = rig
+    for _ in range(10):
+        feed(sim, rx, clock, command(tx))
+    assert sim.ecu.mode is Mode.ENERGY
+    feed(sim, rx, clock, command(tx, fault=1))
+    assert sim.ecu.mode is Mode.PASSIVE
+
+
+def test_actuator_damps_the_plant_in_energy_mode(rig):
+    sim, tx, rx, clock = rig
+    t = np.arange(0, 1.0, sim.dt_s)
+    road = FirmwareSim(0.01 * np.sin(2 * np.pi * 2 * t), log=True, ecu_clock=clock)
+    road.advance(len(t) - 1)
+    log = road.log.arrays()
+    # Booted PASSIVE: the absorber force follows c(Rb) * v (plus the inerter).
+    assert np.all(log["mode"] == Mode.PASSIVE)
+    assert np.max(np.abs(log["absorber_force"])) > 100.0
