@@ -86,10 +86,12 @@ class FirmwareSim:
     def __init__(self, zr_m: np.ndarray, *, params: SuspensionParameters | None = None,
                  configuration: str = "sbds", datasheet: Datasheet | None = None, dt_s: float = DEFAULT_DT_S,
                  repeat: bool = True, sensors: Sensors | None = None, soc0: float = 0.5, log: bool = True,
-                 ecu_clock=None, command_timeout_s: float | None = None) -> None:
+                 ecu_clock=None, command_timeout_s: float | None = None, sprung_fixed: bool = False,
+                 torsion_bar: bool = True) -> None:
         self.params = params or load_parameters()
         self.configuration = configuration
-        self.plant = Plant.from_parameters(self.params, configuration, dt_s)
+        self.plant = Plant.from_parameters(self.params, configuration, dt_s, sprung_fixed=sprung_fixed,
+                                           torsion_bar=torsion_bar)
         self.dt_s = self.plant.dt_s
         self.zr = np.asarray(zr_m, dtype=float)
         if self.zr.ndim != 1 or len(self.zr) < 2:
@@ -116,9 +118,12 @@ class FirmwareSim:
     def advance(self, n_steps: int) -> None:
         """Advance the plant and actuator ``n_steps`` steps (the road wraps if ``repeat``)."""
         plant, act, dt = self.plant, self.actuator, self.dt_s
-        iu = plant.net.nodes.index(self._upper)
-        il = plant.net.nodes.index(self._lower)
         n = len(plant.net.nodes)
+        # Velocity rows of the absorber's ends (a clamped end, the rig frame, reads zero).
+        sel = np.zeros(2 * n)
+        for node, sign in ((self._upper, 1.0), (self._lower, -1.0)):
+            if node in plant.net.nodes:
+                sel[n + plant.net.nodes.index(node)] = sign
         for _ in range(n_steps):
             nxt = self._road_index + 1
             if nxt >= len(self.zr):
@@ -128,7 +133,7 @@ class FirmwareSim:
                 nxt = 0
                 # Restart the road from where the plant stands: keep continuity.
                 self.zr = self.zr - self.zr[0] + self.zr[-1]
-            v_rel = float(plant.x[n + iu] - plant.x[n + il])
+            v_rel = float(sel @ plant.x)
             out = act.step(v_rel, dt)
             plant.step(self.zr[nxt], force_n=out.force_n, cs=0.0)
             self._road_index = nxt
@@ -141,6 +146,12 @@ class FirmwareSim:
                                  y["inertial_acc"], y["inertial_force"], out.force_n + y["inertial_force"],
                                  y.get("sbds_deformation", 0.0), v_rel, float(out.mode), out.duty,
                                  out.current_a, out.soc))
+
+    def absorber_velocity(self) -> float:
+        """Relative velocity of the absorber's ends (upper minus lower) [m/s]."""
+        nodes = self.plant.net.nodes
+        v = {nd: self.plant.node(nd, 1) for nd in (self._upper, self._lower) if nd in nodes}
+        return v.get(self._upper, 0.0) - v.get(self._lower, 0.0)
 
     def outputs(self) -> Mapping[str, float]:
         """True plant outputs at the present state."""
@@ -160,7 +171,7 @@ class FirmwareSim:
     def status_signals(self, codec_counters: Mapping[str, int] | None = None) -> dict[str, float | int]:
         """ActuatorStatus signals (DBC names)."""
         act = self.actuator
-        v_rel = self.plant.node(self._upper, 1) - self.plant.node(self._lower, 1)
+        v_rel = self.absorber_velocity()
         return {"Mode": int(act.mode), "FaultBits": int(self.ecu.fault_bits(dict(codec_counters or {}))),
                 "AppliedDuty": act.duty, "MotorSpeed": act.datasheet.motion_ratio * v_rel,
                 "MotorCurrent": self.last_current_a, "DcVoltage": self.last_dc_voltage_v,

@@ -226,3 +226,22 @@ def test_peak_frequencies_pick_the_most_prominent_resonances():
     curve = resonance(1.3, 0.1) + resonance(20.0, 0.05) + 0.3 * resonance(4.0, 0.6)
     f1, f2 = fr.peak_frequencies(f, curve)
     assert f1 == pytest.approx(1.3, rel=0.02) and f2 == pytest.approx(20.0, rel=0.02)
+
+
+def test_rig_variants_clamped_sprung_mass_and_disconnected_torsion_bar():
+    free = build_network(P, "sbds")
+    fixed = build_network(P, "sbds", sprung_fixed=True, torsion_bar=False)
+    assert "s" not in fixed.nodes and all(e.name != "ks" for e in fixed.elements)
+    resp = fr.frequency_response(fixed, F)
+    np.testing.assert_allclose(resp["sprung_acc"], 0.0)
+    # With the sprung mass clamped, deflection is -zu: the wheel follows the exciter at low frequency.
+    low = fr.frequency_response(fixed, np.array([0.1]))
+    zr = 1 / (2j * np.pi * 0.1)
+    assert abs(low["deflection"][0] / zr + 1) < 0.05
+    assert not np.allclose(np.abs(resp["absorber_force"]), np.abs(fr.frequency_response(free, F)["absorber_force"]))
+    plant = Plant.from_parameters(P, "original", sprung_fixed=True, torsion_bar=False)
+    t = np.arange(0, 2.0, plant.dt_s)
+    res = simulate(plant, 0.08 * np.sin(2 * np.pi * t))
+    # Clamped sprung mass: the absorber force is c * v plus the inerter; travel = -zu.
+    np.testing.assert_allclose(res.channels["deflection"], -res.channels["z_u"])
+    assert np.max(np.abs(res.channels["absorber_force"])) > P.cs * 0.3

@@ -23,6 +23,8 @@ from firmware_sim.physics.parameters import GRAVITY_MPS2, SuspensionParameters
 from protocols.errors import ConfigError
 
 ROAD = "r"
+#: The fixed frame of the rig (a node held at zero displacement), e.g. a fixed sprung mass.
+GROUND = "g"
 ElementKind = Literal["spring", "damper", "inerter"]
 Configuration = Literal["ideal", "original", "sbds", "sbds2"]
 
@@ -98,7 +100,7 @@ class Network:
     sbds: tuple[str, str] | None = None
 
     def __post_init__(self) -> None:
-        known = set(self.nodes) | {ROAD}
+        known = set(self.nodes) | {ROAD, GROUND}
         for e in self.elements:
             for n in (e.a, e.b):
                 if n not in known:
@@ -146,11 +148,15 @@ class Network:
         target = {"inerter": "M", "damper": "C", "spring": "K"}
         for e in self.elements:
             m = mats[target[e.kind]]
-            i, j = index[e.a], index[e.b]
-            m[i, i] += e.value
-            m[j, j] += e.value
-            m[i, j] -= e.value
-            m[j, i] -= e.value
+            # The ground node is held at zero: only the other end's diagonal term remains.
+            i, j = index.get(e.a), index.get(e.b)
+            if i is not None:
+                m[i, i] += e.value
+            if j is not None:
+                m[j, j] += e.value
+            if i is not None and j is not None:
+                m[i, j] -= e.value
+                m[j, i] -= e.value
         return mats
 
     def pair_vector(self, a: str, b: str) -> np.ndarray:
@@ -185,7 +191,8 @@ def _outputs(p: SuspensionParameters, upper: str, lower: str, *, mh_in_load: flo
     return out
 
 
-def build_network(params: SuspensionParameters, configuration: str) -> Network:
+def build_network(params: SuspensionParameters, configuration: str, *, sprung_fixed: bool = False,
+                  torsion_bar: bool = True) -> Network:
     """Build the network of one suspension configuration.
 
     Parameters
@@ -196,6 +203,11 @@ def build_network(params: SuspensionParameters, configuration: str) -> Network:
         between s and u; ``sbds``: configuration 1 (absorber between s and h, SBDS between
         h and u, ks between s and u); ``sbds2``: configuration 2 (ks and absorber between s
         and h, SBDS between h and u).
+    sprung_fixed : bool
+        Rig set-up with the sprung mass clamped to the frame (node s becomes the fixed
+        ground; outputs of s read zero).
+    torsion_bar : bool
+        False: torsion bar disconnected (no ks).
 
     Returns
     -------
@@ -213,8 +225,9 @@ def build_network(params: SuspensionParameters, configuration: str) -> Network:
         elems = [Element("spring", "ks", "s", "u", p.ks), Element("damper", "cs", "s", "u", p.cs)]
         if mr > 0:
             elems.append(Element("inerter", "mr", "s", "u", mr))
-        return Network(configuration, ("s", "u"), {"s": p.ms, "u": p.mu}, tuple(elems + wheel),
-                       _outputs(p, "s", "u", mh_in_load=0.0, sbds=None), ("s", "u"))
+        net = Network(configuration, ("s", "u"), {"s": p.ms, "u": p.mu}, tuple(elems + wheel),
+                      _outputs(p, "s", "u", mh_in_load=0.0, sbds=None), ("s", "u"))
+        return _rig_variant(net, sprung_fixed, torsion_bar)
     if configuration in ("sbds", "sbds2"):
         ks_lower = "u" if configuration == "sbds" else "h"
         elems = [Element("spring", "ks", "s", ks_lower, p.ks),
@@ -223,11 +236,28 @@ def build_network(params: SuspensionParameters, configuration: str) -> Network:
                  Element("damper", "ch", "h", "u", p.ch)]
         if p.mr > 0:
             elems.append(Element("inerter", "mr", "s", "h", p.mr))
-        return Network(configuration, ("s", "u", "h"), {"s": p.ms, "u": p.mu, "h": p.mh},
-                       tuple(elems + wheel),
-                       _outputs(p, "s", "h", mh_in_load=p.mh, sbds=("h", "u")),
-                       ("s", "h"), sbds=("h", "u"))
+        net = Network(configuration, ("s", "u", "h"), {"s": p.ms, "u": p.mu, "h": p.mh},
+                      tuple(elems + wheel),
+                      _outputs(p, "s", "h", mh_in_load=p.mh, sbds=("h", "u")),
+                      ("s", "h"), sbds=("h", "u"))
+        return _rig_variant(net, sprung_fixed, torsion_bar)
     raise ConfigError(f"unknown configuration {configuration!r}; allowed: {', '.join(CONFIGURATIONS)}")
+
+
+def _rig_variant(net: Network, sprung_fixed: bool, torsion_bar: bool) -> Network:
+    if torsion_bar and not sprung_fixed:
+        return net
+    elems = tuple(e for e in net.elements if torsion_bar or e.name != "ks")
+    if not sprung_fixed:
+        return dataclasses.replace(net, elements=elems)
+    ren = {"s": GROUND}
+    elems = tuple(dataclasses.replace(e, a=ren.get(e.a, e.a), b=ren.get(e.b, e.b)) for e in elems)
+    outputs = {k: tuple(t for t in terms if t.node != "s") for k, terms in net.outputs.items()}
+    nodes = tuple(n for n in net.nodes if n != "s")
+    masses = {n: m for n, m in net.masses.items() if n != "s"}
+    absorber = tuple(ren.get(n, n) for n in net.absorber)
+    return dataclasses.replace(net, name=f"{net.name}-fixed", nodes=nodes, masses=masses, elements=elems,
+                               outputs=outputs, absorber=absorber)  # type: ignore[arg-type]
 
 
 def build_networks(params: SuspensionParameters, configurations: Sequence[str] = ("ideal", "original", "sbds")

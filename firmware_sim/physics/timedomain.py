@@ -271,10 +271,10 @@ class Plant:
 
     @classmethod
     def from_parameters(cls, params: SuspensionParameters, configuration: str, dt_s: float = DEFAULT_DT_S,
-                        end_stops: bool = True) -> Plant:
-        """Plant of one configuration with the parameters' stroke and end-stop contact."""
-        return cls(build_network(params, configuration), dt_s, stroke_m=params.Mh, stop_k=params.stop_k,
-                   stop_c=params.stop_c, end_stops=end_stops)
+                        end_stops: bool = True, *, sprung_fixed: bool = False, torsion_bar: bool = True) -> Plant:
+        """Plant of one configuration (rig set-up optional) with the parameters' stroke and stops."""
+        net = build_network(params, configuration, sprung_fixed=sprung_fixed, torsion_bar=torsion_bar)
+        return cls(net, dt_s, stroke_m=params.Mh, stop_k=params.stop_k, stop_c=params.stop_c, end_stops=end_stops)
 
     # -- systems --------------------------------------------------------------------------
     def system(self, regime: int = 0, cs: float | None = None) -> DiscreteSystem:
