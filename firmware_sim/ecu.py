@@ -116,11 +116,12 @@ class ActuatorEcu:
             return True
         return False
 
-    def trip(self, now_s: float) -> None:
-        """Fall to PASSIVE and latch (stream invalid or command timeout)."""
+    def trip(self, now_s: float, *, timeout: bool = True) -> None:
+        """Fall to PASSIVE and latch (stream invalid or command timeout; ``timeout=False``
+        for an orderly shutdown, which is not counted as a timeout)."""
         self.latched = True
         self._fresh = 0
-        self.counters.timeouts += 1
+        self.counters.timeouts += int(timeout)
         self.actuator.command(Mode.PASSIVE, 0.0, Fault.COMMAND_INVALID)
         self.passive_since_s = now_s
 

@@ -79,8 +79,18 @@ class FirmwareLink:
         self.last_command_step: int | None = None
         self.commands = 0
 
-    def drain(self, timeout_s: float) -> bool:
-        """Receive frames until ``timeout_s`` passes or a usable command arrives."""
+    def start(self) -> None:
+        """Start the receive streams' clocks now (start-up time is not a silent bus)."""
+        now = self.codec.clock()
+        for name in ("ControllerCommand", "ControllerHeartbeat"):
+            self.codec.receiver(name).reset(now)
+
+    def drain(self, timeout_s: float, expect_step: int | None = None) -> bool:
+        """Receive frames until ``timeout_s`` passes or a usable command arrives.
+
+        With ``expect_step`` (lockstep) only the command answering that PlantStep is
+        applied; others still feed the E2E check but do not act on the plant.
+        """
         deadline = time.monotonic() + max(timeout_s, 0.0)
         got = False
         while True:
@@ -90,6 +100,9 @@ class FirmwareLink:
                 break
             frame = self.codec.decode(msg)
             if frame is None or frame.name != "ControllerCommand":
+                continue
+            if (expect_step is not None and frame.signals
+                    and int(frame.signals.get("PlantStep", -1)) != expect_step):
                 continue
             if self.sim.ecu.on_command(frame):
                 self.commands += 1
@@ -128,8 +141,8 @@ def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: Stop) 
         # period so the rig goes on in PASSIVE at real-time pace.
         limit = time.monotonic() + (period_s if sim.ecu.latched and link.commands else sim.ecu.command_timeout_s)
         while not stop.requested:
-            got = link.drain(limit - time.monotonic())
-            if got and link.last_command_step == want:
+            got = link.drain(limit - time.monotonic(), expect_step=want)
+            if got:
                 break
             if time.monotonic() >= limit:
                 break
@@ -207,6 +220,7 @@ def _body(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, stop)
     with open_bus(args) as bus:
         link = FirmwareLink(sim, bus)
+        link.start()
         log.info("start", clock=args.clock, suspension=args.suspension, rate_hz=args.rate_hz,
                  bus=f"{bus.channel_info}")
         try:
@@ -216,7 +230,7 @@ def _body(args: argparse.Namespace) -> int:
                 run_realtime(link, args.run_s, stop)
         finally:
             # Fail safe on the way out too.
-            sim.ecu.trip(time.monotonic())
+            sim.ecu.trip(time.monotonic(), timeout=False)
             if args.log_npz and sim.log is not None:
                 path = Path(args.log_npz)
                 tmp = path.with_suffix(".tmp.npz")

@@ -1,0 +1,315 @@
+"""``sbds-controller``: the controller daemon on the CAN bus.
+
+Real time: one :meth:`~controller.core.ControlCore.step` per tick of a
+:class:`~controller.scheduler.LoopScheduler` on absolute deadlines, with the latest
+sensor frame. Lockstep: one step per SensorFrame, answering its PlantStep; when no frame
+comes the core still steps once per period of wall time, so a vanished plant is a
+SENSOR_TIMEOUT within ``sensor_timeout_periods`` and the commands turn PASSIVE.
+
+SIGTERM/SIGINT: the core is told to stop, a PASSIVE command goes out, exit code 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import time
+import tomllib
+from collections.abc import Sequence
+from typing import Any
+
+import can
+
+from controller.config import CLOCKS, ControllerConfig, load_config
+from controller.core import CommandOut, ControlCore, StepInputs
+from controller.estimator import SensorSample
+from controller.laws import LAW_NAMES
+from controller.modes import ActuatorStatus
+from controller.scheduler import LoopScheduler, realtime_setup
+from protocols.bus import add_bus_arguments, open_bus
+from protocols.can_codec import Codec
+from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
+from protocols.e2e import E2EState
+from protocols.errors import ConfigError
+from protocols.logfmt import get_logger
+
+log = get_logger("controller")
+
+#: Largest TargetDamping the DBC carries [N*s/m].
+MAX_TARGET_DAMPING = 100000.0
+
+
+class Stop:
+    """Set by SIGTERM/SIGINT."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        self.requested = True
+
+
+class ControllerLink:
+    """The controller's CAN side: keeps the latest sensor and status frames, sends commands.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        Opened by the entry point and passed in.
+    codec : Codec, optional
+        Receives SensorFrame and ActuatorStatus.
+    clock : callable
+        Monotonic clock [s].
+    """
+
+    def __init__(self, bus: can.BusABC, codec: Codec | None = None, clock=time.monotonic) -> None:
+        self.bus = bus
+        self.clock = clock
+        self.codec = codec or Codec(receives=("SensorFrame", "ActuatorStatus"), clock=clock)
+        self.sample: SensorSample | None = None
+        self.sample_s = -math.inf
+        self.sample_new = False
+        self.status: ActuatorStatus | None = None
+        self.status_s = -math.inf
+        self.bus_error = False
+        self.frames = 0
+        self.commands_sent = 0
+        self._plant_step_base = 0
+        self._last_plant_step: int | None = None
+        self.plant_period_index = -1
+        #: Set when the plant (re)starts: its first frame, or PlantStep jumping back (not a wrap).
+        self.plant_restarted = False
+
+    def start(self) -> None:
+        """Start the receive streams' clocks now (start-up time is not a silent bus)."""
+        now = self.clock()
+        for name in ("SensorFrame", "ActuatorStatus"):
+            self.codec.receiver(name).reset(now)
+
+    def _handle(self, msg: can.Message) -> bool:
+        """Decode one frame; True when a SensorFrame with an intact CRC arrived.
+
+        Its PlantStep is what a lockstep command answers, usable or not (while the stream
+        is still INIT the answer is PASSIVE, but the plant must not wait for it); only a
+        usable frame becomes the sample the core acts on.
+        """
+        self.frames += 1
+        if msg.is_error_frame:
+            self.bus_error = True
+        frame = self.codec.decode(msg)
+        if frame is None:
+            return False
+        now = self.clock()
+        if frame.name == "SensorFrame":
+            if not frame.signals:
+                return False  # WRONG_CRC: not even its PlantStep can be trusted
+            s = frame.signals
+            step = int(s["PlantStep"])
+            # Unwrap the 16-bit plant step into a continuous period index; a step far
+            # behind the last one is a wrap, a small step back a new plant run.
+            last = self._last_plant_step
+            if last is None or (step < last and last - step < 0x8000):
+                self._plant_step_base = 0
+                self.plant_restarted = True
+            elif step < last:
+                self._plant_step_base += 0x10000
+            self._last_plant_step = step
+            self.plant_period_index = self._plant_step_base + step
+            if frame.usable:
+                speed = self.status.motor_speed_rad_s if self.status is not None else None
+                self.sample = SensorSample(float(s["SprungAcc"]), float(s["Travel"]), speed,
+                                           bool(s["SensorFault"]), step)
+                self.sample_s = now
+                self.sample_new = True
+            return True
+        if frame.name == "ActuatorStatus" and frame.usable:
+            s = frame.signals
+            self.status = ActuatorStatus(int(s["Mode"]), float(s["StorageSoc"]), int(s["FaultBits"]),
+                                         float(s["AppliedDuty"]), float(s["MotorSpeed"]))
+            self.status_s = now
+        return False
+
+    def drain(self, timeout_s: float = 0.0, *, until_sample: bool = False) -> bool:
+        """Read frames for up to ``timeout_s``; stop early at a new sample if asked."""
+        deadline = self.clock() + max(0.0, timeout_s)
+        got = False
+        while True:
+            remaining = deadline - self.clock()
+            msg = self.bus.recv(timeout=max(0.0, remaining))
+            if msg is None:
+                break
+            if self._handle(msg):
+                got = True
+                if until_sample:
+                    break
+            if remaining <= 0:
+                # Non-blocking pass: keep reading what is already queued, then stop.
+                continue
+        self.codec.poll()
+        return got
+
+    def inputs(self, now_s: float, *, overrun: bool = False) -> StepInputs:
+        """What the core needs this period; consumes the bus-error and new-sample flags.
+
+        ``now_s`` is on this link's (wall) clock: frame ages are wall-clock quantities.
+        """
+        inputs = StepInputs(
+            sample=self.sample,
+            sensor_valid=self.codec.state("SensorFrame") is E2EState.VALID,
+            sensor_age_s=now_s - self.sample_s if self.sample is not None else math.inf,
+            sensor_new=self.sample_new,
+            actuator=self.status,
+            actuator_valid=self.codec.state("ActuatorStatus") is E2EState.VALID,
+            actuator_age_s=now_s - self.status_s if self.status is not None else math.inf,
+            bus_error=self.bus_error,
+            overrun=overrun,
+        )
+        self.sample_new = False
+        self.bus_error = False
+        return inputs
+
+    def send_command(self, cmd: CommandOut) -> None:
+        """Send ``cmd``, answering the latest PlantStep seen (lockstep pairing)."""
+        target = cmd.target_damping if math.isfinite(cmd.target_damping) else 0.0
+        step = self._last_plant_step if self._last_plant_step is not None else 0
+        signals = {"RequestedMode": cmd.mode, "ControllerFault": int(bool(cmd.faults)), "Duty": cmd.duty,
+                   "TargetDamping": min(max(target, 0.0), MAX_TARGET_DAMPING), "PlantStep": step & 0xFFFF}
+        self.bus.send(self.codec.encode("ControllerCommand", signals))
+        self.commands_sent += 1
+
+    def send_heartbeat(self, core: ControlCore, scheduler: LoopScheduler | None) -> None:
+        stats = scheduler.stats.snapshot() if scheduler is not None else None
+        self.bus.send(self.codec.encode("ControllerHeartbeat", core.heartbeat(stats).signals(), saturate=True))
+
+
+def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: Stop,
+                 run_s: float = math.inf) -> LoopScheduler:
+    """Fixed-rate loop on absolute deadlines: drain, step, send; heartbeat every 100 ms."""
+    sched = LoopScheduler(config.period_s, overrun_limit=config.overrun_limit,
+                          overrun_recovery_ticks=config.overrun_recovery_periods, stats_window=config.stats_window)
+    sched.start()
+    start = link.clock()
+    next_hb = start
+    while not stop.requested and link.clock() - start < run_s:
+        tick = sched.wait_next()
+        link.drain(0.0)
+        cmd = core.step(link.inputs(tick.now, overrun=sched.overrun_tripped), tick.now)
+        link.send_command(cmd)
+        if tick.now >= next_hb:
+            link.send_heartbeat(core, sched)
+            next_hb = tick.now + config.heartbeat_period_s
+    return sched
+
+
+def run_lockstep(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: Stop,
+                 run_s: float = math.inf) -> None:
+    """One step per SensorFrame (plant time); one step per wall-clock period without frames."""
+    period = config.period_s
+    start = link.clock()
+    next_hb = start
+    index = 0
+    while not stop.requested and link.clock() - start < run_s:
+        got = link.drain(period, until_sample=True)
+        now_wall = link.clock()
+        if got and link.plant_restarted:
+            # The plant is the time master: a new plant run starts the controller afresh
+            # at plant time 0 (what it did while waiting for the plant does not carry over).
+            link.plant_restarted = False
+            core.reset()
+            index = link.plant_period_index
+        elif got:
+            index = max(index, link.plant_period_index)
+        else:
+            # No plant frame this period: step on our own time so the core sees the silence.
+            index += 1
+        cmd = core.step(link.inputs(now_wall), index * period)
+        link.send_command(cmd)
+        if now_wall >= next_hb:
+            link.send_heartbeat(core, None)
+            next_hb = now_wall + config.heartbeat_period_s
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``sbds-controller`` argument parser."""
+    p = ArgumentParser(prog="sbds-controller", description="semi-active suspension controller daemon")
+    add_bus_arguments(p)
+    p.add_argument("--config", metavar="TOML", help="controller config (default: built-in defaults)")
+    p.add_argument("--law", choices=LAW_NAMES, help="control law")
+    p.add_argument("--rate-hz", type=float, help="loop rate [Hz] (50..2000)")
+    p.add_argument("--clock", choices=CLOCKS, help="realtime or lockstep")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="any config key, e.g. laws.fixed.c=7300 (repeatable)")
+    p.add_argument("--run-s", type=float, default=math.inf, help="stop after this many seconds (wall clock)")
+    p.add_argument("--realtime-setup", action="store_true", help="try SCHED_FIFO, mlockall, gc.freeze")
+    add_debug_argument(p)
+    return p
+
+
+def parse_set_flags(items: Sequence[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` pairs with TOML-typed values (``7300``, ``true``, ``"skyhook"``; bare words are strings).
+
+    Raises
+    ------
+    ConfigError
+        An item without ``=``.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE", file="command line", key=key or item)
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()
+        out[key.strip()] = value
+    return out
+
+
+def _flags(args: argparse.Namespace) -> dict[str, Any]:
+    flags: dict[str, Any] = {"law": args.law, "rate_hz": args.rate_hz, "clock": args.clock}
+    flags.update(parse_set_flags(args.set))
+    return flags
+
+
+def _body(args: argparse.Namespace) -> int:
+    config = load_config(args.config, flags=_flags(args))
+    core = ControlCore.from_config(config)
+    stop = Stop()
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    if args.realtime_setup:
+        for line in realtime_setup().lines():
+            log.info("realtime_setup", detail=line)
+    with open_bus(args) as bus:
+        link = ControllerLink(bus)
+        link.start()
+        log.info("start", law=config.law, rate_hz=config.rate_hz, clock=config.clock, bus=bus.channel_info)
+        sched = None
+        try:
+            if config.clock == "lockstep":
+                run_lockstep(core, link, config, stop, args.run_s)
+            else:
+                sched = run_realtime(core, link, config, stop, args.run_s)
+        finally:
+            core.stop()
+            # Fail safe on the way out: PASSIVE, answering the last plant step.
+            cmd = core.step(link.inputs(link.clock()), link.clock())
+            link.send_command(cmd)
+            stats = sched.stats.snapshot() if sched is not None else None
+            log.info("stop", mode=cmd.mode.name, commands=link.commands_sent, frames=link.frames,
+                     codec=dict(link.codec.counters),
+                     **({"p99_us": round(stats.p99_s * 1e6, 1), "max_us": round(stats.max_s * 1e6, 1),
+                         "overruns": stats.overruns} if stats else {}))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``sbds-controller``."""
+    return run_main(_body, build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
