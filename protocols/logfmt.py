@@ -20,7 +20,9 @@ class StructuredLogger:
         self.stream = stream
 
     def _emit(self, level: str, event: str, fields: dict[str, Any]) -> None:
-        parts = [f"ts={time.time():.6f}", f"proc={self.proc}", f"level={level}", f"event={event}"]
+        # mono: CLOCK_MONOTONIC, comparable between processes on one machine (fault timing).
+        parts = [f"ts={time.time():.6f}", f"mono={time.monotonic():.6f}", f"proc={self.proc}",
+                 f"level={level}", f"event={event}"]
         parts += [f"{k}={_fmt(v)}" for k, v in fields.items()]
         stream = self.stream or sys.stderr
         try:
@@ -37,6 +39,23 @@ class StructuredLogger:
 
     def error(self, event: str, **fields: Any) -> None:
         self._emit("error", event, fields)
+
+
+def parse_line(line: str) -> dict[str, str]:
+    """Fields of one logfmt line (quoted values unquoted); {} for a line that is not logfmt."""
+    import shlex
+
+    try:
+        parts = shlex.split(line)
+    except ValueError:
+        return {}
+    out = {}
+    for part in parts:
+        key, sep, value = part.partition("=")
+        if not sep:
+            return {}
+        out[key] = value
+    return out if "event" in out else {}
 
 
 def get_logger(proc: str) -> StructuredLogger:

@@ -1,0 +1,258 @@
+"""Bring up the HIL: bus, firmware and controller processes; wait until the streams are
+VALID; run; tear everything down with nothing left behind, also when a child dies.
+
+``python -m bench.launch`` runs a live HIL until Ctrl-C (print the bus URL, watch it with
+``cantools monitor`` or ``python -m can.viewer``); tests and the bench use :class:`Hil`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import IO, Any
+
+from protocols.bus import RemoteBridge, open_bus
+from protocols.can_codec import Codec
+from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
+from protocols.e2e import E2EState
+from protocols.errors import SbdsError
+from protocols.logfmt import parse_line
+
+#: Streams that must be VALID before a run counts as up.
+STREAMS = ("SensorFrame", "ControllerCommand", "ActuatorStatus")
+#: How long the HIL may take to come up [s] (Python start-up of two processes; UML is slower).
+STARTUP_TIMEOUT_S = 30.0
+#: How long a child gets to exit after SIGTERM before SIGKILL [s].
+TERM_TIMEOUT_S = 5.0
+
+
+class HilError(SbdsError, RuntimeError):
+    """The HIL did not come up, or a process died."""
+
+
+@dataclasses.dataclass
+class BusChoice:
+    """Which bus the HIL runs on: ``remote`` starts a loopback bridge; else interface+channel."""
+
+    interface: str = "remote"
+    channel: str | None = None
+
+    def needs_bridge(self) -> bool:
+        return self.interface == "remote" and not self.channel
+
+
+@dataclasses.dataclass
+class Child:
+    """One child process with its log file."""
+
+    name: str
+    proc: subprocess.Popen[bytes]
+    log_path: Path
+    _fh: IO[bytes]
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def log_lines(self) -> list[str]:
+        self._fh.flush()
+        return self.log_path.read_text(errors="replace").splitlines()
+
+    def events(self, event: str | None = None) -> list[dict[str, str]]:
+        """Structured log lines (logfmt) of this child, optionally of one event."""
+        out = [parse_line(line) for line in self.log_lines()]
+        return [e for e in out if e and (event is None or e.get("event") == event)]
+
+    def tail(self, n: int = 5) -> str:
+        return " | ".join(self.log_lines()[-n:])
+
+
+class Hil:
+    """Bus + ``sbds-firmware`` + ``sbds-controller`` as child processes (a context manager).
+
+    Parameters
+    ----------
+    workdir : path
+        Where the children's logs (and anything they write) go.
+    bus : BusChoice
+    firmware_args, controller_args : sequence of str
+        Extra arguments of each daemon (bus flags are added here).
+    controller : bool
+        False: firmware only (fault tests drive the bus themselves).
+    startup_timeout_s : float
+        Bound on coming up.
+    wait_valid : bool
+        Wait in :meth:`start` until every stream in :data:`STREAMS` is VALID.
+    """
+
+    def __init__(self, workdir: str | Path, *, bus: BusChoice | None = None,
+                 firmware_args: Sequence[str] = (), controller_args: Sequence[str] = (),
+                 controller: bool = True, startup_timeout_s: float = STARTUP_TIMEOUT_S,
+                 wait_valid: bool = True) -> None:
+        self.workdir = Path(workdir)
+        self.bus = bus or BusChoice()
+        self.firmware_args = list(firmware_args)
+        self.controller_args = list(controller_args)
+        self.with_controller = controller
+        self.startup_timeout_s = startup_timeout_s
+        self.wait_for_valid = wait_valid
+        self.bridge: RemoteBridge | None = None
+        self.children: dict[str, Child] = {}
+        self.monitor: Any = None
+        self.bus_args: list[str] = []
+
+    # -- lifecycle ----------------------------------------------------------------------
+    def __enter__(self) -> Hil:
+        try:
+            self.start()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        """Start the bus, the firmware, the controller; wait until the streams are VALID.
+
+        Raises
+        ------
+        HilError
+            A child exits during start-up or the streams do not become VALID in time.
+        """
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        if self.bus.needs_bridge():
+            self.bridge = RemoteBridge()
+            self.bridge.start()
+            self.bus_args = self.bridge.cli_args()
+            self.monitor = self.bridge.open()
+        else:
+            self.bus_args = ["-i", self.bus.interface] + (["-c", self.bus.channel] if self.bus.channel else [])
+            self.monitor = open_bus(interface=self.bus.interface, channel=self.bus.channel)
+        self._spawn("firmware", "firmware_sim.process", self.firmware_args)
+        if self.with_controller:
+            self._spawn("controller", "controller.daemon", self.controller_args)
+        if self.wait_for_valid and self.with_controller:
+            self.wait_valid()
+
+    def _spawn(self, name: str, module: str, args: Sequence[str]) -> Child:
+        log_path = self.workdir / f"{name}.log"
+        fh = log_path.open("wb")
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        proc = subprocess.Popen([sys.executable, "-m", module, *self.bus_args, *args], stdin=subprocess.DEVNULL,
+                                stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=self.workdir)
+        child = Child(name, proc, log_path, fh)
+        self.children[name] = child
+        return child
+
+    def check_children(self) -> None:
+        """Raise HilError when a child has died (with the end of its log)."""
+        for child in self.children.values():
+            code = child.proc.poll()
+            if code is not None:
+                raise HilError(f"{child.name} exited with {code}: {child.tail()}")
+
+    def wait_valid(self, timeout_s: float | None = None) -> None:
+        """Watch the bus until every stream in :data:`STREAMS` is VALID."""
+        codec = Codec(receives=STREAMS)
+        deadline = time.monotonic() + (timeout_s or self.startup_timeout_s)
+        while time.monotonic() < deadline:
+            self.check_children()
+            msg = self.monitor.recv(timeout=0.05)
+            if msg is not None:
+                codec.decode(msg)
+            if all(codec.state(s) is E2EState.VALID for s in STREAMS):
+                return
+        states = ", ".join(f"{s}={codec.state(s).name}" for s in STREAMS)
+        raise HilError(f"HIL not VALID after {timeout_s or self.startup_timeout_s:g} s ({states})")
+
+    def wait(self, name: str, timeout_s: float) -> int:
+        """Wait for child ``name`` to exit by itself; the other child dying first is an error."""
+        deadline = time.monotonic() + timeout_s
+        child = self.children[name]
+        while time.monotonic() < deadline:
+            code = child.proc.poll()
+            if code is not None:
+                return code
+            for other in self.children.values():
+                if other is not child and other.proc.poll() is not None and other.proc.returncode != 0:
+                    raise HilError(f"{other.name} exited with {other.proc.returncode}: {other.tail()}")
+            if self.monitor is not None:
+                self.monitor.recv(timeout=0.05)  # keep the monitor's queue short
+            else:
+                time.sleep(0.05)
+        raise HilError(f"{name} did not finish within {timeout_s:g} s: {child.tail()}")
+
+    def terminate(self, name: str, timeout_s: float = TERM_TIMEOUT_S) -> int:
+        """SIGTERM child ``name`` and wait; SIGKILL after ``timeout_s``."""
+        child = self.children[name]
+        if child.proc.poll() is None:
+            child.proc.send_signal(signal.SIGTERM)
+            try:
+                child.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                child.proc.kill()
+                child.proc.wait(timeout=timeout_s)
+        child._fh.close()
+        return int(child.proc.returncode)
+
+    def stop(self) -> dict[str, int]:
+        """Tear down: controller first (it commands PASSIVE), then firmware, bus, bridge."""
+        codes = {}
+        for name in ("controller", "firmware"):
+            if name in self.children:
+                codes[name] = self.terminate(name)
+        if self.monitor is not None:
+            self.monitor.shutdown()
+            self.monitor = None
+        if self.bridge is not None:
+            self.bridge.stop()
+            self.bridge = None
+        return codes
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = ArgumentParser(prog="python -m bench.launch", description="run a live HIL until Ctrl-C")
+    p.add_argument("--interface", default="remote", help="remote (loopback bridge) or a python-can interface")
+    p.add_argument("--channel", help="bus channel (socketcan: vcan0)")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--law", default="skyhook")
+    p.add_argument("--run-s", type=float, default=float("inf"), help="stop after this many seconds")
+    p.add_argument("--workdir", default="out/hil", help="where the process logs go")
+    add_debug_argument(p)
+    return p
+
+
+def _body(args: argparse.Namespace) -> int:
+    stop = {"flag": False}
+    signal.signal(signal.SIGTERM, lambda *a: stop.update(flag=True))
+    hil = Hil(args.workdir, bus=BusChoice(args.interface, args.channel),
+              firmware_args=["--clock", args.clock], controller_args=["--clock", args.clock, "--law", args.law])
+    start = time.monotonic()
+    try:
+        with hil:
+            print(f"HIL up on {' '.join(hil.bus_args)}; logs in {args.workdir}; Ctrl-C stops", flush=True)
+            while not stop["flag"] and time.monotonic() - start < args.run_s:
+                hil.check_children()
+                hil.monitor.recv(timeout=0.1)
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m bench.launch``."""
+    return run_main(_body, build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
