@@ -99,6 +99,7 @@ def run_offline_hil(zr_m: np.ndarray, *, configuration: str = "sbds", law: str =
         ct = ControllerLink(ct_bus, Codec(receives=("SensorFrame", "ActuatorStatus"), clock=clock), clock=clock)
         fw.start()
         ct.start()
+        ct.plant_period_s = period
         index = 0
         for k in range(n_periods):
             fw.send_sensors(k)
@@ -110,7 +111,7 @@ def run_offline_hil(zr_m: np.ndarray, *, configuration: str = "sbds", law: str =
                 ct.plant_restarted = False
                 core.reset()
             index = max(index, ct.plant_period_index)
-            cmd = core.step(ct.inputs(clock.t), index * period)
+            cmd = core.step(ct.inputs(index * period), index * period)
             commands.append(cmd)
             ct.send_command(cmd)
             clock.t += 0.5 * period

@@ -31,7 +31,7 @@ from controller.scheduler import LoopScheduler, realtime_setup
 from protocols.bus import add_bus_arguments, open_bus
 from protocols.can_codec import Codec
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
-from protocols.e2e import E2EState
+from protocols.e2e import E2EConfig, E2EState
 from protocols.errors import ConfigError
 from protocols.logfmt import get_logger
 
@@ -39,6 +39,13 @@ log = get_logger("controller")
 
 #: Largest TargetDamping the DBC carries [N*s/m].
 MAX_TARGET_DAMPING = 100000.0
+#: PlantStep sent while no SensorFrame has been seen.
+NO_PLANT_STEP = 0xFFFF
+#: Lockstep: the plant is the time master and may run slower than real time; only after
+#: this much wall-clock silence does the controller step on its own clock (once a period),
+#: so a vanished plant faults within this grace + ``sensor_timeout_periods`` periods [s]
+#: (assumed; equals the E2E no-data timeout).
+LOCKSTEP_GRACE_S = 0.05
 
 
 class Stop:
@@ -81,6 +88,14 @@ class ControllerLink:
         self.plant_period_index = -1
         #: Set when the plant (re)starts: its first frame, or PlantStep jumping back (not a wrap).
         self.plant_restarted = False
+        #: Lockstep: frames are stamped in plant time (period index x this) instead of the
+        #: wall clock, so frame ages mean the same however fast the plant runs.
+        self.plant_period_s: float | None = None
+
+    def _stamp(self) -> float:
+        if self.plant_period_s is not None:
+            return max(self.plant_period_index, 0) * self.plant_period_s
+        return self.clock()
 
     def start(self) -> None:
         """Start the receive streams' clocks now (start-up time is not a silent bus)."""
@@ -101,7 +116,6 @@ class ControllerLink:
         frame = self.codec.decode(msg)
         if frame is None:
             return False
-        now = self.clock()
         if frame.name == "SensorFrame":
             if not frame.signals:
                 return False  # WRONG_CRC: not even its PlantStep can be trusted
@@ -121,14 +135,14 @@ class ControllerLink:
                 speed = self.status.motor_speed_rad_s if self.status is not None else None
                 self.sample = SensorSample(float(s["SprungAcc"]), float(s["Travel"]), speed,
                                            bool(s["SensorFault"]), step)
-                self.sample_s = now
+                self.sample_s = self._stamp()
                 self.sample_new = True
             return True
         if frame.name == "ActuatorStatus" and frame.usable:
             s = frame.signals
             self.status = ActuatorStatus(int(s["Mode"]), float(s["StorageSoc"]), int(s["FaultBits"]),
                                          float(s["AppliedDuty"]), float(s["MotorSpeed"]))
-            self.status_s = now
+            self.status_s = self._stamp()
         return False
 
     def drain(self, timeout_s: float = 0.0, *, until_sample: bool = False) -> bool:
@@ -153,7 +167,8 @@ class ControllerLink:
     def inputs(self, now_s: float, *, overrun: bool = False) -> StepInputs:
         """What the core needs this period; consumes the bus-error and new-sample flags.
 
-        ``now_s`` is on this link's (wall) clock: frame ages are wall-clock quantities.
+        ``now_s`` is on the clock frames are stamped with: the wall clock, or plant time
+        in lockstep (:attr:`plant_period_s`).
         """
         inputs = StepInputs(
             sample=self.sample,
@@ -173,7 +188,9 @@ class ControllerLink:
     def send_command(self, cmd: CommandOut) -> None:
         """Send ``cmd``, answering the latest PlantStep seen (lockstep pairing)."""
         target = cmd.target_damping if math.isfinite(cmd.target_damping) else 0.0
-        step = self._last_plant_step if self._last_plant_step is not None else 0
+        # Before any plant frame the command answers no step: 0xFFFF, which lockstep plants
+        # only expect at period 65535 of a run (and then it is a real answer).
+        step = self._last_plant_step if self._last_plant_step is not None else NO_PLANT_STEP
         signals = {"RequestedMode": cmd.mode, "ControllerFault": int(bool(cmd.faults)), "Duty": cmd.duty,
                    "TargetDamping": min(max(target, 0.0), MAX_TARGET_DAMPING), "PlantStep": step & 0xFFFF}
         self.bus.send(self.codec.encode("ControllerCommand", signals))
@@ -204,15 +221,22 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
 
 
 def run_lockstep(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: Stop,
-                 run_s: float = math.inf) -> None:
-    """One step per SensorFrame (plant time); one step per wall-clock period without frames."""
+                 run_s: float = math.inf, grace_s: float = LOCKSTEP_GRACE_S) -> None:
+    """One step per SensorFrame (plant time); without frames for :data:`LOCKSTEP_GRACE_S`,
+    one step per wall-clock period (so the core sees the silence and faults)."""
     period = config.period_s
+    link.plant_period_s = period
     start = link.clock()
     next_hb = start
     index = 0
+    last_frame_s = start
     while not stop.requested and link.clock() - start < run_s:
         got = link.drain(period, until_sample=True)
         now_wall = link.clock()
+        if got:
+            last_frame_s = now_wall
+        elif now_wall - last_frame_s < grace_s and link.plant_period_index >= 0:
+            continue  # a slow plant period, not a vanished plant: keep waiting
         if got and link.plant_restarted:
             # The plant is the time master: a new plant run starts the controller afresh
             # at plant time 0 (what it did while waiting for the plant does not carry over).
@@ -224,7 +248,7 @@ def run_lockstep(core: ControlCore, link: ControllerLink, config: ControllerConf
         else:
             # No plant frame this period: step on our own time so the core sees the silence.
             index += 1
-        cmd = core.step(link.inputs(now_wall), index * period)
+        cmd = core.step(link.inputs(index * period), index * period)
         link.send_command(cmd)
         if now_wall >= next_hb:
             link.send_heartbeat(core, None)
@@ -243,6 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="any config key, e.g. laws.fixed.c=7300 (repeatable)")
     p.add_argument("--run-s", type=float, default=math.inf, help="stop after this many seconds (wall clock)")
     p.add_argument("--realtime-setup", action="store_true", help="try SCHED_FIFO, mlockall, gc.freeze")
+    p.add_argument("--lockstep-grace-s", type=float, default=LOCKSTEP_GRACE_S,
+                   help="lockstep: wall-clock silence before stepping on its own clock [s]")
+    p.add_argument("--no-data-timeout-s", type=float, default=E2EConfig().no_data_timeout_s,
+                   help="E2E: silence after which a receive stream counts NO_NEW_DATA [s]")
     add_debug_argument(p)
     return p
 
@@ -283,14 +311,18 @@ def _body(args: argparse.Namespace) -> int:
     if args.realtime_setup:
         for line in realtime_setup().lines():
             log.info("realtime_setup", detail=line)
+    for name in ("lockstep_grace_s", "no_data_timeout_s"):
+        if not 0 < getattr(args, name) <= 60:
+            raise ConfigError(f"--{name.replace('_', '-')} {getattr(args, name)}; allowed: (0, 60] s")
+    e2e_config = E2EConfig(no_data_timeout_s=args.no_data_timeout_s)
     with open_bus(args) as bus:
-        link = ControllerLink(bus)
+        link = ControllerLink(bus, Codec(receives=("SensorFrame", "ActuatorStatus"), e2e_config=e2e_config))
         link.start()
         log.info("start", law=config.law, rate_hz=config.rate_hz, clock=config.clock, bus=bus.channel_info)
         sched = None
         try:
             if config.clock == "lockstep":
-                run_lockstep(core, link, config, stop, args.run_s)
+                run_lockstep(core, link, config, stop, args.run_s, args.lockstep_grace_s)
             else:
                 sched = run_realtime(core, link, config, stop, args.run_s)
         finally:

@@ -270,8 +270,12 @@ class E2EReceiver:
         Returns
         -------
         E2EResult or None
-            None while the stream is not silent.
+            None while the stream is not silent, and while it has not started: a stream
+            that never delivered a frame stays INIT (its consumer's own start-up timeout
+            judges it), so when it starts it validates like a fresh one, whenever that is.
         """
+        if self._last_counter is None and self.state is E2EState.INIT:
+            return None
         if now_s - self._last_rx_s < self.config.no_data_timeout_s:
             return None
         return self._feed(Status.NO_NEW_DATA)

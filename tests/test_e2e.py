@@ -256,6 +256,12 @@ def test_codec_poll_reports_silent_streams():
     now = [0.0]
     codec = Codec(receives=["SensorFrame"], clock=lambda: now[0])
     now[0] = 1.0
+    # A stream that never started stays INIT: nothing to report yet.
+    assert codec.poll() == {} and codec.state("SensorFrame") is E2EState.INIT
+    frame = Codec().encode("SensorFrame", {"Travel": 0.0, "SprungAcc": 0.0, "AccClipped": 0, "TravelClipped": 0,
+                                           "SensorFault": 0, "PlantStep": 0})
+    codec.decode(frame)
+    now[0] = 2.0
     assert set(codec.poll()) == {"SensorFrame"}
     assert codec.counters["no_new_data"] == 1
 

@@ -1,0 +1,389 @@
+"""The one control step: sensor sample and status in, mode and duty out.
+
+:meth:`ControlCore.step` is pure logic with the time passed in (``now_s``): the real-time
+daemon calls it once per :class:`~controller.scheduler.Tick`, lockstep calls it once per
+plant sensor frame, and :func:`run_offline` calls it in a plain loop; the three give the
+same commands for the same inputs. No bus, no clock, no sleep in here.
+
+Fail-safe (RELIABILITY.md) - every fault commands PASSIVE (duty 0) and sets its bit in
+``CommandOut.faults`` (the ControllerFault signal of the command, which also makes the
+firmware inhibit REGEN):
+
+- SENSOR_INVALID: the sensor stream left VALID (E2E), or a frame is marked SensorFault,
+  or carries a non-finite reading;
+- SENSOR_TIMEOUT: no usable sensor frame for ``sensor_timeout_periods`` periods in a row
+  (also from start, when none ever arrives): the fault is set in the N-th such period;
+- OVERRUNS: the scheduler's overrun flag (N consecutive overruns);
+- BUS_ERROR: an error frame seen this period; held ``bus_error_hold_periods``;
+- ACTUATOR_STATUS_INVALID: ActuatorStatus stream not VALID, older than
+  ``actuator_status_timeout_s``, or reporting over-current/over-voltage;
+- anything the caller adds through ``StepInputs.extra_faults`` (e.g. CONFIG_ERROR).
+
+After the estimator restarts (first sample, or after a sensor fault) the core stays in
+PASSIVE for ``warmup_periods`` usable samples, so the law never acts on filter transients.
+The duty is within [0, 1] whatever the input.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections.abc import Iterable
+from typing import TYPE_CHECKING
+
+from protocols.can_codec import ControllerFaultBits, ControllerState, RateLimitedLog
+from protocols.errors import ConfigError
+
+from controller.config import ControllerConfig
+from controller.estimator import Estimate, Estimator, SensorSample
+from controller.laws import Law
+from controller.modes import ActuatorStatus, Mode, ModeManager
+from controller.scheduler import PeriodStatsSnapshot
+
+if TYPE_CHECKING:
+    from controller.damping import ActuatorModel
+
+__all__ = ["CommandOut", "ControlCore", "ControllerState", "Fault", "Heartbeat", "StepInputs", "run_offline"]
+
+logger = logging.getLogger(__name__)
+
+#: Controller fault bits: the DBC's ControllerHeartbeat.FaultBits (one definition, in
+#: protocols). SENSOR_INVALID, SENSOR_TIMEOUT, ACTUATOR_STATUS_INVALID, OVERRUNS,
+#: BUS_ERROR, CONFIG_ERROR.
+Fault = ControllerFaultBits
+_NO_FAULT = Fault(0)
+_SENSOR_FAULTS = Fault.SENSOR_INVALID | Fault.SENSOR_TIMEOUT
+#: Largest value of the heartbeat's 16-bit microsecond and 8-bit counter signals.
+_U16_MAX, _U8_MAX = 0xFFFF, 0xFF
+
+
+@dataclasses.dataclass(frozen=True)
+class StepInputs:
+    """What the core sees in one period.
+
+    Attributes
+    ----------
+    sample : SensorSample or None
+        Latest decoded sensor frame; None when none has arrived yet.
+    sensor_valid : bool
+        Sensor stream state is VALID (E2E receive state machine).
+    sensor_age_s : float
+        Time since ``sample`` was received [s] (0 in lockstep).
+    sensor_new : bool
+        ``sample`` arrived since the previous step (False: the same one again).
+    actuator : ActuatorStatus or None
+        Latest decoded ActuatorStatus; None when none has arrived yet.
+    actuator_valid : bool
+        ActuatorStatus stream state is VALID.
+    actuator_age_s : float
+        Time since ``actuator`` was received [s].
+    bus_error : bool
+        An error frame was received since the previous step.
+    overrun : bool
+        The scheduler's overrun flag (``LoopScheduler.overrun_tripped``).
+    extra_faults : Fault
+        Faults the caller detected itself (e.g. CONFIG_ERROR).
+    """
+
+    sample: SensorSample | None
+    sensor_valid: bool = True
+    sensor_age_s: float = 0.0
+    sensor_new: bool = True
+    actuator: ActuatorStatus | None = None
+    actuator_valid: bool = True
+    actuator_age_s: float = 0.0
+    bus_error: bool = False
+    overrun: bool = False
+    extra_faults: Fault = _NO_FAULT
+
+
+@dataclasses.dataclass(frozen=True)
+class CommandOut:
+    """The command of one period (the ControllerCommand frame's content).
+
+    Attributes
+    ----------
+    mode : Mode
+        Requested mode.
+    duty : float
+        Duty in [0, 1].
+    target_damping : float
+        Damping the controller intends with this mode and duty, by its actuator model
+        [N*s/m] (TargetDamping signal).
+    faults : Fault
+        Active controller faults (ControllerFault = ``bool(faults)``).
+    state : ControllerState
+        INIT, RUN, PASSIVE, FAULT or STOPPING.
+    plant_step : int or None
+        PlantStep of the sensor frame this command answers (lockstep pairing).
+    """
+
+    mode: Mode
+    duty: float
+    target_damping: float
+    faults: Fault
+    state: ControllerState = ControllerState.RUN
+    plant_step: int | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Heartbeat:
+    """ControllerHeartbeat content: state, period error figures, overruns, faults.
+
+    Attributes
+    ----------
+    state : ControllerState
+        Controller state.
+    period_error_p99_us, period_error_max_us : int
+        Period error p99 and maximum over the stats window [us], saturated to 16 bits.
+    overruns : int
+        Overrun count since start, saturated to 255.
+    fault_bits : int
+        :data:`Fault` mask.
+    """
+
+    state: ControllerState
+    period_error_p99_us: int
+    period_error_max_us: int
+    overruns: int
+    fault_bits: int
+
+    def signals(self) -> dict[str, int]:
+        """The DBC signals of ControllerHeartbeat (header excluded) for the codec."""
+        return {"State": self.state, "PeriodErrorP99Us": self.period_error_p99_us,
+                "PeriodErrorMaxUs": self.period_error_max_us, "Overruns": self.overruns,
+                "FaultBits": self.fault_bits}
+
+
+def _us(seconds: float) -> int:
+    if not math.isfinite(seconds):
+        return _U16_MAX
+    return min(_U16_MAX, max(0, round(seconds * 1e6)))
+
+
+class ControlCore:
+    """Estimator, law and mode manager behind the fail-safe rules (module docstring).
+
+    Parameters
+    ----------
+    config : ControllerConfig
+        Rates, thresholds, law and its parameters.
+    actuator_model : controller.damping.ActuatorModel
+        The controller's model of the absorber.
+
+    Raises
+    ------
+    ConfigError
+        The selected law's bounds do not fit the actuator's range (e.g. ``c_min`` above
+        the highest damping the absorber can give).
+    """
+
+    def __init__(self, config: ControllerConfig, actuator_model: ActuatorModel) -> None:
+        self.config = config
+        self.period_s = config.period_s
+        self.sensor_timeout_s = config.sensor_timeout_s
+        self.bus_error_hold_s = config.bus_error_hold_periods * self.period_s
+        self.modes = ModeManager(config.modes, actuator_model)
+        self.law = self._resolve_law(config, self.modes.semi_active_range())
+        est = config.estimator
+        self.estimator = Estimator(est.sprung_velocity_corner_hz, est.relative_velocity_bandwidth_hz,
+                                   motion_ratio_rad_per_m=actuator_model.motion_ratio,
+                                   motor_speed_weight=est.motor_speed_weight)
+        self._now_s = 0.0
+        self._log = RateLimitedLog(logger, interval_s=config.log_interval_s, clock=lambda: self._now_s)
+        self.reset()
+
+    @staticmethod
+    def _resolve_law(config: ControllerConfig, c_range: tuple[float, float]) -> Law:
+        try:
+            law = config.law_params().with_range(*c_range)
+            law.bounds()
+        except ConfigError as exc:
+            raise ConfigError(f"{exc.message} (actuator range [{c_range[0]:g}, {c_range[1]:g}] N*s/m)",
+                              key=f"laws.{config.law}.{exc.key or 'c_min'}") from exc
+        return law
+
+    @classmethod
+    def from_config(cls, config: ControllerConfig) -> ControlCore:
+        """Build with the actuator model file the config names.
+
+        Raises
+        ------
+        ConfigError
+            Bad actuator model file or law bounds.
+        """
+        from controller.damping import load_actuator_model  # lazy: another concern's module
+        return cls(config, load_actuator_model(config.actuator_model_path()))
+
+    def reset(self) -> None:
+        """Back to the start state: INIT, estimator cleared, no faults, not stopping."""
+        self.estimator.reset()
+        self.modes.reset()
+        self._start_s: float | None = None
+        self._last_sample_s: float | None = None
+        self._ever_valid = False
+        self._ever_ran = False
+        self._estimate: Estimate | None = None
+        self._warm_samples = 0
+        self._restart_estimator = True
+        self._bus_error_until_s = -math.inf
+        self._stopping = False
+        self.faults = _NO_FAULT
+        self.state = ControllerState.INIT
+        self.last_command = CommandOut(Mode.PASSIVE, 0.0, self.modes.passive_damping_n_s_per_m, _NO_FAULT,
+                                       ControllerState.INIT)
+
+    def stop(self) -> None:
+        """Command PASSIVE from now on (SIGTERM/SIGINT path); state STOPPING."""
+        self._stopping = True
+
+    # -- the step ------------------------------------------------------------------------
+
+    def step(self, inputs: StepInputs, now_s: float) -> CommandOut:
+        """Compute the command of this period.
+
+        Parameters
+        ----------
+        inputs : StepInputs
+            Latest sample, statuses and flags.
+        now_s : float
+            Time of this step on the caller's clock [s] (tick time, or plant time in
+            lockstep); must not decrease.
+
+        Returns
+        -------
+        CommandOut
+            Mode, duty in [0, 1], intended damping, faults and state.
+        """
+        self._now_s = now_s
+        if self._start_s is None:
+            self._start_s = now_s
+        faults = Fault(int(inputs.extra_faults))
+        if inputs.bus_error:
+            self._bus_error_until_s = now_s + self.bus_error_hold_s
+        if inputs.bus_error or now_s < self._bus_error_until_s:
+            faults |= Fault.BUS_ERROR
+        if inputs.overrun:
+            faults |= Fault.OVERRUNS
+        status = inputs.actuator
+        if status is not None:
+            fresh = inputs.actuator_valid and inputs.actuator_age_s <= self.config.actuator_status_timeout_s
+            if not fresh or status.blocking_fault:
+                faults |= Fault.ACTUATOR_STATUS_INVALID
+            if not fresh:
+                status = None  # never plan REGEN on a stale state of charge
+        faults |= self._sensor_step(inputs, now_s)
+        plant_step = inputs.sample.plant_step if inputs.sample is not None else None
+        command = self._decide(faults, status, plant_step)
+        self._log_transitions(command)
+        self.faults, self.state, self.last_command = command.faults, command.state, command
+        return command
+
+    def _sensor_step(self, inputs: StepInputs, now_s: float) -> Fault:
+        """Feed a usable sample to the estimator; return the sensor fault bits."""
+        sample = inputs.sample
+        faults = _NO_FAULT
+        bad_frame = sample is not None and (sample.sensor_fault or not sample.is_finite())
+        age_ok = math.isfinite(inputs.sensor_age_s) and inputs.sensor_age_s <= self.sensor_timeout_s
+        usable = (sample is not None and inputs.sensor_valid and inputs.sensor_new and not bad_frame and age_ok)
+        if usable and sample is not None:
+            gap_s = None if self._last_sample_s is None else now_s - self._last_sample_s
+            if self._restart_estimator or gap_s is None or not 0.0 < gap_s <= self.sensor_timeout_s:
+                # A gap longer than the timeout would be differentiated as a jump.
+                self.estimator.reset()
+                self._warm_samples = 0
+                self._restart_estimator = False
+                gap_s = self.period_s
+            est = self.estimator.update(sample, gap_s)
+            self._last_sample_s = now_s
+            self._ever_valid = True
+            if est.is_finite():
+                self._estimate = est
+                self._warm_samples += 1
+            else:  # cannot happen for a finite sample; never act on it if it does
+                faults |= Fault.SENSOR_INVALID
+        elif bad_frame or (sample is not None and not inputs.sensor_valid and self._ever_valid):
+            # INVALID after having been VALID; before the first VALID the stream is in
+            # E2E INIT, which only the timeout below judges.
+            faults |= Fault.SENSOR_INVALID
+        if not usable:
+            since = self._last_sample_s if self._last_sample_s is not None else self._start_s
+            # The timeout-th period without a usable sample faults (half a period of slack
+            # so float rounding of k * period cannot move it by one step).
+            if since is None or now_s - since > self.sensor_timeout_s - 0.5 * self.period_s:
+                faults |= Fault.SENSOR_TIMEOUT
+        if faults & _SENSOR_FAULTS:
+            self._estimate = None
+            self._restart_estimator = True
+        return faults
+
+    def _decide(self, faults: Fault, status: ActuatorStatus | None, plant_step: int | None) -> CommandOut:
+        warming = self._estimate is None or self._warm_samples <= self.config.warmup_periods
+        if self._stopping or faults or warming or self._estimate is None:
+            # A NaN target makes the manager answer PASSIVE with duty 0.
+            decision = self.modes.decide(math.nan, fault_active=bool(faults) or self._stopping, status=status)
+            if self._stopping:
+                state = ControllerState.STOPPING
+            elif faults:
+                state = ControllerState.FAULT
+            else:
+                state = ControllerState.PASSIVE if self._ever_ran else ControllerState.INIT
+        else:
+            target = self.law.target_damping(self._estimate)
+            decision = self.modes.decide(target, fault_active=False, status=status)
+            state = ControllerState.RUN
+            self._ever_ran = True
+        mode, duty, damping = decision.mode, decision.duty, decision.damping_n_s_per_m
+        # Last line: whatever went wrong above, never send a duty outside [0, 1] or NaN.
+        if not (math.isfinite(duty) and math.isfinite(damping)) or mode not in (Mode.PASSIVE, Mode.ENERGY,
+                                                                              Mode.REGEN):
+            mode, duty, damping = Mode.PASSIVE, 0.0, self.modes.passive_damping_n_s_per_m
+        duty = min(1.0, max(0.0, duty))
+        return CommandOut(Mode(mode), duty, damping, faults, state, plant_step)
+
+    def _log_transitions(self, command: CommandOut) -> None:
+        raised = command.faults & ~self.faults
+        if raised:
+            self._log(f"fault:{int(raised)}", logging.WARNING, "controller fault %s -> PASSIVE", raised)
+        if command.state is not self.state:
+            self._log(f"state:{command.state.name}", logging.INFO, "controller state %s -> %s",
+                      self.state.name, command.state.name)
+
+    # -- health ----------------------------------------------------------------------------
+
+    def heartbeat(self, stats: PeriodStatsSnapshot | None = None) -> Heartbeat:
+        """ControllerHeartbeat content now (period figures zero without ``stats``, as in
+        lockstep, where there is no loop of our own)."""
+        p99 = _us(stats.p99_s) if stats else 0
+        worst = _us(stats.max_s) if stats else 0
+        overruns = min(_U8_MAX, stats.overruns) if stats else 0
+        return Heartbeat(self.state, p99, worst, overruns, int(self.faults))
+
+
+def run_offline(core: ControlCore, samples: Iterable[SensorSample | StepInputs], *,
+                start_s: float = 0.0) -> list[CommandOut]:
+    """Step ``core`` over ``samples`` at its period, in one process (no bus).
+
+    The reference for the closed CAN loop: the lockstep run over the bus must give the
+    same commands (within the DBC's quantisation) as this loop over the same samples.
+
+    Parameters
+    ----------
+    core : ControlCore
+        The core (not reset here: call ``core.reset()`` for a fresh run).
+    samples : iterable of SensorSample or StepInputs
+        One item per period; a bare sample counts as valid, new and fresh.
+    start_s : float
+        Time of the first step [s].
+
+    Returns
+    -------
+    list of CommandOut
+        One command per item.
+    """
+    out: list[CommandOut] = []
+    for k, item in enumerate(samples):
+        inputs = item if isinstance(item, StepInputs) else StepInputs(item)
+        out.append(core.step(inputs, start_s + k * core.period_s))
+    return out

@@ -1,0 +1,196 @@
+"""State estimation from the sensor frame: the velocities the control laws need.
+
+Inputs (SensorFrame of the DBC): sprung mass acceleration ``a_s`` [m/s^2] from the
+accelerometer and suspension travel ``x_rel = z_s - z_u`` [m] (positive = extension)
+from the wire displacement sensor; optionally the motor speed.
+
+- Sprung absolute velocity ``v_s``: leaky integration of ``a_s``,
+  ``V_s(s) = A_s(s) / (s + w_c)`` (an integrator behind a first-order high-pass at
+  ``sprung_velocity_corner_hz``). A pure integrator would turn accelerometer bias into an
+  unbounded ramp; the leak bounds it to ``bias / w_c``, at the price of a phase lead
+  ``atan(f_c / f)`` and a gain ``f / sqrt(f^2 + f_c^2)`` at frequency ``f``.
+- Relative velocity ``v_rel = dx_rel/dt``: backward difference behind a first-order
+  low-pass at ``relative_velocity_bandwidth_hz`` (the travel's 1e-5 m quantisation
+  differentiated at 500 Hz is 5 mm/s of noise without it).
+- Lower-node velocity ``v_u = v_s - v_rel``.
+
+Both filters use the exact (matched) pole ``exp(-w dt)``, so they stay stable and
+meaningful for any step ``dt`` (missed periods, other rates), not only the nominal one.
+
+Accuracy at 500 Hz with the defaults (0.15 Hz, 80 Hz), 1..10 Hz, against the true
+signals (checked by tests/test_controller_core.py on synthetic sines):
+``v_s`` gain within 1.5 %, phase lead at most 9 degrees (8.5 at 1 Hz, 0.9 at 10 Hz);
+``v_rel`` gain within 1 %, phase lag at most 8 degrees (7.7 at 10 Hz). ``v_u`` carries
+both errors in absolute terms: ``|dV_u| <= 0.16 |V_s| + 0.14 |V_rel|`` (relative to a
+small ``v_u`` that can be large: groundhook inherits it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+#: Default corner of the leaky integrator [Hz] (bias 0.05 m/s^2 -> 0.053 m/s offset).
+DEFAULT_SPRUNG_VELOCITY_CORNER_HZ = 0.15
+#: Default bandwidth of the travel differentiator [Hz].
+DEFAULT_RELATIVE_VELOCITY_BANDWIDTH_HZ = 80.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorSample:
+    """One decoded sensor frame.
+
+    Attributes
+    ----------
+    a_s : float
+        Sprung mass acceleration [m/s^2].
+    x_rel : float
+        Suspension travel ``z_s - z_u`` [m], positive = extension.
+    motor_speed_rad_s : float or None
+        Motor shaft speed [rad/s] when known (ActuatorStatus), positive = extension.
+    sensor_fault : bool
+        The sender marked a reading bad (SensorFrame.SensorFault): never use it.
+    plant_step : int or None
+        PlantStep of the frame (lockstep pairs command k with sensor frame k).
+    """
+
+    a_s: float
+    x_rel: float
+    motor_speed_rad_s: float | None = None
+    sensor_fault: bool = False
+    plant_step: int | None = None
+
+    def is_finite(self) -> bool:
+        """Whether the readings the estimator uses are finite numbers."""
+        speed_ok = self.motor_speed_rad_s is None or math.isfinite(self.motor_speed_rad_s)
+        return math.isfinite(self.a_s) and math.isfinite(self.x_rel) and speed_ok
+
+
+@dataclasses.dataclass(frozen=True)
+class Estimate:
+    """Estimated state at one step (all SI).
+
+    Attributes
+    ----------
+    v_s : float
+        Sprung mass absolute velocity [m/s].
+    v_rel : float
+        Relative velocity ``v_s - v_u`` [m/s], positive = extension.
+    v_u : float
+        Lower-node (unsprung side) absolute velocity [m/s].
+    a_s : float
+        Sprung mass acceleration, as measured [m/s^2].
+    x_rel : float
+        Suspension travel, as measured [m].
+    """
+
+    v_s: float
+    v_rel: float
+    v_u: float
+    a_s: float
+    x_rel: float
+
+    def is_finite(self) -> bool:
+        """Whether every field is a finite number."""
+        return all(math.isfinite(v) for v in (self.v_s, self.v_rel, self.v_u, self.a_s, self.x_rel))
+
+
+_NAN_ESTIMATE = Estimate(math.nan, math.nan, math.nan, math.nan, math.nan)
+
+
+class Estimator:
+    """Velocities from acceleration and travel (see the module docstring).
+
+    Parameters
+    ----------
+    sprung_velocity_corner_hz : float
+        Corner of the leaky integrator of ``a_s`` [Hz] (0.1..0.3 is the useful band:
+        lower drifts longer on bias, higher leads more in phase near the 1 Hz body mode).
+    relative_velocity_bandwidth_hz : float
+        Low-pass bandwidth of the travel derivative [Hz].
+    motion_ratio_rad_per_m : float or None
+        Motor angle per travel (``i_g * k_theta``); needed to use the motor speed.
+    motor_speed_weight : float
+        Weight in [0, 1] of ``motor_speed / motion_ratio`` in ``v_rel`` when a sample
+        carries the motor speed (0: travel derivative only).
+
+    Raises
+    ------
+    ValueError
+        Non-positive or non-finite frequency, weight outside [0, 1], or a weight above
+        0 without a positive motion ratio.
+    """
+
+    def __init__(self, sprung_velocity_corner_hz: float = DEFAULT_SPRUNG_VELOCITY_CORNER_HZ,
+                 relative_velocity_bandwidth_hz: float = DEFAULT_RELATIVE_VELOCITY_BANDWIDTH_HZ, *,
+                 motion_ratio_rad_per_m: float | None = None, motor_speed_weight: float = 0.0) -> None:
+        for name, value in (("sprung_velocity_corner_hz", sprung_velocity_corner_hz),
+                            ("relative_velocity_bandwidth_hz", relative_velocity_bandwidth_hz)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} {value!r} must be a positive finite frequency in Hz")
+        if not 0.0 <= motor_speed_weight <= 1.0:
+            raise ValueError(f"motor_speed_weight {motor_speed_weight!r} must be in [0, 1]")
+        if motor_speed_weight > 0.0 and not (motion_ratio_rad_per_m and motion_ratio_rad_per_m > 0.0):
+            raise ValueError("motor_speed_weight > 0 needs a positive motion_ratio_rad_per_m")
+        self.sprung_velocity_corner_hz = float(sprung_velocity_corner_hz)
+        self.relative_velocity_bandwidth_hz = float(relative_velocity_bandwidth_hz)
+        self.motion_ratio_rad_per_m = motion_ratio_rad_per_m
+        self.motor_speed_weight = float(motor_speed_weight)
+        self._w_c = 2.0 * math.pi * self.sprung_velocity_corner_hz
+        self._w_d = 2.0 * math.pi * self.relative_velocity_bandwidth_hz
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the filter states; the next update starts from rest (v_s = v_rel = 0)."""
+        self._primed = False
+        self._v_s = 0.0
+        self._v_rel = 0.0
+        self._a_prev = 0.0
+        self._x_prev = 0.0
+        self._dt_cached = -1.0
+        self._leak = 1.0
+        self._smooth = 0.0
+
+    @property
+    def primed(self) -> bool:
+        """Whether a sample has been seen since the last reset."""
+        return self._primed
+
+    def update(self, sample: SensorSample, dt: float) -> Estimate:
+        """Advance the filters by one sample taken ``dt`` after the previous one.
+
+        Parameters
+        ----------
+        sample : SensorSample
+            The new readings.
+        dt : float
+            Time since the previous sample [s]; ignored on the first sample after a
+            reset (there is no previous one to differentiate against).
+
+        Returns
+        -------
+        Estimate
+            The state now. A non-finite reading or ``dt`` (NaN, inf, or ``dt <= 0``)
+            resets the filters and returns an estimate of NaN, so a bad value is never
+            integrated into the state and the caller's NaN path (PASSIVE) takes over.
+        """
+        if not sample.is_finite() or (self._primed and not (math.isfinite(dt) and dt > 0.0)):
+            self.reset()
+            return _NAN_ESTIMATE
+        a_s, x_rel = float(sample.a_s), float(sample.x_rel)
+        if not self._primed:
+            self._primed = True
+        else:
+            if dt != self._dt_cached:  # exp() only when the step changes (rarely)
+                self._dt_cached = dt
+                self._leak = math.exp(-self._w_c * dt)
+                self._smooth = 1.0 - math.exp(-self._w_d * dt)
+            # Trapezoid on the acceleration (no half-sample lag), then the leak.
+            self._v_s = self._leak * self._v_s + 0.5 * dt * (a_s + self._a_prev)
+            self._v_rel += self._smooth * ((x_rel - self._x_prev) / dt - self._v_rel)
+        self._a_prev, self._x_prev = a_s, x_rel
+        v_rel = self._v_rel
+        w = self.motor_speed_weight
+        if w > 0.0 and sample.motor_speed_rad_s is not None:
+            v_rel = (1.0 - w) * v_rel + w * sample.motor_speed_rad_s / self.motion_ratio_rad_per_m  # type: ignore[operator]
+        return Estimate(self._v_s, v_rel, self._v_s - v_rel, a_s, x_rel)

@@ -1,0 +1,387 @@
+"""The fixed-rate loop clock: absolute deadlines, skipped (never caught-up) periods, stats.
+
+Deadline ``k`` is ``t0 + k * period_s``, computed fresh every period, so neither sleep
+jitter nor the work done in a period accumulates into drift (the python-can
+``broadcastmanager`` idea: due time += period, never "sleep one period"). When the loop
+comes back too late for one or more deadlines, those periods are counted as missed and
+skipped: the next tick serves the latest deadline that has passed, so there is at most
+one tick (one command) per period and never a burst to catch up.
+
+Clock and sleep are injected (``time.monotonic``/``time.sleep`` by default), so tests
+drive the scheduler with a fake clock and never sleep in wall time (RELIABILITY.md,
+"Timing": function is asserted, figures are measured by benchmarks).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import dataclasses
+import gc
+import math
+import os
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+#: Consecutive overruns after which :attr:`LoopScheduler.overrun_tripped` is set.
+DEFAULT_OVERRUN_LIMIT = 5
+#: On-time ticks in a row that clear a tripped overrun flag (0: latched until reset()).
+DEFAULT_OVERRUN_RECOVERY_TICKS = 250
+#: Ticks kept for the window statistics (20 s at 500 Hz).
+DEFAULT_STATS_WINDOW = 10_000
+#: SCHED_FIFO priority requested by :func:`realtime_setup` (1..99; cyclictest uses 80-99,
+#: a daemon beside other real-time work should stay in the middle).
+DEFAULT_FIFO_PRIORITY = 50
+
+#: A deadline this close is reached: a sleep that keeps returning early by a fraction
+#: (signals, a coarse or fake clock) must not spin towards it forever [s].
+RELEASE_TOLERANCE_S = 1e-9
+
+# Linux values of <sys/mman.h> (ctypes has no header access).
+_MCL_CURRENT = 1
+_MCL_FUTURE = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class Tick:
+    """One period served by :meth:`LoopScheduler.wait_next`.
+
+    Attributes
+    ----------
+    index : int
+        Period index ``k`` since :meth:`LoopScheduler.start` (missed ones included).
+    deadline : float
+        ``t0 + index * period_s`` on the scheduler's clock [s].
+    now : float
+        Clock reading when the tick was released [s].
+    late_s : float
+        ``now - deadline`` [s]; in ``[-RELEASE_TOLERANCE_S, period_s)``.
+    missed : int
+        Periods skipped just before this one (their deadlines passed unserved).
+    overrun : bool
+        The previous step ran past this tick's first due deadline, or periods were missed.
+    """
+
+    index: int
+    deadline: float
+    now: float
+    late_s: float
+    missed: int
+    overrun: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class PeriodStatsSnapshot:
+    """Cyclictest-style figures at one moment.
+
+    The period error of a tick is its release time minus the first deadline that was due
+    (so a tick that skipped ``m`` periods counts ``late_s + m * period_s``: the size of
+    the overrun shows). ``min_s``/``avg_s``/``p99_s``/``max_s`` are over the last
+    ``window`` ticks (all 0.0 before the first tick); ``max_total_s`` since reset.
+
+    Attributes
+    ----------
+    ticks : int
+        Ticks released since reset.
+    overruns : int
+        Ticks flagged as overrun since reset.
+    missed : int
+        Periods skipped since reset.
+    window : int
+        Ticks the window figures are computed over.
+    min_s, avg_s, p99_s, max_s : float
+        Period error figures over the window [s].
+    max_total_s : float
+        Largest period error since reset [s].
+    """
+
+    ticks: int
+    overruns: int
+    missed: int
+    window: int
+    min_s: float
+    avg_s: float
+    p99_s: float
+    max_s: float
+    max_total_s: float
+
+
+class PeriodStats:
+    """Period error recorder over a bounded ring buffer (memory stays flat on long runs).
+
+    Parameters
+    ----------
+    window : int
+        Ticks kept for the window figures.
+
+    Raises
+    ------
+    ValueError
+        ``window`` below 1.
+    """
+
+    def __init__(self, window: int = DEFAULT_STATS_WINDOW) -> None:
+        if window < 1:
+            raise ValueError(f"stats window {window} must be >= 1")
+        self._ring = np.zeros(window, dtype=np.float64)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every recorded tick."""
+        self._next = 0
+        self._filled = 0
+        self.ticks = 0
+        self.overruns = 0
+        self.missed = 0
+        self.max_total_s = 0.0
+
+    def record(self, error_s: float, *, missed: int = 0, overrun: bool = False) -> None:
+        """Add one tick's period error [s], its skipped periods and overrun flag."""
+        self._ring[self._next] = error_s
+        self._next = (self._next + 1) % self._ring.size
+        self._filled = min(self._filled + 1, self._ring.size)
+        self.ticks += 1
+        self.missed += missed
+        self.overruns += bool(overrun)
+        if self.ticks == 1 or error_s > self.max_total_s:
+            self.max_total_s = error_s
+
+    def snapshot(self) -> PeriodStatsSnapshot:
+        """The figures now (O(window log window): call at heartbeat rate, not per tick)."""
+        if self._filled == 0:
+            return PeriodStatsSnapshot(self.ticks, self.overruns, self.missed, 0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        data = self._ring[: self._filled]
+        return PeriodStatsSnapshot(
+            ticks=self.ticks, overruns=self.overruns, missed=self.missed, window=self._filled,
+            min_s=float(data.min()), avg_s=float(data.mean()),
+            # Nearest rank (the ceil(0.99 n)-th smallest): an observed sample, as read off
+            # cyclictest's histogram; no interpolated figure that never happened.
+            p99_s=float(np.percentile(data, 99.0, method="inverted_cdf")),
+            max_s=float(data.max()), max_total_s=self.max_total_s)
+
+
+class LoopScheduler:
+    """Release one tick per period on absolute deadlines.
+
+    Parameters
+    ----------
+    period_s : float
+        Loop period [s] (2e-3 at the default 500 Hz).
+    clock : callable
+        Monotonic time source [s].
+    sleep : callable
+        Blocks for the given seconds (may return early: the scheduler re-checks).
+    overrun_limit : int
+        Consecutive overrun ticks that set :attr:`overrun_tripped`.
+    overrun_recovery_ticks : int
+        Consecutive on-time ticks that clear it again; 0 keeps it latched until
+        :meth:`reset`.
+    stats_window : int
+        Ticks kept for :attr:`stats` window figures.
+
+    Raises
+    ------
+    ValueError
+        Non-positive or non-finite period, ``overrun_limit`` below 1, negative
+        ``overrun_recovery_ticks``.
+    """
+
+    def __init__(self, period_s: float, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], object] = time.sleep, *,
+                 overrun_limit: int = DEFAULT_OVERRUN_LIMIT,
+                 overrun_recovery_ticks: int = DEFAULT_OVERRUN_RECOVERY_TICKS,
+                 stats_window: int = DEFAULT_STATS_WINDOW) -> None:
+        if not (math.isfinite(period_s) and period_s > 0.0):
+            raise ValueError(f"period_s {period_s!r} must be a positive finite number of seconds")
+        if overrun_limit < 1:
+            raise ValueError(f"overrun_limit {overrun_limit} must be >= 1")
+        if overrun_recovery_ticks < 0:
+            raise ValueError(f"overrun_recovery_ticks {overrun_recovery_ticks} must be >= 0")
+        self.period_s = float(period_s)
+        self.clock = clock
+        self.sleep = sleep
+        self.overrun_limit = overrun_limit
+        self.overrun_recovery_ticks = overrun_recovery_ticks
+        self.stats = PeriodStats(stats_window)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the start time, statistics and overrun state (next tick restarts at 0)."""
+        self.t0: float | None = None
+        self._next_index = 0
+        self.consecutive_overruns = 0
+        self._on_time_run = 0
+        self.overrun_tripped = False
+        self.stats.reset()
+
+    def start(self, t0: float | None = None) -> None:
+        """Anchor deadline 0 at ``t0`` (the clock's now when None)."""
+        self.t0 = self.clock() if t0 is None else float(t0)
+        self._next_index = 0
+
+    def deadline_of(self, index: int) -> float:
+        """Absolute deadline of period ``index`` [s].
+
+        Raises
+        ------
+        RuntimeError
+            The scheduler was not started.
+        """
+        if self.t0 is None:
+            raise RuntimeError("scheduler not started")
+        # Multiply, never accumulate: k * period has one rounding, a running sum has k.
+        return self.t0 + index * self.period_s
+
+    def wait_next(self) -> Tick:
+        """Block until the next due deadline and release its tick.
+
+        Starts the scheduler on first use (tick 0 is released at once). Periods whose
+        deadlines passed while the caller was busy are counted in ``missed`` and skipped.
+
+        Returns
+        -------
+        Tick
+            The period served now.
+        """
+        now = self.clock()
+        if self.t0 is None:
+            self.start(now)
+        index = self._next_index
+        deadline = self.deadline_of(index)
+        # Overrun = the previous step was still running when this deadline came: it ran
+        # past its period. Tick 0 has no previous step. (Oversleeping by the OS shows up
+        # as missed periods below.)
+        overrun = index > 0 and now > deadline
+        while deadline - now > RELEASE_TOLERANCE_S:
+            self.sleep(deadline - now)
+            now = self.clock()
+        due = math.floor((now - self.t0) / self.period_s)  # type: ignore[operator]
+        missed = max(0, due - index)
+        if missed and now < self.deadline_of(index + missed):
+            missed -= 1  # rounding in floor() put us a hair before that deadline
+        if missed:
+            overrun = True
+            index += missed
+            deadline = self.deadline_of(index)
+        self._next_index = index + 1
+        late_s = now - deadline
+        self.stats.record(late_s + missed * self.period_s, missed=missed, overrun=overrun)
+        self._update_overrun_policy(overrun)
+        return Tick(index, deadline, now, late_s, missed, overrun)
+
+    def _update_overrun_policy(self, overrun: bool) -> None:
+        if overrun:
+            self.consecutive_overruns += 1
+            self._on_time_run = 0
+            if self.consecutive_overruns >= self.overrun_limit:
+                self.overrun_tripped = True
+            return
+        self.consecutive_overruns = 0
+        self._on_time_run += 1
+        if (self.overrun_tripped and self.overrun_recovery_ticks
+                and self._on_time_run >= self.overrun_recovery_ticks):
+            self.overrun_tripped = False
+
+
+# --- optional real-time setup --------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class RealtimeItem:
+    """Outcome of one real-time measure: applied or not, and why."""
+
+    name: str
+    applied: bool
+    detail: str
+
+
+@dataclasses.dataclass(frozen=True)
+class RealtimeReport:
+    """What :func:`realtime_setup` did (for the log and the run report)."""
+
+    items: tuple[RealtimeItem, ...]
+
+    def lines(self) -> list[str]:
+        """One human-readable line per measure."""
+        return [f"{i.name}: {'applied' if i.applied else 'not applied'} ({i.detail})" for i in self.items]
+
+
+def _libc_mlockall(flags: int) -> int:
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+    if libc.mlockall(flags) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err))
+    return 0
+
+
+def _memlock_unlimited() -> bool:
+    try:
+        import resource
+        soft, _hard = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+        return soft == resource.RLIM_INFINITY
+    except (ImportError, OSError, AttributeError):
+        return False
+
+
+def realtime_setup(*, fifo_priority: int | None = DEFAULT_FIFO_PRIORITY, lock_memory: bool = True,
+                   freeze_gc: bool = True,
+                   sched_setscheduler: Callable[[int, int, object], object] | None = None,
+                   mlockall: Callable[[int], object] = _libc_mlockall,
+                   gc_freeze: Callable[[], object] = gc.freeze,
+                   memlock_unlimited: Callable[[], bool] = _memlock_unlimited,
+                   is_root: Callable[[], bool] = lambda: os.geteuid() == 0) -> RealtimeReport:
+    """Try SCHED_FIFO, mlockall and gc.freeze() for the calling process; never fail.
+
+    Each measure is attempted only where the platform offers it and reported either way;
+    a refusal (no CAP_SYS_NICE, RLIMIT_MEMLOCK, container) is a line in the report, not
+    an error: the controller is soft real-time and runs without them.
+
+    Parameters
+    ----------
+    fifo_priority : int or None
+        SCHED_FIFO priority (1..99); None skips the scheduler change.
+    lock_memory : bool
+        Try ``mlockall(MCL_CURRENT | MCL_FUTURE)``.
+    freeze_gc : bool
+        Call ``gc.freeze()`` (moves the startup heap out of the collector's sight, so
+        collections in the loop scan only what the loop allocates).
+    sched_setscheduler, mlockall, gc_freeze, memlock_unlimited, is_root : callable
+        The system calls, injectable so tests never change the test process.
+
+    Returns
+    -------
+    RealtimeReport
+        One item per measure.
+    """
+    items: list[RealtimeItem] = []
+    if fifo_priority is not None:
+        setter = sched_setscheduler or getattr(os, "sched_setscheduler", None)
+        policy = getattr(os, "SCHED_FIFO", None)
+        if setter is None or policy is None:
+            items.append(RealtimeItem("SCHED_FIFO", False, "not offered by this platform"))
+        else:
+            try:
+                setter(0, policy, os.sched_param(fifo_priority))
+                items.append(RealtimeItem("SCHED_FIFO", True, f"priority {fifo_priority}"))
+            except (OSError, ValueError, AttributeError) as exc:
+                items.append(RealtimeItem("SCHED_FIFO", False, str(exc)))
+    if lock_memory:
+        # With a finite RLIMIT_MEMLOCK a successful MCL_FUTURE makes every later
+        # allocation past the limit fail (MemoryError mid-run): only lock when the
+        # limit cannot bite.
+        if not (is_root() or memlock_unlimited()):
+            items.append(RealtimeItem("mlockall", False, "RLIMIT_MEMLOCK is finite and not root: skipped"))
+        else:
+            try:
+                mlockall(_MCL_CURRENT | _MCL_FUTURE)
+                items.append(RealtimeItem("mlockall", True, "MCL_CURRENT | MCL_FUTURE"))
+            except (OSError, AttributeError, TypeError) as exc:
+                items.append(RealtimeItem("mlockall", False, str(exc)))
+    if freeze_gc:
+        try:
+            gc_freeze()
+            items.append(RealtimeItem("gc.freeze", True, "startup objects frozen"))
+        except (AttributeError, RuntimeError) as exc:
+            items.append(RealtimeItem("gc.freeze", False, str(exc)))
+    return RealtimeReport(tuple(items))

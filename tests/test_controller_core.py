@@ -1,0 +1,480 @@
+"""Controller logic without a bus: estimator, laws, mode manager, control core, config.
+
+Deterministic and fast: synthetic signals, no clock, no sleeps.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from controller import laws
+from controller.config import ControllerConfig, ModeConfig, default_config_path, load_config
+from controller.core import CommandOut, ControlCore, ControllerState, Fault, StepInputs, run_offline
+from controller.damping import ActuatorModel, load_actuator_model
+from controller.estimator import Estimate, Estimator, SensorSample
+from controller.modes import ALLOWED_EDGES, ActuatorStatus, Mode, ModeManager, edge_allowed
+from controller.scheduler import PeriodStats
+from protocols.can_codec import ActuatorFaultBits, Codec
+from protocols.errors import ConfigError
+
+DT_S = 0.002
+
+
+@pytest.fixture(scope="module")
+def model() -> ActuatorModel:
+    return load_actuator_model()
+
+
+def make_core(model: ActuatorModel, **overrides: object) -> ControlCore:
+    return ControlCore(ControllerConfig(**overrides), model)  # type: ignore[arg-type]
+
+
+def body_sample(k: int, freq_hz: float = 1.5) -> SensorSample:
+    """A body bouncing at ``freq_hz`` with the wheel lagging behind."""
+    w = 2 * math.pi * freq_hz
+    t = k * DT_S
+    return SensorSample(a_s=-0.02 * w * w * math.sin(w * t), x_rel=0.02 * math.sin(w * t) - 0.01 * math.sin(w * t - 1.0),
+                        plant_step=k & 0xFFFF)
+
+
+# --- estimator -------------------------------------------------------------------------
+
+def _phasor(t: np.ndarray, y: np.ndarray, w: float) -> complex:
+    m = np.column_stack([np.sin(w * t), np.cos(w * t)])
+    s, c = np.linalg.lstsq(m, y, rcond=None)[0]
+    return complex(s, c)
+
+
+@pytest.mark.parametrize("freq_hz", [1.0, 2.0, 5.0, 10.0])
+def test_estimator_sine_gain_and_phase(freq_hz: float) -> None:
+    w = 2 * math.pi * freq_hz
+    t = np.arange(0.0, 14.0, DT_S)
+    z_s, z_u = 0.01 * np.sin(w * t), 0.004 * np.sin(w * t + 1.0)
+    v_s, v_u = 0.01 * w * np.cos(w * t), 0.004 * w * np.cos(w * t + 1.0)
+    est = Estimator()
+    out = np.array([[e.v_s, e.v_rel, e.v_u] for e in
+                    (est.update(SensorSample(-w * w * zs, zs - zu), DT_S) for zs, zu in zip(z_s, z_u))])
+    settled = t > 10.0  # the 0.15 Hz leak's start transient (tau ~ 1.1 s) has died out
+    phasors = {name: (_phasor(t[settled], out[settled, i], w), _phasor(t[settled], true[settled], w))
+               for i, (name, true) in enumerate((("v_s", v_s), ("v_rel", v_s - v_u), ("v_u", v_u)))}
+    ratio = {name: got / true for name, (got, true) in phasors.items()}
+    # Stated bounds (estimator docstring): v_s within 1.5 %, lead <= 9 deg; v_rel within
+    # 1 %, lag <= 8 deg.
+    assert abs(abs(ratio["v_s"]) - 1) < 0.015
+    assert 0.0 <= math.degrees(np.angle(ratio["v_s"])) <= 9.0
+    assert abs(abs(ratio["v_rel"]) - 1) < 0.01
+    assert -8.0 <= math.degrees(np.angle(ratio["v_rel"])) <= 0.0
+    # Closed-form oracle of the leak: gain f / sqrt(f^2 + fc^2), lead atan(fc / f).
+    fc = est.sprung_velocity_corner_hz
+    assert abs(ratio["v_s"]) == pytest.approx(freq_hz / math.hypot(freq_hz, fc), abs=2e-3)
+    assert math.degrees(np.angle(ratio["v_s"])) == pytest.approx(math.degrees(math.atan(fc / freq_hz)), abs=0.1)
+    # v_u = v_s - v_rel carries both errors in absolute terms (relative to a small v_u
+    # they can be large): |dV_u| <= 0.16 |V_s| + 0.14 |V_rel| (docstring).
+    err_u = abs(phasors["v_u"][0] - phasors["v_u"][1])
+    assert err_u <= 0.16 * abs(phasors["v_s"][1]) + 0.14 * abs(phasors["v_rel"][1])
+
+
+def test_estimator_leak_bounds_accelerometer_bias() -> None:
+    est = Estimator()
+    bias = 0.05
+    for _ in range(int(20.0 / DT_S)):
+        e = est.update(SensorSample(bias, 0.0), DT_S)
+    assert e.v_s == pytest.approx(bias / (2 * math.pi * est.sprung_velocity_corner_hz), rel=0.01)
+    assert e.v_u == e.v_s - e.v_rel
+
+
+def test_estimator_nan_resets_and_returns_nan() -> None:
+    est = Estimator()
+    for k in range(10):
+        est.update(body_sample(k), DT_S)
+    assert not est.update(SensorSample(math.nan, 0.0), DT_S).is_finite()
+    assert not est.primed
+    first = est.update(SensorSample(1.0, 0.01), DT_S)
+    assert (first.v_s, first.v_rel) == (0.0, 0.0)  # restarted from rest, nothing poisoned
+    assert not est.update(SensorSample(1.0, 0.01), 0.0).is_finite()  # dt <= 0 is as bad
+
+
+def test_estimator_motor_speed_blend_and_validation() -> None:
+    est = Estimator(motion_ratio_rad_per_m=100.0, motor_speed_weight=1.0)
+    est.update(SensorSample(0.0, 0.0), DT_S)
+    assert est.update(SensorSample(0.0, 0.0, motor_speed_rad_s=50.0), DT_S).v_rel == pytest.approx(0.5)
+    with pytest.raises(ValueError):
+        Estimator(motor_speed_weight=0.5)
+    with pytest.raises(ValueError):
+        Estimator(sprung_velocity_corner_hz=0.0)
+
+
+# --- laws ----------------------------------------------------------------------------------
+
+C_MIN, C_MAX = 500.0, 40_000.0
+
+
+def est(v_s: float = 0.0, v_rel: float = 0.0, v_u: float | None = None, a_s: float = 0.0) -> Estimate:
+    return Estimate(v_s, v_rel, v_s - v_rel if v_u is None else v_u, a_s, 0.0)
+
+
+def bounded_law(name: str, **params: float) -> laws.Law:
+    return laws.make_law(name, params, c_range=(C_MIN, C_MAX))
+
+
+@pytest.mark.parametrize(("v_s", "v_rel", "expected"), [
+    (0.2, 0.1, C_MAX), (-0.2, -0.1, C_MAX), (0.2, -0.1, C_MIN), (-0.2, 0.1, C_MIN), (0.0, 0.1, C_MIN)])
+def test_skyhook_onoff_sign_cases(v_s: float, v_rel: float, expected: float) -> None:
+    assert bounded_law("skyhook_onoff").target_damping(est(v_s, v_rel)) == expected
+
+
+@pytest.mark.parametrize(("a_s", "v_rel", "expected"), [
+    (3.0, 0.1, C_MAX), (-3.0, -0.1, C_MAX), (3.0, -0.1, C_MIN), (-3.0, 0.1, C_MIN)])
+def test_add_sign_cases(a_s: float, v_rel: float, expected: float) -> None:
+    assert bounded_law("add").target_damping(est(0.0, v_rel, a_s=a_s)) == expected
+
+
+def test_skyhook_continuous_ratio_clipping_and_guard() -> None:
+    law = bounded_law("skyhook", c_sky=10_000.0, v_guard_m_s=0.01)
+    assert law.target_damping(est(0.1, 0.2)) == pytest.approx(5_000.0)   # c_sky * v_s / v_rel
+    assert law.target_damping(est(0.1, 0.01)) == C_MAX                   # 100 kN*s/m clipped
+    assert law.target_damping(est(0.001, 0.5)) == C_MIN                  # 20 N*s/m clipped up
+    assert law.target_damping(est(-0.1, 0.2)) == C_MIN                   # force would push: off
+    # Guard: |v_rel| below v_guard divides by v_guard, not by ~0.
+    assert law.target_damping(est(0.002, 1e-9)) == pytest.approx(10_000.0 * 0.002 / 0.01)
+
+
+def test_groundhook_sign_cases_and_ratio() -> None:
+    law = bounded_law("groundhook", c_ground=10_000.0)
+    # Force on the wheel is +c*v_rel: it damps v_u when v_u and v_rel have opposite signs.
+    assert law.target_damping(est(0.0, 0.2, v_u=-0.1)) == pytest.approx(5_000.0)
+    assert law.target_damping(est(0.0, -0.2, v_u=0.1)) == pytest.approx(5_000.0)
+    assert law.target_damping(est(0.0, 0.2, v_u=0.1)) == C_MIN
+
+
+def test_hybrid_blends_at_force_level() -> None:
+    e = est(0.1, 0.2, v_u=-0.3)
+    sky = bounded_law("skyhook", c_sky=8_000.0)
+    ground = bounded_law("groundhook", c_ground=6_000.0)
+    for alpha, ref in ((1.0, sky), (0.0, ground)):
+        assert bounded_law("hybrid", alpha=alpha, c_sky=8_000.0, c_ground=6_000.0).target_damping(e) == \
+            ref.target_damping(e)
+    mid = bounded_law("hybrid", alpha=0.5, c_sky=8_000.0, c_ground=6_000.0).target_damping(e)
+    assert mid == pytest.approx((0.5 * 8_000.0 * 0.1 + 0.5 * 6_000.0 * 0.3) / 0.2)
+
+
+def test_fixed_law_ignores_state_and_range() -> None:
+    law = laws.make_law("fixed", {"c": 9_000.0}, c_range=(C_MIN, C_MAX))
+    assert law.target_damping(est(1.0, -1.0)) == 9_000.0 and law.bounds() == (9_000.0, 9_000.0)
+
+
+def test_make_law_errors_name_allowed_values() -> None:
+    with pytest.raises(ConfigError, match="allowed: fixed, skyhook_onoff, skyhook, groundhook, hybrid, add"):
+        laws.make_law("pid")
+    with pytest.raises(ConfigError, match=r"laws\.skyhook\.gain: unknown key; allowed: c_max, c_min, c_sky"):
+        laws.make_law("skyhook", {"gain": 1.0}, prefix="laws.skyhook")
+    with pytest.raises(ConfigError, match="c_min 5000 exceeds c_max 100"):
+        laws.make_law("add", {"c_min": 5_000.0, "c_max": 100.0})
+    with pytest.raises(ConfigError, match="no actuator range"):
+        laws.make_law("add")
+    with pytest.raises(ConfigError, match="out of range"):
+        laws.make_law("hybrid", {"alpha": 1.5}, c_range=(C_MIN, C_MAX))
+
+
+ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(name=st.sampled_from(laws.LAW_NAMES), v_s=ANY_FLOAT, v_rel=ANY_FLOAT, v_u=ANY_FLOAT, a_s=ANY_FLOAT)
+def test_laws_always_finite_and_within_bounds(name: str, v_s: float, v_rel: float, v_u: float, a_s: float) -> None:
+    law = laws.make_law(name, c_range=(C_MIN, C_MAX))
+    lo, hi = law.bounds()
+    e = Estimate(v_s, v_rel, v_u, a_s, 0.0)
+    c = law.target_damping(e)
+    assert math.isfinite(c) and lo <= c <= hi
+    if not e.is_finite():
+        assert c == hi  # the documented safe value
+
+
+# --- mode manager --------------------------------------------------------------------------
+
+def status(soc: float = 0.5, mode: Mode = Mode.ENERGY, faults: int = 0) -> ActuatorStatus:
+    return ActuatorStatus(mode=mode, soc=soc, fault_bits=faults)
+
+
+@pytest.fixture
+def manager(model: ActuatorModel) -> ModeManager:
+    return ModeManager(ModeConfig(), model)
+
+
+def test_mode_values_are_the_dbc_value_table() -> None:
+    assert [(m.name, int(m)) for m in Mode] == [("PASSIVE", 0), ("ENERGY", 1), ("REGEN", 2), ("OPEN", 3)]
+
+
+def test_allowed_edges_agree_with_the_firmware() -> None:
+    from firmware_sim.actuator import modes as fw  # tests may; the controller never does
+    assert {(int(a), int(b)) for a, b in ALLOWED_EDGES} == {(int(a), int(b)) for a, b in fw.ALLOWED_EDGES}
+    assert edge_allowed(Mode.OPEN, Mode.PASSIVE) and not edge_allowed(Mode.OPEN, Mode.ENERGY)
+    assert not edge_allowed(Mode.ENERGY, 7)
+
+
+def test_regen_when_storage_can_take_it_and_target_in_range(manager: ModeManager, model: ActuatorModel) -> None:
+    lo, hi = model.damping_range(Mode.REGEN).min_n_s_per_m, model.damping_range(Mode.REGEN).max_n_s_per_m
+    target = 0.5 * (lo + hi)
+    d = manager.decide(target, fault_active=False, status=status(0.5))
+    assert d.mode is Mode.REGEN and 0.0 < d.duty < 1.0
+    assert float(model.damping_n_s_per_m(d.duty, Mode.REGEN)) == pytest.approx(target, rel=1e-9)
+    for outside in (0.5 * lo, 1.1 * hi):  # beyond the converter's range: ENERGY does it
+        assert manager.decide(outside, fault_active=False, status=status(0.5)).mode is Mode.ENERGY
+
+
+def test_energy_duty_inverts_the_model(manager: ModeManager, model: ActuatorModel) -> None:
+    d = manager.decide(20_000.0, fault_active=False, status=None)  # no status: SOC unknown, no REGEN
+    assert d.mode is Mode.ENERGY and d.clamped == 0
+    assert float(model.damping_n_s_per_m(d.duty, Mode.ENERGY)) == pytest.approx(20_000.0, rel=1e-9)
+    top = manager.decide(1e6, fault_active=False, status=None)
+    assert (top.duty, top.clamped) == (1.0, 1)
+
+
+def test_regen_soc_hysteresis(manager: ModeManager, model: ActuatorModel) -> None:
+    target = model.damping_range(Mode.REGEN).min_n_s_per_m * 2
+    modes = [manager.decide(target, fault_active=False, status=status(soc)).mode
+             for soc in (0.5, 0.96, 0.92, 0.89, 0.93, 0.95)]
+    assert modes == [Mode.REGEN, Mode.ENERGY, Mode.ENERGY, Mode.REGEN, Mode.REGEN, Mode.ENERGY]
+
+
+def test_no_regen_on_fault_full_storage_or_config(model: ActuatorModel) -> None:
+    target = model.damping_range(Mode.REGEN).min_n_s_per_m * 2
+    m = ModeManager(ModeConfig(), model)
+    assert m.decide(target, fault_active=True, status=status(0.1)) .mode is Mode.PASSIVE
+    full = status(0.1, faults=ActuatorFaultBits.STORAGE_FULL)
+    assert m.decide(target, fault_active=False, status=full).mode is Mode.ENERGY
+    off = ModeManager(ModeConfig(allow_regen=False), model)
+    assert off.decide(target, fault_active=False, status=status(0.1)).mode is Mode.ENERGY
+    assert m.decide(math.nan, fault_active=False, status=status(0.1)).mode is Mode.PASSIVE
+
+
+def test_disallowed_edge_routes_via_passive(manager: ModeManager) -> None:
+    target = 45_000.0  # above the converter's range: ENERGY is wanted
+    first = manager.decide(target, fault_active=False, status=status(mode=Mode.OPEN))
+    assert (first.mode, first.desired, first.duty) == (Mode.PASSIVE, Mode.ENERGY, 0.0)
+    assert manager.decide(target, fault_active=False, status=status(mode=Mode.PASSIVE)).mode is Mode.ENERGY
+
+
+# --- control core --------------------------------------------------------------------------
+
+def run_valid(core: ControlCore, n: int, start: int = 0, **extra: object) -> list[CommandOut]:
+    return [core.step(StepInputs(body_sample(k), **extra), k * core.period_s)  # type: ignore[arg-type]
+            for k in range(start, start + n)]
+
+
+def test_core_warms_up_in_passive_then_runs(model: ActuatorModel) -> None:
+    core = make_core(model, warmup_periods=25)
+    out = run_offline(core, [body_sample(k) for k in range(200)])
+    assert all(o.state is ControllerState.INIT and o.mode is Mode.PASSIVE for o in out[:25])
+    assert all(o.state is ControllerState.RUN and o.mode is Mode.ENERGY for o in out[25:])
+    assert {o.duty for o in out[25:]} != {out[25].duty}  # the law is acting
+    assert out[42].plant_step == 42 and not out[42].faults
+    core.reset()
+    again = run_offline(core, [body_sample(k) for k in range(200)])
+    assert again == out  # deterministic: the lockstep and the offline run may be compared
+
+
+def test_sensor_missing_faults_in_the_timeout_period_and_recovers(model: ActuatorModel) -> None:
+    core = make_core(model, warmup_periods=0, sensor_timeout_periods=5)
+    run_valid(core, 10)
+    stale = StepInputs(body_sample(9), sensor_new=False)
+    out = [core.step(stale, k * core.period_s) for k in range(10, 16)]
+    # Periods 10..13 (1..4 without a frame) hold; the 5th without one faults.
+    assert [bool(o.faults & Fault.SENSOR_TIMEOUT) for o in out] == [False] * 4 + [True] * 2
+    assert out[4].mode is Mode.PASSIVE and out[4].duty == 0.0 and out[4].state is ControllerState.FAULT
+    back = run_valid(core, 3, start=16)
+    assert back[0].faults == Fault(0) and back[-1].state is ControllerState.RUN
+
+
+def test_no_sensor_from_start_faults_after_timeout(model: ActuatorModel) -> None:
+    core = make_core(model)
+    out = [core.step(StepInputs(None), k * core.period_s) for k in range(6)]
+    assert [o.state for o in out[:5]] == [ControllerState.INIT] * 5
+    assert out[5].faults == Fault.SENSOR_TIMEOUT and out[5].mode is Mode.PASSIVE
+
+
+def test_sensor_invalid_after_valid_is_immediate(model: ActuatorModel) -> None:
+    core = make_core(model, warmup_periods=3)
+    run_valid(core, 10)
+    out = core.step(StepInputs(body_sample(10), sensor_valid=False), 10 * core.period_s)
+    assert out.faults == Fault.SENSOR_INVALID and out.mode is Mode.PASSIVE
+    # Back to VALID: estimator restarted, PASSIVE (not INIT) while it warms up again.
+    back = run_valid(core, 5, start=11)
+    assert [o.state for o in back] == [ControllerState.PASSIVE] * 3 + [ControllerState.RUN] * 2
+
+
+def test_sensor_init_state_is_not_a_fault_before_timeout(model: ActuatorModel) -> None:
+    core = make_core(model)
+    out = [core.step(StepInputs(body_sample(k), sensor_valid=False), k * core.period_s) for k in range(4)]
+    assert all(o.faults == Fault(0) and o.state is ControllerState.INIT for o in out)
+
+
+@pytest.mark.parametrize("bad", [SensorSample(math.nan, 0.0), SensorSample(0.0, math.inf),
+                                 SensorSample(1.0, 0.01, sensor_fault=True)])
+def test_bad_sample_is_sensor_invalid(model: ActuatorModel, bad: SensorSample) -> None:
+    core = make_core(model, warmup_periods=0)
+    run_valid(core, 5)
+    out = core.step(StepInputs(bad), 5 * core.period_s)
+    assert out.faults == Fault.SENSOR_INVALID and (out.mode, out.duty) == (Mode.PASSIVE, 0.0)
+
+
+def test_overrun_flag_is_passive_in_the_same_period(model: ActuatorModel) -> None:
+    core = make_core(model, warmup_periods=0)
+    run_valid(core, 5)
+    assert core.step(StepInputs(body_sample(5), overrun=True), 5 * core.period_s).faults == Fault.OVERRUNS
+    assert run_valid(core, 1, start=6)[0].state is ControllerState.RUN
+
+
+def test_bus_error_degrades_within_one_period_and_is_held(model: ActuatorModel) -> None:
+    core = make_core(model, warmup_periods=0, bus_error_hold_periods=3)
+    run_valid(core, 5)
+    out = [core.step(StepInputs(body_sample(5), bus_error=True), 5 * core.period_s)] + run_valid(core, 4, start=6)
+    assert [bool(o.faults & Fault.BUS_ERROR) for o in out] == [True, True, True, False, False]
+    assert out[0].mode is Mode.PASSIVE and out[-1].state is ControllerState.RUN
+
+
+def test_actuator_faults(model: ActuatorModel) -> None:
+    core = make_core(model, warmup_periods=0)
+    run_valid(core, 3)
+    hot = status(faults=ActuatorFaultBits.OVER_CURRENT)
+    assert core.step(StepInputs(body_sample(3), actuator=hot), 3 * core.period_s).faults == \
+        Fault.ACTUATOR_STATUS_INVALID
+    stale = StepInputs(body_sample(4), actuator=status(), actuator_age_s=1.0)
+    assert core.step(stale, 4 * core.period_s).faults == Fault.ACTUATOR_STATUS_INVALID
+    invalid = StepInputs(body_sample(5), actuator=status(), actuator_valid=False)
+    assert core.step(invalid, 5 * core.period_s).mode is Mode.PASSIVE
+    full = status(faults=ActuatorFaultBits.STORAGE_FULL | ActuatorFaultBits.COMMAND_TIMEOUT_LATCHED)
+    assert core.step(StepInputs(body_sample(6), actuator=full), 6 * core.period_s).faults == Fault(0)
+
+
+def test_extra_faults_and_stop(model: ActuatorModel) -> None:
+    core = make_core(model, warmup_periods=0)
+    run_valid(core, 3)
+    cfg = core.step(StepInputs(body_sample(3), extra_faults=Fault.CONFIG_ERROR), 3 * core.period_s)
+    assert cfg.faults == Fault.CONFIG_ERROR and cfg.mode is Mode.PASSIVE
+    core.stop()
+    out = run_valid(core, 2, start=4)
+    assert all(o.state is ControllerState.STOPPING and o.mode is Mode.PASSIVE for o in out)
+
+
+def test_regen_in_the_loop_with_a_status(model: ActuatorModel) -> None:
+    core = make_core(model, warmup_periods=0, law="fixed")
+    out = run_valid(core, 5, actuator=status(0.3))
+    assert all(o.mode is Mode.REGEN for o in out)  # 12 kN*s/m is inside the converter's range
+    assert out[-1].target_damping == pytest.approx(12_000.0, rel=1e-9)
+
+
+SAMPLES = st.one_of(st.none(), st.builds(SensorSample, ANY_FLOAT, ANY_FLOAT, st.one_of(st.none(), ANY_FLOAT),
+                                         st.booleans()))
+STATUSES = st.one_of(st.none(), st.builds(ActuatorStatus, st.integers(-2, 5), ANY_FLOAT, st.integers(0, 63)))
+INPUTS = st.builds(StepInputs, SAMPLES, st.booleans(), ANY_FLOAT, st.booleans(), STATUSES, st.booleans(),
+                   ANY_FLOAT, st.booleans(), st.booleans())
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(steps=st.lists(INPUTS, min_size=1, max_size=40))
+def test_core_commands_are_always_safe(model: ActuatorModel, steps: list[StepInputs]) -> None:
+    core = make_core(model, warmup_periods=0)
+    run_valid(core, 3)
+    for k, inputs in enumerate(steps, start=3):
+        out = core.step(inputs, k * core.period_s)
+        assert 0.0 <= out.duty <= 1.0 and math.isfinite(out.target_damping)
+        assert 0.0 <= out.target_damping <= laws.C_LIMIT_N_S_PER_M
+        assert out.mode in (Mode.PASSIVE, Mode.ENERGY, Mode.REGEN)
+        if out.faults:
+            assert (out.mode, out.duty) == (Mode.PASSIVE, 0.0)  # never REGEN with a fault
+
+
+def test_heartbeat_encodes_through_the_dbc(model: ActuatorModel) -> None:
+    core = make_core(model, warmup_periods=0)
+    run_valid(core, 3)
+    stats = PeriodStats(window=10)
+    for v in (10e-6, 20e-6, 0.5):  # 0.5 s saturates the 16-bit microsecond signal
+        stats.record(v, overrun=True)
+    hb = core.heartbeat(stats.snapshot())
+    assert (hb.state, hb.period_error_p99_us, hb.period_error_max_us, hb.overruns, hb.fault_bits) == \
+        (ControllerState.RUN, 65535, 65535, 3, 0)
+    assert core.heartbeat().period_error_max_us == 0  # lockstep: no loop statistics
+    Codec().encode("ControllerHeartbeat", hb.signals())  # names and ranges are the DBC's
+
+
+# --- config --------------------------------------------------------------------------------
+
+def test_default_toml_equals_dataclass_defaults() -> None:
+    assert load_config(default_config_path(), environ={}) == ControllerConfig()
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "ctl.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize(("text", "key", "line", "fragment"), [
+    ("rate_hz = 500.0\nrate_hzz = 1\n", "rate_hzz", 2, "unknown key"),
+    ('rate_hz = "fast"\n', "rate_hz", 1, "expected a number"),
+    ("rate_hz = 5000.0\n", "rate_hz", 1, "allowed: [50.0, 2000.0] Hz"),
+    ('law = "pid"\n', "law", 1, "allowed: fixed, skyhook_onoff"),
+    ('clock = "wall"\n', "clock", 1, "allowed: realtime, lockstep"),
+    ("[laws.skyhook]\nc_min = 5.0\n[laws.add]\nc_min = 9000.0\nc_max = 10.0\n", "laws.add.c_min", 4, "exceeds"),
+    ("[laws.hybrid]\nalpha = 1.0\nbeta = 2\n", "laws.hybrid.beta", 3, "unknown key"),
+    ("[laws.pid]\nkp = 1.0\n", "laws.pid", 1, "unknown law table"),
+    ("[modes]\nregen_soc_high = 0.5\nregen_soc_low = 0.6\n", "modes.regen_soc_low", 3, "hysteresis"),
+    ("rate_hz = 100.0\n[estimator]\nrelative_velocity_bandwidth_hz = 80.0\n",
+     "estimator.relative_velocity_bandwidth_hz", 3, "Nyquist"),
+    ("sensor_timeout_periods = 2.5\n", "sensor_timeout_periods", 1, "expected an integer"),
+])
+def test_bad_config_file_is_one_line_naming_file_and_key(tmp_path: Path, text: str, key: str, line: int,
+                                                         fragment: str) -> None:
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path, environ={})
+    msg = str(info.value)
+    assert "\n" not in msg and f"{path}:{line}: {key}: " in msg and fragment in msg, msg
+
+
+def test_missing_config_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="file not found"):
+        load_config(tmp_path / "nope.toml", environ={})
+
+
+def test_precedence_flags_over_env_over_file(tmp_path: Path) -> None:
+    path = write(tmp_path, 'rate_hz = 1000.0\nlaw = "add"\n[modes]\nallow_regen = true\n')
+    env = {"SBDS_CONTROLLER_RATE_HZ": "800", "SBDS_CONTROLLER_MODES__ALLOW_REGEN": "false"}
+    cfg = load_config(path, environ=env, flags={"rate_hz": 600.0, "law": None})
+    assert (cfg.rate_hz, cfg.law, cfg.modes.allow_regen) == (600.0, "add", False)
+    assert load_config(path, environ=env).rate_hz == 800.0
+    assert load_config(path, environ={}).rate_hz == 1000.0
+    assert load_config(None, environ={"SBDS_CONTROLLER_CONFIG": str(path)}).law == "add"
+
+
+def test_env_and_flag_errors_name_their_source() -> None:
+    with pytest.raises(ConfigError, match="SBDS_CONTROLLER_RATE: unknown variable.*allowed: rate_hz"):
+        load_config(None, environ={"SBDS_CONTROLLER_RATE": "1"})
+    with pytest.raises(ConfigError, match="SBDS_CONTROLLER_OVERRUN_LIMIT: 'five'"):
+        load_config(None, environ={"SBDS_CONTROLLER_OVERRUN_LIMIT": "five"})
+    with pytest.raises(ConfigError, match=r"^environment: rate_hz: 10000.0 Hz is out of range"):
+        load_config(None, environ={"SBDS_CONTROLLER_RATE_HZ": "10000"})
+    with pytest.raises(ConfigError, match=r"^command line: laws\.skyhook\.c_sky: "):
+        load_config(None, environ={}, flags={"laws.skyhook.c_sky": -1.0})
+    with pytest.raises(ConfigError, match="command line: modes.speed: unknown key"):
+        load_config(None, environ={}, flags={"modes.speed": 1})
+
+
+def test_relative_actuator_model_is_next_to_the_config(tmp_path: Path) -> None:
+    cfg = load_config(write(tmp_path, 'actuator_model = "act.toml"\n'), environ={})
+    assert cfg.actuator_model_path() == tmp_path / "act.toml"
+    assert ControllerConfig().actuator_model_path().name == "actuator_model.toml"
+
+
+def test_law_bounds_outside_actuator_range_rejected(model: ActuatorModel) -> None:
+    cfg = load_config(None, environ={}, flags={"laws.skyhook.c_min": 90_000.0})
+    with pytest.raises(ConfigError, match=r"laws\.skyhook\.c_min: .*actuator range"):
+        ControlCore(cfg, model)
