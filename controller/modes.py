@@ -5,9 +5,8 @@ REGEN=2, OPEN=3), re-exported here so controller code has one name for it.
 
 The controller only requests; the firmware applies a request only along an allowed edge
 and only when no fault forbids it. The manager knows the same edge table
-(:data:`ALLOWED_EDGES`, the contract of ``firmware_sim/actuator/modes.py``, which the
-controller must not import; a test checks the two agree) so it never asks for an edge the
-firmware would refuse: it routes through PASSIVE instead.
+(:data:`ALLOWED_EDGES`, the contract in ``protocols.can_codec`` that the firmware applies)
+so it never asks for an edge the firmware would refuse: it routes through PASSIVE instead.
 
 Per step, for a target damping ``c`` [N*s/m] (:meth:`ModeManager.decide`):
 
@@ -28,7 +27,7 @@ import dataclasses
 import math
 from typing import TYPE_CHECKING
 
-from protocols.can_codec import ActuatorFaultBits, Mode
+from protocols.can_codec import ALLOWED_EDGES, ActuatorFaultBits, Mode
 
 from controller.config import ModeConfig
 
@@ -38,15 +37,7 @@ if TYPE_CHECKING:  # the damping module is another concern's; only its API is us
 __all__ = ["ALLOWED_EDGES", "ActuatorStatus", "Mode", "ModeDecision", "ModeManager", "edge_allowed"]
 
 
-def _both_ways(a: Mode, b: Mode) -> set[tuple[Mode, Mode]]:
-    return {(a, b), (b, a)}
 
-
-#: Transitions between distinct modes the firmware applies (staying is always allowed):
-#: PASSIVE <-> ENERGY, REGEN, OPEN; ENERGY <-> REGEN; anything -> PASSIVE.
-ALLOWED_EDGES: frozenset[tuple[Mode, Mode]] = frozenset(
-    _both_ways(Mode.PASSIVE, Mode.ENERGY) | _both_ways(Mode.PASSIVE, Mode.REGEN)
-    | _both_ways(Mode.PASSIVE, Mode.OPEN) | _both_ways(Mode.ENERGY, Mode.REGEN))
 
 #: Actuator fault bits that are faults for the controller too (-> PASSIVE). Not in it:
 #: STORAGE_FULL (only forbids REGEN), COMMAND_TIMEOUT_LATCHED (the actuator's reaction to

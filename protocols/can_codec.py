@@ -74,6 +74,15 @@ class Mode(enum.IntEnum):
     OPEN = 3     # all switches open (c0 only)
 
 
+#: The mode-transition contract both sides share: transitions between distinct modes the
+#: firmware applies (staying is always allowed). PASSIVE <-> ENERGY, REGEN, OPEN;
+#: ENERGY <-> REGEN; anything -> PASSIVE; OPEN only via PASSIVE. The controller plans
+#: along these edges, the firmware refuses any other.
+ALLOWED_EDGES: frozenset[tuple[Mode, Mode]] = frozenset(
+    {(a, b) for x, y in ((Mode.PASSIVE, Mode.ENERGY), (Mode.PASSIVE, Mode.REGEN), (Mode.PASSIVE, Mode.OPEN),
+                         (Mode.ENERGY, Mode.REGEN)) for a, b in ((x, y), (y, x))})
+
+
 class ControllerState(enum.IntEnum):
     """Controller daemon state (value table of ControllerHeartbeat.State)."""
 

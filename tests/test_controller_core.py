@@ -214,7 +214,9 @@ def test_mode_values_are_the_dbc_value_table() -> None:
 
 def test_allowed_edges_agree_with_the_firmware() -> None:
     from firmware_sim.actuator import modes as fw  # tests may; the controller never does
-    assert {(int(a), int(b)) for a, b in ALLOWED_EDGES} == {(int(a), int(b)) for a, b in fw.ALLOWED_EDGES}
+    # One contract: both sides use the table in protocols.
+    assert ALLOWED_EDGES is fw.ALLOWED_EDGES
+    assert (Mode.ENERGY, Mode.OPEN) not in ALLOWED_EDGES and (Mode.OPEN, Mode.PASSIVE) in ALLOWED_EDGES
     assert edge_allowed(Mode.OPEN, Mode.PASSIVE) and not edge_allowed(Mode.OPEN, Mode.ENERGY)
     assert not edge_allowed(Mode.ENERGY, 7)
 

@@ -34,7 +34,7 @@ import enum
 from collections.abc import Mapping
 from types import MappingProxyType
 
-from protocols.can_codec import Mode
+from protocols.can_codec import ALLOWED_EDGES, Mode
 
 __all__ = ["ALLOWED_EDGES", "BLOCKING_FAULTS", "SWITCHES", "Fault", "Mode", "Refusal", "Switches",
            "apply_request", "mode_allowed"]
@@ -88,15 +88,7 @@ SWITCHES: Mapping[Mode, Switches] = MappingProxyType({
 })
 
 
-def _both_ways(a: Mode, b: Mode) -> set[tuple[Mode, Mode]]:
-    return {(a, b), (b, a)}
 
-
-#: Allowed (from, to) transitions between distinct modes.
-ALLOWED_EDGES: frozenset[tuple[Mode, Mode]] = frozenset(
-    _both_ways(Mode.PASSIVE, Mode.ENERGY) | _both_ways(Mode.PASSIVE, Mode.REGEN)
-    | _both_ways(Mode.PASSIVE, Mode.OPEN) | _both_ways(Mode.ENERGY, Mode.REGEN)
-)
 
 
 def mode_allowed(mode: Mode, faults: Fault) -> bool:
