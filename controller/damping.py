@@ -24,8 +24,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from protocols.actuator_params import SHARED_ACTUATOR_SPECS
 from protocols.can_codec import Mode
-from protocols.config import Quantity, QuantitySpec, load_toml, parse_quantities
+from protocols.config import (
+    Quantity,
+    QuantitySpec,
+    load_parsed,
+    parse_quantities,
+)
 from protocols.errors import ConfigError, SbdsError
 
 __all__ = ["ActuatorModel", "Clamp", "DampingDomainError", "DampingRange", "DutyResult", "LinearityDeviation",
@@ -47,19 +53,7 @@ class DampingDomainError(SbdsError, ValueError):
 
 
 #: What ``actuator_model.toml`` may hold (the datasheet's keys the controller believes in).
-MODEL_SPECS: dict[str, QuantitySpec] = {
-    "ke": QuantitySpec("V*s/rad", 0.0, 100.0, doc="back-EMF constant (DC equivalent)"),
-    "kt": QuantitySpec("N*m/A", 0.0, 100.0, doc="torque constant (DC equivalent)"),
-    "Rm": QuantitySpec("ohm", 0.0, 100.0, doc="motor resistance in the conduction path"),
-    "Rh": QuantitySpec("ohm", 0.0, 1e4, doc="energy-consumption resistor (PWM)"),
-    "Rb": QuantitySpec("ohm", 0.0, 1e4, doc="passive fail-safe resistor"),
-    "i_g": QuantitySpec("1", 1.0, 1e3, lo_open=False, doc="gear ratio"),
-    "k_theta": QuantitySpec("rad/m", 0.0, 100.0, doc="rocker-arm angle per suspension travel"),
-    "c0": QuantitySpec("N*s/m", 0.0, 1e4, lo_open=False, doc="mechanical friction"),
-    "converter_r_min_ohm": QuantitySpec("ohm", 0.0, 1e4, doc="converter input resistance, lowest"),
-    "converter_r_max_ohm": QuantitySpec("ohm", 0.0, 1e4, doc="converter input resistance, highest"),
-    "converter_efficiency": QuantitySpec("1", 0.0, 1.0, doc="converter efficiency"),
-}
+MODEL_SPECS: dict[str, QuantitySpec] = dict(SHARED_ACTUATOR_SPECS)
 
 #: Relative tolerance within which a target equals a fixed mode's damping.
 FIXED_MODE_RTOL = 1e-12
@@ -344,6 +338,4 @@ def load_actuator_model(path: str | Path | None = None) -> ActuatorModel:
     ConfigError
         Missing file, TOML syntax error, or any invalid value (one line naming the key).
     """
-    p = Path(path) if path is not None else default_model_path()
-    data, text = load_toml(p)
-    return ActuatorModel.from_mapping(data, file=str(p), text=text)
+    return load_parsed(path, default_model_path(), ActuatorModel.from_mapping)

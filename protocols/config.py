@@ -354,3 +354,18 @@ def dump_quantities(quantities: Mapping[str, Quantity], header: str = "") -> str
             lines.append(f'note = "{note}"')
         lines.append("")
     return "\n".join(lines)
+
+
+def load_parsed(path: str | Path | None, default_path: Path, parse: Any) -> Any:
+    """Read TOML ``path`` (``default_path`` when None) and hand it to ``parse(data, file=, text=)``.
+
+    The one reading path of every parameter file (suspension, datasheet, actuator model).
+
+    Raises
+    ------
+    ConfigError
+        Missing file, TOML syntax error, or whatever ``parse`` rejects.
+    """
+    p = Path(path) if path is not None else default_path
+    data, text = load_toml(p)
+    return parse(data, file=str(p), text=text)

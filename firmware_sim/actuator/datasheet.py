@@ -13,27 +13,23 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from protocols.config import Quantity, QuantitySpec, load_toml, parse_quantities
+from protocols.actuator_params import SHARED_ACTUATOR_SPECS
+from protocols.config import (
+    Quantity,
+    QuantitySpec,
+    load_parsed,
+    parse_quantities,
+)
 from protocols.errors import ConfigError
 
 #: What a datasheet file may hold: SI unit and the physically allowed range (sanity bounds).
 DATASHEET_SPECS: dict[str, QuantitySpec] = {
-    "ke": QuantitySpec("V*s/rad", 0.0, 100.0, doc="back-EMF constant (DC equivalent)"),
-    "kt": QuantitySpec("N*m/A", 0.0, 100.0, doc="torque constant (DC equivalent)"),
-    "Rm": QuantitySpec("ohm", 0.0, 100.0, doc="motor resistance in the conduction path"),
-    "Rh": QuantitySpec("ohm", 0.0, 1e4, doc="energy-consumption resistor (switch Dh, PWM)"),
-    "Rb": QuantitySpec("ohm", 0.0, 1e4, doc="passive fail-safe resistor (switch Db)"),
-    "i_g": QuantitySpec("1", 1.0, 1e3, lo_open=False, doc="gear ratio"),
-    "k_theta": QuantitySpec("rad/m", 0.0, 100.0, doc="rocker-arm angle per suspension travel"),
+    **SHARED_ACTUATOR_SPECS,
     "J": QuantitySpec("kg*m^2", 0.0, 10.0, doc="rotor + gear inertia at the motor shaft"),
-    "c0": QuantitySpec("N*s/m", 0.0, 1e4, lo_open=False, doc="mechanical friction"),
     "diode_drop_v": QuantitySpec("V", 0.0, 5.0, lo_open=False, doc="forward drop of one diode"),
     "pwm_freq_hz": QuantitySpec("Hz", 0.0, 1e6, doc="PWM frequency of switch Dh"),
     "inductance_h": QuantitySpec("H", 0.0, 1.0, doc="motor inductance in the conduction path"),
     "dc_link_capacitance_f": QuantitySpec("F", 0.0, 10.0, doc="rectifier output capacitor"),
-    "converter_r_min_ohm": QuantitySpec("ohm", 0.0, 1e4, doc="converter input resistance, lowest"),
-    "converter_r_max_ohm": QuantitySpec("ohm", 0.0, 1e4, doc="converter input resistance, highest"),
-    "converter_efficiency": QuantitySpec("1", 0.0, 1.0, doc="converter efficiency"),
     "storage_capacity_j": QuantitySpec("J", 0.0, 1e10, doc="usable storage energy"),
     "storage_v_min_v": QuantitySpec("V", 0.0, 1e4, doc="storage voltage when empty"),
     "storage_v_max_v": QuantitySpec("V", 0.0, 1e4, doc="storage voltage when full"),
@@ -169,6 +165,4 @@ def load_datasheet(path: str | Path | None = None) -> Datasheet:
     ConfigError
         Missing file, TOML syntax error, or any invalid value (one line naming the key).
     """
-    p = Path(path) if path is not None else default_datasheet_path()
-    data, text = load_toml(p)
-    return datasheet_from_mapping(data, file=str(p), text=text)
+    return load_parsed(path, default_datasheet_path(), datasheet_from_mapping)

@@ -13,7 +13,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from protocols.config import Quantity, QuantitySpec, dump_quantities, load_toml, parse_quantities
+from protocols.config import (
+    Quantity,
+    QuantitySpec,
+    dump_quantities,
+    load_parsed,
+    parse_quantities,
+)
 from protocols.errors import ConfigError
 
 #: Standard gravity used for the relative dynamic load [m/s^2].
@@ -139,9 +145,7 @@ def load_parameters(path: str | Path | None = None) -> SuspensionParameters:
     ConfigError
         Missing file, TOML syntax error, or any invalid value (one line naming the key).
     """
-    p = Path(path) if path is not None else default_parameters_path()
-    data, text = load_toml(p)
-    return parameters_from_mapping(data, file=str(p), text=text)
+    return load_parsed(path, default_parameters_path(), parameters_from_mapping)
 
 
 def write_parameters(params: SuspensionParameters, path: str | Path, header: str = "") -> None:
