@@ -89,27 +89,69 @@ class FirmwareSim:
                  ecu_clock=None, command_timeout_s: float | None = None, sprung_fixed: bool = False,
                  torsion_bar: bool = True) -> None:
         self.params = params or load_parameters()
-        self.configuration = configuration
-        self.plant = Plant.from_parameters(self.params, configuration, dt_s, sprung_fixed=sprung_fixed,
-                                           torsion_bar=torsion_bar)
-        self.dt_s = self.plant.dt_s
-        self.zr = np.asarray(zr_m, dtype=float)
-        if self.zr.ndim != 1 or len(self.zr) < 2:
-            raise ValueError("road must be a 1-D array of at least 2 samples")
-        self.repeat = repeat
+        self.dt_s = dt_s
         self.actuator = Actuator(datasheet or load_datasheet(), soc=soc0)
         kwargs = {} if command_timeout_s is None else {"command_timeout_s": command_timeout_s}
         self.ecu = ActuatorEcu(self.actuator, **kwargs, **({"clock": ecu_clock} if ecu_clock else {}))
         self.sensors = sensors or Sensors()
+        self._keep_log = log
+        self.load_road(zr_m, configuration=configuration, sprung_fixed=sprung_fixed, torsion_bar=torsion_bar,
+                       repeat=repeat)
+
+    def load_road(self, zr_m: np.ndarray, *, configuration: str | None = None, sprung_fixed: bool | None = None,
+                  torsion_bar: bool | None = None, repeat: bool | None = None) -> None:
+        """Rebuild the plant for a rig set-up and a new road, at rest on the road's first sample.
+
+        The actuator (mode, duty, storage), the ECU (latch, counters) and the sensors carry
+        on, as on the rig where the exciter is reprogrammed between tests while the actuator
+        firmware keeps running. The step count and the log start again. None keeps a setting.
+
+        Parameters
+        ----------
+        zr_m : ndarray
+            Road (exciter) displacement at the plant step [m], at least 2 samples.
+        configuration : {'sbds', 'original'}, optional
+            SBDS fitted or removed.
+        sprung_fixed, torsion_bar : bool, optional
+            Rig set-up (sprung mass clamped; torsion bar connected).
+        repeat : bool, optional
+            Replay the road from the start when it ends.
+
+        Raises
+        ------
+        ValueError
+            The road is not a 1-D array of at least 2 samples.
+        ConfigError
+            Unknown configuration.
+        """
+        zr = np.asarray(zr_m, dtype=float)
+        if zr.ndim != 1 or len(zr) < 2:
+            raise ValueError("road must be a 1-D array of at least 2 samples")
+        configuration = self.configuration if configuration is None else configuration
+        sprung_fixed = self.sprung_fixed if sprung_fixed is None else sprung_fixed
+        torsion_bar = self.torsion_bar if torsion_bar is None else torsion_bar
+        self.plant = Plant.from_parameters(self.params, configuration, self.dt_s, sprung_fixed=sprung_fixed,
+                                           torsion_bar=torsion_bar)
+        self.configuration, self.sprung_fixed, self.torsion_bar = configuration, sprung_fixed, torsion_bar
+        self.dt_s = self.plant.dt_s
+        self.zr = zr
+        if repeat is not None:
+            self.repeat = repeat
         self.step_index = 0
         self._road_index = 0
         self.plant.reset(self.zr[0])
-        self.log = StepLog() if log else None
+        self.log = StepLog() if self._keep_log else None
         self._upper, self._lower = self.plant.net.absorber
         self._out_names = self.plant.outputs
         self.last_current_a = 0.0
         self.last_dc_voltage_v = 0.0
         self.finished = False
+
+    def rest(self) -> None:
+        """Bring the plant to rest where the road now stands (the drive stopped); the log stays."""
+        self.plant.reset(self.plant.zr)
+        self.last_current_a = 0.0
+        self.last_dc_voltage_v = 0.0
 
     @property
     def time_s(self) -> float:

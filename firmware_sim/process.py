@@ -9,11 +9,23 @@ Two clocks (SYSTEM.md):
   latest valid command applies.
 
 In both the ECU watchdog runs on the wall clock (50 ms command timeout -> PASSIVE latched).
+
+Rig mode (``--rig-port`` and/or ``--daq-port``): the process is the rig as an instrument
+(SYSTEM.md): the exciter's SCPI server and the DAQ's block server on ``--rig-host``
+(127.0.0.1), their bound ports printed on stdout as one line ``rig=HOST:PORT daq=HOST:PORT``.
+The rig waits IDLE with the plant at rest, still sending SensorFrames (the controller sees
+a VALID stream), idle periods paced at wall-clock speed; START plays the uploaded drive in
+the chosen clock and streams DAQ blocks; the drive's end is DONE. It runs until SIGTERM.
+
+``--load-box DUTY``: no controller; the ECU holds ENERGY at a fixed duty (the study's
+load-resistance box) and ignores the bus, so in lockstep the plant runs free, as fast as
+it can; the same plant and actuator code as with a controller.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
 import time
@@ -23,14 +35,17 @@ from typing import Any
 
 import numpy as np
 
+from firmware_sim.actuator.modes import Mode
+from firmware_sim.exciter import Exciter
 from firmware_sim.hil import FirmwareSim
+from firmware_sim.instruments import RigStation
 from firmware_sim.physics.parameters import load_parameters
 from firmware_sim.physics.roads import RoadSpec, generate_road, load_time_history
 from firmware_sim.sensors import Sensors
 from protocols.bus import add_bus_arguments, open_bus
 from protocols.can_codec import Codec
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
-from protocols.e2e import E2EState
+from protocols.e2e import E2EConfig, E2EState
 from protocols.errors import ConfigError
 from protocols.logfmt import get_logger
 
@@ -64,20 +79,38 @@ def build_sim(args: argparse.Namespace) -> FirmwareSim:
     """The rig of the command line (parameters, road, sensors)."""
     params = load_parameters(args.params)
     sensors = Sensors(rate_hz=1.0 / SENSOR_PERIOD_S, seed=args.seed, noise=not args.no_noise)
-    return FirmwareSim(_road(args), params=params, configuration=args.suspension, dt_s=args.dt_s,
+    # In rig mode the exciter loads the drive on START; until then the plant rests at zr = 0.
+    road = np.zeros(2) if rig_mode(args) else _road(args)
+    return FirmwareSim(road, params=params, configuration=args.suspension, dt_s=args.dt_s,
                        repeat=not args.once, sensors=sensors, log=bool(args.log_npz), soc0=args.soc,
                        command_timeout_s=args.command_timeout_ms / 1000.0)
 
 
-class FirmwareLink:
-    """The firmware's CAN side: decode commands into the ECU, send sensors and status."""
+def rig_mode(args: argparse.Namespace) -> bool:
+    """True when the rig's instrument servers are asked for."""
+    return getattr(args, "rig_port", None) is not None or getattr(args, "daq_port", None) is not None
 
-    def __init__(self, sim: FirmwareSim, bus: Any, codec: Codec | None = None) -> None:
+
+def apply_load_box(sim: FirmwareSim, duty: float) -> None:
+    """ENERGY at a fixed duty, set locally: the load-resistance box instead of a controller."""
+    sim.actuator.command(Mode.ENERGY, duty)
+
+
+class FirmwareLink:
+    """The firmware's CAN side: decode commands into the ECU, send sensors and status.
+
+    With ``load_box_duty`` set the ECU takes no commands: received frames are read and
+    discarded (so no queue grows) and the watchdog is not run.
+    """
+
+    def __init__(self, sim: FirmwareSim, bus: Any, codec: Codec | None = None,
+                 load_box_duty: float | None = None) -> None:
         self.sim = sim
         self.bus = bus
         self.codec = codec or Codec(receives=("ControllerCommand", "ControllerHeartbeat"))
         self.last_command_step: int | None = None
         self.commands = 0
+        self.load_box_duty = load_box_duty
 
     def start(self) -> None:
         """Start the receive streams' clocks now (start-up time is not a silent bus)."""
@@ -86,12 +119,20 @@ class FirmwareLink:
             self.codec.receiver(name).reset(now)
 
     def drain(self, timeout_s: float, expect_step: int | None = None) -> bool:
-        """Receive frames until ``timeout_s`` passes or a usable command arrives.
+        """Receive frames until ``timeout_s`` passes or a command arrives.
 
-        With ``expect_step`` (lockstep) only the command answering that PlantStep is
-        applied; others still feed the E2E check but do not act on the plant.
+        Without ``expect_step`` (real time) it returns True at the first applied command.
+        With ``expect_step`` (lockstep) only the command answering that PlantStep counts:
+        it returns True when that command arrived authentic, applied or not (while the ECU
+        is latched the controller's answer still ends the wait, so a latch never stalls
+        the plant); other commands feed the E2E check but do not act on the plant.
         """
         deadline = time.monotonic() + max(timeout_s, 0.0)
+        if self.load_box_duty is not None:
+            while self.bus.recv(timeout=max(deadline - time.monotonic(), 0.0)) is not None:
+                if time.monotonic() >= deadline:
+                    break
+            return False
         got = False
         while True:
             remaining = deadline - time.monotonic()
@@ -104,13 +145,20 @@ class FirmwareLink:
             if (expect_step is not None and frame.signals
                     and int(frame.signals.get("PlantStep", -1)) != expect_step):
                 continue
+            was_latched = self.sim.ecu.latched
             if self.sim.ecu.on_command(frame):
+                if was_latched:
+                    log.info("unlatch", plant_time_s=round(self.sim.time_s, 4),
+                             counter=int(msg.data[1] & 0x0F))
                 self.commands += 1
                 self.last_command_step = int(frame.signals["PlantStep"])
                 got = True
                 break
             if frame.state is not E2EState.VALID:
                 self.sim.ecu.on_stream_invalid()
+            if expect_step is not None and frame.signals:
+                got = True  # the answer came; the ECU decided not to apply it
+                break
         for name, result in self.codec.poll().items():
             if name == "ControllerCommand" and result.state is not E2EState.VALID:
                 self.sim.ecu.on_stream_invalid()
@@ -126,13 +174,24 @@ class FirmwareLink:
                                         saturate=True))
 
 
-def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: Stop) -> None:
-    """Plant as time master: sensors k -> wait for command k -> advance one period."""
+def _more(sim: FirmwareSim, run_s: float, station: RigStation | None) -> bool:
+    # A rig serves drive after drive until SIGTERM; a plain run ends with its road or run_s.
+    return station is not None or (sim.time_s < run_s and not sim.finished)
+
+
+def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: Stop,
+                 station: RigStation | None = None) -> None:
+    """Plant as time master: sensors k -> wait for command k -> advance one period.
+
+    With a ``station`` (rig mode) the period plays the exciter's drive and streams the DAQ;
+    idle periods are paced at wall-clock speed. With a load box nothing is awaited.
+    """
     sim = link.sim
     steps = max(1, int(round(period_s / sim.dt_s)))
     status_every = max(1, int(round(STATUS_PERIOD_S / period_s)))
     k = 0
-    while not stop.requested and sim.time_s < run_s and not sim.finished:
+    while not stop.requested and _more(sim, run_s, station):
+        period_start = time.monotonic()
         link.send_sensors(k)
         if k % status_every == 0:
             link.send_status()
@@ -140,27 +199,38 @@ def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: Stop) 
         # Wait for command k; bounded by the watchdog (wall clock); once latched, at most one
         # period so the rig goes on in PASSIVE at real-time pace.
         limit = time.monotonic() + (period_s if sim.ecu.latched and link.commands else sim.ecu.command_timeout_s)
-        while not stop.requested:
+        while not stop.requested and link.load_box_duty is None:
             got = link.drain(limit - time.monotonic(), expect_step=want)
             if got:
                 break
             if time.monotonic() >= limit:
                 break
-        sim.advance(steps)
+        if station is None:
+            sim.advance(steps)
+        elif not station.period(steps):
+            while not stop.requested and time.monotonic() < period_start + period_s:
+                link.drain(period_start + period_s - time.monotonic())
         k += 1
 
 
-def run_realtime(link: FirmwareLink, run_s: float, stop: Stop) -> None:
-    """Plant at wall-clock speed on absolute deadlines; sensors every 1 ms."""
+def run_realtime(link: FirmwareLink, run_s: float, stop: Stop, station: RigStation | None = None) -> None:
+    """Plant at wall-clock speed on absolute deadlines; sensors every 1 ms.
+
+    With a ``station`` (rig mode) each period plays the exciter's drive (when running) and
+    streams the DAQ.
+    """
     sim = link.sim
     steps = max(1, int(round(SENSOR_PERIOD_S / sim.dt_s)))
     status_every = int(round(STATUS_PERIOD_S / SENSOR_PERIOD_S))
     start = time.monotonic()
     k = 0
-    while not stop.requested and sim.time_s < run_s and not sim.finished:
+    while not stop.requested and _more(sim, run_s, station):
         deadline = start + (k + 1) * SENSOR_PERIOD_S
         link.drain(0.0)
-        sim.advance(steps)
+        if station is None:
+            sim.advance(steps)
+        else:
+            station.period(steps)
         link.send_sensors(k)
         if k % status_every == 0:
             link.send_status()
@@ -194,7 +264,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--soc", type=float, default=0.5, help="initial storage state of charge")
     p.add_argument("--no-noise", action="store_true", help="ideal sensors (quantisation only)")
     p.add_argument("--command-timeout-ms", type=float, default=50.0)
+    p.add_argument("--no-data-timeout-s", type=float, default=E2EConfig().no_data_timeout_s,
+                   help="E2E: silence after which a receive stream counts NO_NEW_DATA [s]")
     p.add_argument("--log-npz", metavar="FILE", help="write the per-step channels here at exit")
+    rig = p.add_argument_group("rig mode", "the exciter and the DAQ as TCP instruments (SYSTEM.md)")
+    rig.add_argument("--rig-port", type=int, metavar="N", help="exciter SCPI server port (0: a free port)")
+    rig.add_argument("--daq-port", type=int, metavar="N", help="DAQ block server port (0: a free port)")
+    rig.add_argument("--rig-host", default="127.0.0.1", help="address both servers bind (default 127.0.0.1)")
+    rig.add_argument("--buffer-noise", action="store_true", help="sensor noise on the buffer bench's channels")
+    p.add_argument("--load-box", type=float, metavar="DUTY",
+                   help="no controller: ENERGY at this fixed duty in [0, 1] (load-resistance box)")
     add_debug_argument(p)
     return p
 
@@ -204,30 +283,54 @@ def _check(args: argparse.Namespace) -> None:
         raise ConfigError(f"--rate-hz {args.rate_hz}; allowed: 50..2000 Hz")
     if not 0 < args.speed_kmh <= 150:
         raise ConfigError(f"--speed-kmh {args.speed_kmh}; allowed: (0, 150]")
-    if not 0 < args.command_timeout_ms <= 1000:
-        raise ConfigError(f"--command-timeout-ms {args.command_timeout_ms}; allowed: (0, 1000]")
+    if not 0 < args.command_timeout_ms <= 10000:
+        raise ConfigError(f"--command-timeout-ms {args.command_timeout_ms}; allowed: (0, 10000]")
+    if not 0 < args.no_data_timeout_s <= 60:
+        raise ConfigError(f"--no-data-timeout-s {args.no_data_timeout_s}; allowed: (0, 60]")
     if not 0 <= args.soc <= 1:
         raise ConfigError(f"--soc {args.soc}; allowed: [0, 1]")
     if not args.run_s > 0:
         raise ConfigError(f"--run-s {args.run_s}; allowed: > 0")
+    if args.load_box is not None and not 0 <= args.load_box <= 1:
+        raise ConfigError(f"--load-box {args.load_box}; allowed: a duty in [0, 1]")
+    for flag, port in (("--rig-port", args.rig_port), ("--daq-port", args.daq_port)):
+        if port is not None and not 0 <= port <= 65535:
+            raise ConfigError(f"{flag} {port}; allowed: 0..65535 (0: a free port)")
+
+
+def build_station(args: argparse.Namespace, sim: FirmwareSim) -> RigStation:
+    """The rig's exciter and servers of the command line (not started)."""
+    exciter = Exciter(sim, buffer_noise=args.buffer_noise)
+    # Lockstep: the plant is time master and may wait for a slow bench; real time must not.
+    overflow = "block" if args.clock == "lockstep" else "drop"
+    return RigStation(exciter, host=args.rig_host, rig_port=args.rig_port, daq_port=args.daq_port,
+                      daq_overflow=overflow)
 
 
 def _body(args: argparse.Namespace) -> int:
     _check(args)
     sim = build_sim(args)
+    if args.load_box is not None:
+        apply_load_box(sim, args.load_box)
     stop = Stop()
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
-    with open_bus(args) as bus:
-        link = FirmwareLink(sim, bus)
+    station = build_station(args, sim) if rig_mode(args) else None
+    with open_bus(args) as bus, (station or contextlib.nullcontext()):
+        codec = Codec(receives=("ControllerCommand", "ControllerHeartbeat"),
+                      e2e_config=E2EConfig(no_data_timeout_s=args.no_data_timeout_s))
+        link = FirmwareLink(sim, bus, codec, load_box_duty=args.load_box)
         link.start()
+        if station is not None:
+            print(station.ports_line(), flush=True)
         log.info("start", clock=args.clock, suspension=args.suspension, rate_hz=args.rate_hz,
-                 bus=f"{bus.channel_info}")
+                 bus=f"{bus.channel_info}", rig=station.ports_line() if station else "off",
+                 load_box=args.load_box if args.load_box is not None else "off")
         try:
             if args.clock == "lockstep":
-                run_lockstep(link, 1.0 / args.rate_hz, args.run_s, stop)
+                run_lockstep(link, 1.0 / args.rate_hz, args.run_s, stop, station)
             else:
-                run_realtime(link, args.run_s, stop)
+                run_realtime(link, args.run_s, stop, station)
         finally:
             # Fail safe on the way out too.
             sim.ecu.trip(time.monotonic(), timeout=False)

@@ -1,0 +1,54 @@
+"""The closed loop over CAN: lockstep runs match the one-process reference.
+
+Runs on every bus of ``tests.buses`` (the loopback bridge on the host, vcan0 inside UML).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench.hil_offline import run_offline_hil
+from bench.launch import BusChoice, Hil
+from firmware_sim.physics.roads import RoadSpec, generate_road
+from protocols.can_codec import signal_resolutions
+from tests.buses import bus_spec, remote_bridge  # noqa: F401  (fixtures)
+
+pytestmark = pytest.mark.slow
+
+
+def road_args(duration_s: float) -> list[str]:
+    return ["--road", "E", "--speed-kmh", "40", "--road-duration-s", str(duration_s), "--seed", "0", "--once"]
+
+
+#: Wall-clock safety nets widened for the determinism test: lockstep is paced by the plant,
+#: but the watchdogs and E2E no-data timeouts run on the wall clock, and a slow machine
+#: (UML on 2 cores) can pause a process for longer than the 50 ms defaults.
+WIDE = {"fw": ["--command-timeout-ms", "5000", "--no-data-timeout-s", "5"],
+        "ct": ["--lockstep-grace-s", "5", "--no-data-timeout-s", "5"]}
+
+
+def test_lockstep_closed_loop_matches_one_process_run(bus_spec, tmp_path):  # noqa: F811
+    duration = 10.0
+    fw_args = ["--clock", "lockstep", "--run-s", str(duration), "--log-npz", "fw.npz", *road_args(duration),
+               *WIDE["fw"]]
+    ct_args = ["--clock", "lockstep", "--law", "skyhook", *WIDE["ct"]]
+    with Hil(tmp_path, bus=BusChoice(bus_spec.interface, bus_spec.channel), firmware_args=fw_args,
+             controller_args=ct_args) as hil:
+        assert hil.wait("firmware", timeout_s=300) == 0
+        codes = hil.stop()
+    assert codes == {"controller": 0, "firmware": 0}
+    on = np.load(tmp_path / "fw.npz")
+    road = generate_road(RoadSpec(road_class="E", speed_kmh=40, duration_s=duration, seed=0))
+    off = run_offline_hil(road.zr_m, law="skyhook").log
+    n = min(len(on["t_s"]), len(off["t_s"]))
+    assert n >= int(duration / 1e-4) - 40
+    res = signal_resolutions()
+    bounds = {"sprung_acc": res["SensorFrame"]["SprungAcc"] / 2, "deflection": res["SensorFrame"]["Travel"] / 2,
+              "duty": res["ControllerCommand"]["Duty"] / 2, "mode": 0.0}
+    for name, bound in bounds.items():
+        worst = float(np.max(np.abs(on[name][:n] - off[name][:n])))
+        print(f"{bus_spec.kind}: {name} max |CAN - one process| = {worst:.3g} (bound {bound:.3g})")
+        assert worst <= bound, name
+    # The law really acted: the actuator left PASSIVE and the duty varied.
+    assert np.mean(on["mode"] != 0) > 0.5 and np.std(on["duty"]) > 0.01
