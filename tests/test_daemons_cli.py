@@ -1,0 +1,80 @@
+"""sbds-controller and sbds-firmware: bad input ends in one line and exit code 2."""
+
+from __future__ import annotations
+
+import pytest
+
+from controller.daemon import main as controller_main
+from controller.daemon import parse_set_flags
+from firmware_sim.process import main as firmware_main
+from protocols.bus import socketcan_problem
+from protocols.errors import ConfigError
+
+
+def run(main, argv, capsys):
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse usage errors
+        code = exc.code
+    err = capsys.readouterr().err.strip()
+    return code, err
+
+
+CONTROLLER_BAD = [
+    ["--law", "pid"],
+    ["--rate-hz", "5"],
+    ["--rate-hz", "fast"],
+    ["--clock", "sundial"],
+    ["--config", "/nonexistent/controller.toml"],
+    ["--set", "no_such_key=1"],
+    ["--set", "rate_hz"],
+    ["--set", "laws.skyhook.c_sky=-5"],
+    ["--lockstep-grace-s", "0"],
+    ["-i", "remote"],
+]
+
+
+@pytest.mark.parametrize("argv", CONTROLLER_BAD, ids=" ".join)
+def test_controller_bad_input(argv, capsys):
+    code, err = run(controller_main, argv, capsys)
+    assert code == 2 and err and len(err.splitlines()) == 1, err
+
+
+FIRMWARE_BAD = [
+    ["--road", "Z"],
+    ["--speed-kmh", "-40"],
+    ["--rate-hz", "10"],
+    ["--soc", "1.5"],
+    ["--road-file", "/nonexistent/road.csv"],
+    ["--params", "/nonexistent/params.toml"],
+    ["--command-timeout-ms", "0"],
+    ["--suspension", "hydraulic"],
+    ["-i", "remote"],
+]
+
+
+@pytest.mark.parametrize("argv", FIRMWARE_BAD, ids=" ".join)
+def test_firmware_bad_input(argv, capsys):
+    code, err = run(firmware_main, argv, capsys)
+    assert code == 2 and err and len(err.splitlines()) == 1, err
+
+
+@pytest.mark.skipif(socketcan_problem("vcan0") is None, reason="vcan0 exists here: the bus is available")
+@pytest.mark.parametrize("main", [controller_main, firmware_main])
+def test_missing_socketcan_bus_is_one_line(main, capsys):
+    code, err = run(main, ["-i", "socketcan", "-c", "vcan0"], capsys)
+    assert code == 2 and "vcan0" in err and "setup-vcan" in err and len(err.splitlines()) == 1
+
+
+def test_bad_config_file_names_file_and_key(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('rate_hz = 500.0\nlaw = "skyhook"\n\n[laws.skyhook]\nc_sky = "soft"\n')
+    code, err = run(controller_main, ["--config", str(cfg), "-i", "virtual", "-c", "x", "--run-s", "0.01"], capsys)
+    assert code == 2 and str(cfg) in err and "c_sky" in err
+
+
+def test_set_flags_are_typed():
+    assert parse_set_flags(["rate_hz=1000", "modes.allow_regen=false", "law=skyhook", 'law="add"']) == {
+        "rate_hz": 1000, "modes.allow_regen": False, "law": "add"}
+    with pytest.raises(ConfigError):
+        parse_set_flags(["=3"])
