@@ -1,0 +1,556 @@
+"""Campaign files: which bench tests to run, in which configurations, with which defaults.
+
+A campaign is one TOML file::
+
+    [campaign]
+    name = "paper"                      # file-name safe: letters, digits, '_', '-', '.'
+    description = "..."
+    out = "runs/{name}_{timestamp}"     # run directory; fields {name} and {timestamp}
+
+    [campaign.defaults]
+    control_law = "fixed"               # a controller law name (controller.laws)
+    clock = "lockstep"                  # "lockstep" | "realtime"
+    rate_hz = 10000.0                   # DAQ and plant rate [Hz]
+    loop_rate_hz = 500.0                # controller loop rate [Hz]
+    seed = 0                            # default of every protocol's ``seed``
+    # damping_n_s_per_m = 7300.0        # fixed law's damping; left out: the suspension's cs
+
+    [[test]]
+    protocol = "random_road"            # a name of bench.protocols.PROTOCOLS
+    road = "E"                          # ... then that protocol's parameters
+    speed_kmh = 40.0
+    configurations = ["sbds", "original"]   # one test run each (default: the protocol's)
+    # name = "..."                      # replaces the protocol name in the test names
+    # control_law = "..."               # per-test override of the default
+
+A parameter listed in the protocol's ``sweep_keys`` may be a list (``frequency_hz = [1, 5]``):
+one test per value; left out, it takes the protocol's sweep defaults (the paper's points).
+Each run gets a unique name, ``<label>_<configuration>`` (``random_road_E40_sbds``).
+
+Everything is validated before anything is written: unknown keys, wrong types, unknown
+road classes or protocols, negative durations, missing replay files, duplicate test names
+and drives the rig cannot play all end in one ConfigError naming the file, the line and
+the key (``paper.toml:31: test[4].duration_s: ...``). Relative replay paths are relative to
+the campaign file's folder; the ``out`` directory is relative to the working directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import re
+import string
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, ClassVar
+
+from bench.protocols import (DAQ_RATE_HZ, PROTOCOL_NAMES, PROTOCOLS, Drive, Protocol, RandomRoad, Replay,
+                             protocol_class)
+from controller.config import CLOCKS
+from controller.laws import LAW_NAMES
+from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
+from firmware_sim.physics.roads import load_time_history
+from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
+from protocols.config import bounded, from_mapping, line_of, load_toml
+from protocols.errors import ConfigError
+
+#: Keys of a ``[[test]]`` table that are not protocol parameters.
+TEST_KEYS: tuple[str, ...] = ("protocol", "name", "configurations", "control_law", "damping_n_s_per_m")
+
+#: Fields the ``out`` template may use.
+OUT_FIELDS: tuple[str, ...] = ("name", "timestamp")
+
+#: Format of ``{timestamp}`` in run directory names (sorts by time, no ':' for Windows).
+TIMESTAMP_FORMAT = "%Y%m%dT%H%M%S"
+
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+@dataclasses.dataclass(frozen=True)
+class CampaignDefaults:
+    """What every test of a campaign runs with unless it says otherwise.
+
+    Attributes
+    ----------
+    control_law : str
+        Controller law (assumed default ``fixed``: the study compares passive suspensions).
+    clock : str
+        ``lockstep`` (deterministic, CI and campaigns) or ``realtime`` (SYSTEM.md "Two clocks").
+    rate_hz : float
+        DAQ and plant rate [Hz] (PHYSICS.md: the DH5929N at 10 kHz).
+    loop_rate_hz : float
+        Controller loop rate [Hz] (SYSTEM.md: default 500 Hz, up to 1 kHz).
+    seed : int
+        Default of every protocol's ``seed`` (assumed 0).
+    damping_n_s_per_m : float, optional
+        Damping the ``fixed`` law holds [N*s/m]; None: the suspension parameters' ``cs``
+        (the damping the theory assumes).
+    """
+
+    control_law: str = bounded("fixed", choices=LAW_NAMES, doc="controller law")
+    clock: str = bounded("lockstep", choices=CLOCKS, doc="clock mode")
+    rate_hz: float = bounded(DAQ_RATE_HZ, lo=1000.0, hi=100_000.0, unit="Hz", doc="DAQ and plant rate")
+    loop_rate_hz: float = bounded(500.0, lo=50.0, hi=2000.0, unit="Hz", doc="controller loop rate")
+    seed: int = bounded(0, lo=0, hi=2**63 - 1, doc="default seed")
+    damping_n_s_per_m: float | None = bounded(None, lo=0.0, hi=1e6, unit="N*s/m", doc="fixed law damping")
+
+
+@dataclasses.dataclass(frozen=True)
+class CampaignHeader:
+    """The ``[campaign]`` table.
+
+    Attributes
+    ----------
+    name : str
+        Campaign name (file-name safe).
+    description : str
+        What the campaign is for.
+    out : str
+        Run directory template with ``{name}`` and ``{timestamp}``.
+    defaults : CampaignDefaults
+    """
+
+    name: str = bounded(doc="campaign name")
+    description: str = bounded("", doc="free text")
+    out: str = bounded("runs/{name}_{timestamp}", doc="run directory template")
+    defaults: CampaignDefaults = bounded(default_factory=CampaignDefaults)
+
+
+@dataclasses.dataclass(frozen=True)
+class TestSpec:
+    """One test run: a protocol with its parameters in one configuration.
+
+    Attributes
+    ----------
+    name : str
+        Unique within the campaign (``random_road_E40_sbds``).
+    protocol : Protocol
+        The protocol instance with its parameters.
+    configuration : str
+        ``sbds`` or ``original``.
+    control_law, clock : str
+    rate_hz, loop_rate_hz : float
+    damping_n_s_per_m : float or None
+    index : int
+        Position of its ``[[test]]`` table (0-based).
+    line : int or None
+        Line of that table's header in the campaign file.
+    """
+
+    __test__: ClassVar[bool] = False  # not a pytest test class
+
+    name: str
+    protocol: Protocol
+    configuration: str
+    control_law: str
+    clock: str
+    rate_hz: float
+    loop_rate_hz: float
+    damping_n_s_per_m: float | None = None
+    index: int = 0
+    line: int | None = None
+
+    @property
+    def protocol_name(self) -> str:
+        """The protocol's registry name."""
+        return type(self.protocol).name
+
+    def drive(self, params: SuspensionParameters) -> Drive:
+        """What the rig plays for this run (see :meth:`Protocol.drive`)."""
+        return self.protocol.drive(params, configuration=self.configuration, rate_hz=self.rate_hz)
+
+    def meta(self, drive: Drive | None = None) -> dict[str, Any]:
+        """What the runner records as ``TestData.meta``: protocol parameters plus the run's settings.
+
+        Parameters
+        ----------
+        drive : Drive, optional
+            The drive played; adds ``settle_s`` and ``duration_s``.
+        """
+        out = self.protocol.meta()
+        out.update(configuration=self.configuration, control_law=self.control_law, clock=self.clock,
+                   rate_hz=self.rate_hz, loop_rate_hz=self.loop_rate_hz)
+        if self.damping_n_s_per_m is not None:
+            out["damping_n_s_per_m"] = self.damping_n_s_per_m
+        if drive is not None:
+            out.update(settle_s=drive.settle_s, duration_s=drive.duration_s)
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Campaign:
+    """A validated campaign.
+
+    Attributes
+    ----------
+    header : CampaignHeader
+    tests : tuple of TestSpec
+        In file order, sweeps and configurations expanded.
+    file : str or None
+        Where it was loaded from.
+    text : str
+        The file's text (copied into the run directory as run).
+    """
+
+    header: CampaignHeader
+    tests: tuple[TestSpec, ...]
+    file: str | None = None
+    text: str = ""
+
+    @property
+    def name(self) -> str:
+        """Campaign name."""
+        return self.header.name
+
+    @property
+    def description(self) -> str:
+        """Campaign description."""
+        return self.header.description
+
+    def test(self, name: str) -> TestSpec:
+        """The test run called ``name``.
+
+        Raises
+        ------
+        KeyError
+            No such test.
+        """
+        for t in self.tests:
+            if t.name == name:
+                return t
+        raise KeyError(name)
+
+    def run_dir(self, now: datetime.datetime | None = None) -> Path:
+        """The run directory this campaign would write (nothing is created)."""
+        stamp = (now or datetime.datetime.now()).strftime(TIMESTAMP_FORMAT)
+        return Path(self.header.out.format(name=self.header.name, timestamp=stamp))
+
+
+# -- line numbers in the TOML text -------------------------------------------------------------
+
+_HEADER = re.compile(r"^\s*\[(\[)?\s*([A-Za-z0-9_.\"' -]+?)\s*\]\]?\s*(#.*)?$")
+
+
+class _Lines:
+    """Lines of keys inside the tables of one TOML text (``line_of`` only knows the first hit)."""
+
+    def __init__(self, text: str) -> None:
+        self.lines = text.splitlines()
+        # (table name, occurrence index for arrays of tables, first line, last line), 1-based.
+        self.tables: list[tuple[str, int, int, int]] = []
+        counts: dict[str, int] = {}
+        for i, line in enumerate(self.lines, start=1):
+            m = _HEADER.match(line)
+            if m:
+                name = m.group(2).replace('"', "").replace("'", "").replace(" ", "")
+                occ = counts.get(name, 0)
+                counts[name] = occ + 1
+                if self.tables:
+                    t = self.tables[-1]
+                    self.tables[-1] = (t[0], t[1], t[2], i - 1)
+                self.tables.append((name, occ, i, len(self.lines)))
+
+    def header(self, table: str, occurrence: int = 0) -> int | None:
+        """Line of the header of ``[table]`` (or its ``occurrence``-th ``[[table]]``)."""
+        for name, occ, first, _ in self.tables:
+            if name == table and occ == occurrence:
+                return first
+        return None
+
+    def key(self, table: str, occurrence: int, key: str) -> int | None:
+        """Line of ``key`` inside one table; the table header when the key is not written there."""
+        pat = re.compile(rf"^\s*[\"']?{re.escape(key)}[\"']?\s*=")
+        for name, occ, first, last in self.tables:
+            if name == table and occ == occurrence:
+                for i in range(first, last + 1):
+                    if pat.match(self.lines[i - 1]):
+                        return i
+                return first
+        return None
+
+
+def _relocate(exc: ConfigError, file: str, lines: _Lines, table: str, occurrence: int, prefix: str) -> ConfigError:
+    """Give an error from inside one table its file, its dotted key and the right line."""
+    leaf = (exc.key or "").split(".")[-1].split("[")[0]
+    if not (exc.key or "").startswith(prefix):
+        exc.key = f"{prefix}.{exc.key}" if exc.key else prefix
+    exc.file = file
+    exc.line = lines.key(table, occurrence, leaf) if leaf else lines.header(table, occurrence)
+    return exc
+
+
+# -- loading -----------------------------------------------------------------------------------
+
+
+def _header(data: Mapping[str, Any], file: str, text: str, lines: _Lines) -> CampaignHeader:
+    if "campaign" not in data:
+        raise ConfigError("missing table [campaign]; it needs at least name = \"...\"", file=file, key="campaign")
+    raw = data["campaign"]
+    try:
+        head = from_mapping(CampaignHeader, raw, file=file, text=text, prefix="campaign")
+    except ConfigError as exc:
+        # [campaign.defaults] may be its own table or an inline table inside [campaign].
+        in_defaults = (exc.key or "").startswith("campaign.defaults.")
+        table = "campaign.defaults" if in_defaults and lines.header("campaign.defaults") else "campaign"
+        raise _relocate(exc, file, lines, table, 0, "campaign") from None
+    if not _SAFE_NAME.match(head.name):
+        raise ConfigError(f"{head.name!r} is not allowed; allowed: letters, digits, '_', '-', '.'", file=file,
+                          key="campaign.name", line=lines.key("campaign", 0, "name"))
+    try:
+        fields = {f for _, f, _, _ in string.Formatter().parse(head.out) if f is not None}
+    except ValueError as exc:
+        raise ConfigError(f"bad template ({exc}); allowed fields: {', '.join(OUT_FIELDS)}", file=file,
+                          key="campaign.out", line=lines.key("campaign", 0, "out")) from None
+    unknown = sorted(fields - set(OUT_FIELDS))
+    if unknown:
+        raise ConfigError(f"unknown field {{{unknown[0]}}}; allowed: {', '.join('{' + f + '}' for f in OUT_FIELDS)}",
+                          file=file, key="campaign.out", line=lines.key("campaign", 0, "out"))
+    return head
+
+
+def _configurations(raw: Any, cls: type[Protocol], err: Any) -> tuple[str, ...]:
+    if raw is None:
+        return cls.default_configurations
+    if not isinstance(raw, list) or not raw or not all(isinstance(c, str) for c in raw):
+        raise err("configurations", f"expected a non-empty list of strings; allowed values: "
+                                    f"{', '.join(cls.allowed_configurations)}")
+    for c in raw:
+        if c not in cls.allowed_configurations:
+            why = " (the buffer specimen is the SBDS itself)" if cls.allowed_configurations == ("sbds",) else ""
+            raise err("configurations", f"{c!r} is not allowed for {cls.name}{why}; allowed: "
+                                        f"{', '.join(cls.allowed_configurations)}")
+    if len(set(raw)) != len(raw):
+        raise err("configurations", "a configuration is listed twice; allowed: each once")
+    return tuple(raw)
+
+
+def _expand(table: Mapping[str, Any], cls: type[Protocol]) -> list[dict[str, Any]]:
+    """Parameter sets of one table: the cartesian product of its swept keys (in file order)."""
+    sets: list[dict[str, Any]] = [{}]
+    params = {k: v for k, v in table.items() if k not in TEST_KEYS}
+    for key, default in cls.sweep_keys.items():
+        if key not in params:
+            params[key] = list(default)
+    for key, value in params.items():
+        values = value if key in cls.sweep_keys and isinstance(value, list) else [value]
+        sets = [{**s, key: v} for s in sets for v in values]
+    return sets
+
+
+def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, lines: _Lines,
+           base: Path) -> tuple[TestSpec, ...]:
+    raw_tests = data.get("test")
+    if raw_tests is None:
+        raise ConfigError("no [[test]] table; a campaign needs at least one", file=file, key="test")
+    if not isinstance(raw_tests, list) or not all(isinstance(t, Mapping) for t in raw_tests):
+        raise ConfigError("expected [[test]] tables", file=file, key="test", line=line_of(text, "test"))
+    d = head.defaults
+    out: list[TestSpec] = []
+    seen: dict[str, int] = {}
+    for i, table in enumerate(raw_tests):
+        prefix = f"test[{i}]"
+
+        def err(key: str, msg: str, _i: int = i, _p: str = prefix) -> ConfigError:
+            return ConfigError(msg, file=file, key=f"{_p}.{key}", line=lines.key("test", _i, key))
+
+        if "protocol" not in table:
+            raise ConfigError(f"missing key 'protocol'; allowed: {', '.join(PROTOCOL_NAMES)}", file=file,
+                              key=f"{prefix}.protocol", line=lines.header("test", i))
+        try:
+            cls = protocol_class(table["protocol"])
+        except ConfigError as exc:
+            raise err("protocol", exc.message) from None
+        configurations = _configurations(table.get("configurations"), cls, err)
+        stem_name = table.get("name")
+        if stem_name is not None and (not isinstance(stem_name, str) or not _SAFE_NAME.match(stem_name)):
+            raise err("name", f"{stem_name!r} is not allowed; allowed: a string of letters, digits, '_', '-', '.'")
+        law = table.get("control_law", d.control_law)
+        if law not in LAW_NAMES:
+            raise err("control_law", f"{law!r} is not allowed; allowed: {', '.join(LAW_NAMES)}")
+        damping = table.get("damping_n_s_per_m", d.damping_n_s_per_m)
+        if damping is not None and (isinstance(damping, bool) or not isinstance(damping, (int, float))
+                                    or not 0.0 <= damping <= 1e6):
+            raise err("damping_n_s_per_m", f"{damping!r} is not allowed; allowed: a number in [0, 1e6] N*s/m")
+        fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        for values in _expand(table, cls):
+            if "seed" in fields and "seed" not in values:
+                values["seed"] = d.seed
+            if cls is Replay and isinstance(values.get("path"), str):
+                values["path"] = _replay_path(values["path"], base, err)
+            try:
+                proto = from_mapping(cls, values, file=file, text=text, prefix=prefix)
+                if isinstance(proto, RandomRoad):
+                    proto.road_spec(d.rate_hz)
+                if isinstance(proto, Replay):
+                    load_time_history(proto.path, d.rate_hz, file_rate_hz=proto.file_rate_hz)
+            except ConfigError as exc:
+                if exc.file not in (None, file):  # a problem inside the replayed file: keep its name
+                    raise err("path", str(exc)) from None
+                raise _relocate(exc, file, lines, "test", i, prefix) from None
+            label = proto.label()
+            stem = stem_name + label[len(cls.name):] if stem_name else label
+            for conf in configurations:
+                name = f"{stem}_{conf}"
+                if name in seen:
+                    raise ConfigError(f"duplicate test name {name!r} (also from test[{seen[name]}]); give the "
+                                      "tables different parameters or names", file=file, key=f"{prefix}.name",
+                                      line=lines.key("test", i, "name"))
+                seen[name] = i
+                out.append(TestSpec(name, proto, conf, law, d.clock, d.rate_hz, d.loop_rate_hz,
+                                    None if damping is None else float(damping), i, lines.header("test", i)))
+    return tuple(out)
+
+
+def _replay_path(path: str, base: Path, err: Any) -> str:
+    p = Path(path).expanduser()
+    if not p.is_absolute():
+        p = base / p
+    if not p.is_file():
+        raise err("path", f"file not found: {p} (relative paths are relative to the campaign file's folder); "
+                          "allowed: an existing .csv or .npy time history")
+    return str(p)
+
+
+def parse_campaign(data: Mapping[str, Any], *, file: str = "<campaign>", text: str = "",
+                   base_dir: str | Path = ".") -> Campaign:
+    """Validate a parsed campaign document.
+
+    Parameters
+    ----------
+    data : mapping
+        The parsed TOML.
+    file, text : str
+        Its file name and text (for errors with line numbers; copied into the run).
+    base_dir : path
+        Folder relative replay paths are resolved against.
+
+    Raises
+    ------
+    ConfigError
+        Any invalid value (one line naming file, line and key).
+    """
+    lines = _Lines(text)
+    unknown = [k for k in data if k not in ("campaign", "test")]
+    if unknown:
+        raise ConfigError("unknown key; allowed: campaign, test", file=file, key=unknown[0],
+                          line=line_of(text, unknown[0]))
+    head = _header(data, file, text, lines)
+    return Campaign(head, _tests(data, head, file, text, lines, Path(base_dir)), file, text)
+
+
+def check_drives(campaign: Campaign, params: SuspensionParameters) -> None:
+    """Build every test's drive once, so a drive the rig cannot play fails before any output.
+
+    Raises
+    ------
+    ConfigError
+        The first drive that cannot be built (settling longer than the record, ...),
+        naming the campaign file, the test table's line and the key.
+    """
+    for t in campaign.tests:
+        try:
+            t.drive(params)
+        except ConfigError as exc:
+            if exc.file not in (None, campaign.file):
+                raise ConfigError(str(exc), file=campaign.file, key=f"test[{t.index}].path",
+                                  line=_Lines(campaign.text).key("test", t.index, "path")) from None
+            raise _relocate(exc, campaign.file or "<campaign>", _Lines(campaign.text), "test", t.index,
+                            f"test[{t.index}]") from None
+
+
+def load_campaign(path: str | Path, *, params: SuspensionParameters | None = None,
+                  drives: bool = True) -> Campaign:
+    """Load and validate a campaign file; nothing is written.
+
+    Parameters
+    ----------
+    path : path
+        The campaign TOML.
+    params : SuspensionParameters, optional
+        Suspension for the drive check (default: the shipped parameters).
+    drives : bool
+        Also build every drive once (:func:`check_drives`).
+
+    Returns
+    -------
+    Campaign
+
+    Raises
+    ------
+    ConfigError
+        Missing file, TOML syntax error, or any invalid value (one line naming file, line, key).
+    """
+    p = Path(path)
+    data, text = load_toml(p)
+    campaign = parse_campaign(data, file=str(p), text=text, base_dir=p.resolve().parent)
+    if drives:
+        check_drives(campaign, params or load_parameters())
+    return campaign
+
+
+def create_run_dir(campaign: Campaign, *, now: datetime.datetime | None = None) -> Path:
+    """Create the run directory of a validated campaign and copy the campaign file into it.
+
+    Raises
+    ------
+    FileExistsError
+        The directory exists already (runs are never overwritten).
+    """
+    run = campaign.run_dir(now)
+    run.mkdir(parents=True, exist_ok=False)
+    (run / "campaign.toml").write_text(campaign.text, encoding="utf-8")
+    return run
+
+
+# -- command line ------------------------------------------------------------------------------
+
+
+def describe_protocols() -> str:
+    """Every protocol with its parameters, defaults and units (``sbds-bench list``)."""
+    out = []
+    for name, cls in PROTOCOLS.items():
+        out.append(f"{name}: {(cls.__doc__ or '').strip().splitlines()[0]}")
+        out.append(f"  configurations: {', '.join(cls.allowed_configurations)} "
+                   f"(default {', '.join(cls.default_configurations)})")
+        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+            default = "required" if f.default is dataclasses.MISSING else repr(f.default)
+            unit = f" [{f.metadata.get('unit')}]" if f.metadata.get("unit") else ""
+            sweep = " (list allowed)" if f.name in cls.sweep_keys else ""
+            out.append(f"  {f.name}{unit} = {default}{sweep}  {f.metadata.get('doc', '')}".rstrip())
+    return "\n".join(out)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Parser of ``python -m bench.campaign``: ``check FILE`` and ``list``."""
+    parser = ArgumentParser(prog="python -m bench.campaign", description="Validate campaign files, list protocols.")
+    add_debug_argument(parser)
+    sub = parser.add_subparsers(dest="command", required=True)
+    check = sub.add_parser("check", help="validate a campaign file and list its test runs")
+    check.add_argument("campaign", help="campaign TOML")
+    sub.add_parser("list", help="list the protocols and their parameters")
+    return parser
+
+
+def _body(args: argparse.Namespace) -> int:
+    if args.command == "list":
+        print(describe_protocols())
+        return 0
+    campaign = load_campaign(args.campaign)
+    print(f"{campaign.name}: {len(campaign.tests)} test runs -> {campaign.run_dir()}")
+    for t in campaign.tests:
+        print(f"  {t.name}  ({t.protocol_name}, {t.configuration}, {t.control_law})")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; user errors end in one line and exit code 2."""
+    return run_main(_body, build_parser(), argv)
+
+
+__all__ = ["Campaign", "CampaignDefaults", "CampaignHeader", "OUT_FIELDS", "TEST_KEYS",
+           "TestSpec", "check_drives", "create_run_dir", "describe_protocols", "load_campaign", "main",
+           "parse_campaign"]
+
+if __name__ == "__main__":
+    raise SystemExit(main())

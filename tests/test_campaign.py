@@ -1,0 +1,283 @@
+"""Campaign files and protocol definitions: validation, expansion, shipped campaigns, drives."""
+
+from __future__ import annotations
+
+import datetime
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench import campaign as cp
+from bench import protocols as pr
+from firmware_sim.physics.buffer import default_buffer_path, load_buffer
+from firmware_sim.physics.parameters import load_parameters
+from protocols.errors import ConfigError
+
+CAMPAIGNS = Path(pr.__file__).with_name("campaigns")
+
+BASE = """\
+[campaign]
+name = "t"
+out = "{out}/{name}_{timestamp}"
+
+[campaign.defaults]
+seed = 3
+
+[[test]]
+protocol = "random_road"
+road = "E"
+speed_kmh = 40.0
+duration_s = 4.0
+
+[[test]]
+protocol = "frequency_point"
+frequency_hz = [5.0, 10.0]
+settle_s = 0.5
+"""
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load_parameters()
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "camp.toml"
+    p.write_text(text.replace("{out}", str(tmp_path / "runs")), encoding="utf-8")
+    return p
+
+
+def _line(path: Path, marker: str) -> int:
+    return next(i for i, line in enumerate(path.read_text().splitlines(), start=1) if marker in line)
+
+
+# -- shipped campaigns -----------------------------------------------------------------------------
+
+
+def test_paper_campaign_runs_every_protocol_with_and_without_sbds():
+    c = cp.load_campaign(CAMPAIGNS / "paper.toml")
+    names = [t.name for t in c.tests]
+    assert len(names) == len(set(names))
+    protocols = {t.protocol_name for t in c.tests}
+    assert protocols == set(pr.PROTOCOL_NAMES)
+    for name in pr.PROTOCOL_NAMES:
+        confs = {t.configuration for t in c.tests if t.protocol_name == name}
+        # The buffer specimen is the SBDS itself; every other protocol runs both ways.
+        assert confs == ({"sbds"} if name == "sbds_characterisation" else {"sbds", "original"})
+    roads = {(t.protocol.road, t.protocol.speed_kmh, t.protocol.duration_s) for t in c.tests
+             if isinstance(t.protocol, pr.RandomRoad)}
+    assert roads == {("D", 60.0, 20.0), ("E", 40.0, 20.0), ("F", 20.0, 20.0)}
+    freqs = sorted({t.protocol.frequency_hz for t in c.tests if isinstance(t.protocol, pr.FrequencyPoint)})
+    assert freqs == list(pr.PAPER_FREQUENCIES_HZ)
+    assert "random_road_E40_sbds" in names and "frequency_point_30Hz_original" in names
+    replay = c.test("replay_example_sbds").protocol
+    assert Path(replay.path).is_file() and Path(replay.path).is_absolute()
+    assert c.header.defaults.clock == "lockstep"
+
+
+def test_quick_campaign_is_small(params):
+    c = cp.load_campaign(CAMPAIGNS / "quick.toml")
+    assert {t.protocol_name for t in c.tests} == {"random_road", "frequency_point", "sbds_characterisation",
+                                                  "duty_sweep"}
+    plant_time_s = sum(t.drive(params).duration_s for t in c.tests)
+    assert plant_time_s < 30.0
+    duty = next(t for t in c.tests if t.protocol_name == "duty_sweep")
+    assert duty.protocol.points == 5
+
+
+def test_shipped_replay_example_is_regenerated_exactly(tmp_path):
+    fresh = pr.write_replay_example(tmp_path / "r.csv")
+    assert fresh.read_bytes() == pr.REPLAY_EXAMPLE_PATH.read_bytes()
+
+
+# -- expansion and naming -------------------------------------------------------------------------
+
+
+def test_sweeps_and_configurations_expand_to_unique_names(tmp_path):
+    c = cp.load_campaign(_write(tmp_path, BASE))
+    assert [t.name for t in c.tests] == [
+        "random_road_E40_sbds", "random_road_E40_original",
+        "frequency_point_5Hz_sbds", "frequency_point_5Hz_original",
+        "frequency_point_10Hz_sbds", "frequency_point_10Hz_original"]
+    road = c.tests[0]
+    assert road.protocol.seed == 3  # the campaign default reaches the protocol
+    assert road.control_law == "fixed" and road.clock == "lockstep" and road.rate_hz == 10_000.0
+    assert road.line == _line(tmp_path / "camp.toml", "[[test]]")
+
+
+def test_frequency_point_without_frequency_takes_the_paper_points(tmp_path, params):
+    c = cp.load_campaign(_write(tmp_path, BASE + '\n[[test]]\nprotocol = "frequency_point"\nname = "fp"\n'
+                                                  'configurations = ["original"]\n'), params=params)
+    fp = [t.name for t in c.tests if t.name.startswith("fp_")]
+    assert fp == [f"fp_{f:g}Hz_original" for f in pr.PAPER_FREQUENCIES_HZ]
+
+
+def test_meta_carries_protocol_parameters_and_settling(tmp_path, params):
+    t = cp.load_campaign(_write(tmp_path, BASE)).tests[2]
+    drive = t.drive(params)
+    meta = t.meta(drive)
+    assert meta["frequency_hz"] == 5.0 and meta["configuration"] == "sbds"
+    assert meta["amplitude_m"] == pytest.approx(0.1 / (2 * math.pi * 5.0))
+    assert meta["settle_s"] == pytest.approx(drive.settle_s) and meta["duration_s"] == pytest.approx(drive.duration_s)
+
+
+def test_run_directory_is_created_only_on_request(tmp_path):
+    c = cp.load_campaign(_write(tmp_path, BASE))
+    assert not (tmp_path / "runs").exists()  # loading writes nothing
+    now = datetime.datetime(2024, 5, 1, 12, 30, 0)
+    run = cp.create_run_dir(c, now=now)
+    assert run == tmp_path / "runs" / "t_20240501T123000"
+    assert (run / "campaign.toml").read_text() == c.text
+    with pytest.raises(FileExistsError):  # a run is never overwritten
+        cp.create_run_dir(c, now=now)
+
+
+# -- bad files: one ConfigError naming file, line and key; nothing written -------------------------
+
+
+BAD = {
+    "unknown key": ("duration_s = 4.0", "duraton_s = 4.0", "test[0].duraton_s", "unknown key"),
+    "wrong type": ("speed_kmh = 40.0", 'speed_kmh = "fast"', "test[0].speed_kmh", "wrong type"),
+    "unknown road class": ('road = "E"', 'road = "Z"', "test[0].road", "allowed"),
+    "negative duration": ("duration_s = 4.0", "duration_s = -4.0", "test[0].duration_s", "out of range"),
+    "unknown protocol": ('protocol = "random_road"', 'protocol = "random_rod"', "test[0].protocol",
+                         "unknown protocol"),
+    "bad frequency in a sweep": ("frequency_hz = [5.0, 10.0]", "frequency_hz = [5.0, -10.0]",
+                                 "test[1].frequency_hz", "out of range"),
+    "unknown defaults key": ("seed = 3", "sed = 3", "campaign.defaults.sed", "unknown key"),
+    "unknown control law": ("seed = 3", 'control_law = "magic"', "campaign.defaults.control_law", "allowed"),
+    "unknown out field": ("{name}_{timestamp}", "{name}_{date}", "campaign.out", "unknown field"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_campaign_names_file_line_and_key(tmp_path, case, capsys):
+    old, new, key, words = BAD[case]
+    assert old in BASE
+    path = _write(tmp_path, BASE.replace(old, new, 1))
+    with pytest.raises(ConfigError) as info:
+        cp.load_campaign(path)
+    err = info.value
+    assert err.file == str(path) and err.key == key and words in str(err)
+    assert err.line == _line(path, "out =" if case == "unknown out field" else new)
+    assert "\n" not in str(err)
+    # The command line: one line, exit code 2, no run directory.
+    assert cp.main(["check", str(path)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and key in lines[0]
+    assert not (tmp_path / "runs").exists()
+
+
+def test_missing_replay_file(tmp_path):
+    path = _write(tmp_path, BASE + '\n[[test]]\nprotocol = "replay"\npath = "nowhere.csv"\n')
+    with pytest.raises(ConfigError) as info:
+        cp.load_campaign(path)
+    assert info.value.key == "test[2].path" and info.value.line == _line(path, "nowhere.csv")
+    assert "file not found" in str(info.value) and "nowhere.csv" in str(info.value)
+
+
+def test_bad_replay_file_content_names_both_files(tmp_path):
+    (tmp_path / "bad.csv").write_text("time,z\n0,0\n1,1\n")
+    path = _write(tmp_path, BASE + '\n[[test]]\nprotocol = "replay"\npath = "bad.csv"\n')
+    with pytest.raises(ConfigError) as info:
+        cp.load_campaign(path)
+    msg = str(info.value)
+    assert msg.startswith(f"{path}:{_line(path, 'bad.csv')}: test[2].path:") and "bad.csv" in msg and "header" in msg
+
+
+def test_duplicate_test_names(tmp_path):
+    path = _write(tmp_path, BASE + '\n[[test]]\nprotocol = "frequency_point"\nfrequency_hz = 10.0\n'
+                                   "settle_s = 0.5\n")
+    with pytest.raises(ConfigError) as info:
+        cp.load_campaign(path)
+    assert "duplicate test name 'frequency_point_10Hz_sbds'" in str(info.value)
+    headers = [i for i, line in enumerate(path.read_text().splitlines(), start=1) if line == "[[test]]"]
+    assert info.value.key == "test[2].name" and info.value.line == headers[2]  # the third table, no name key
+
+
+def test_configuration_not_allowed_for_the_buffer(tmp_path):
+    path = _write(tmp_path, BASE + '\n[[test]]\nprotocol = "sbds_characterisation"\n'
+                                   'configurations = ["sbds", "original"]\n')
+    with pytest.raises(ConfigError) as info:
+        cp.load_campaign(path)
+    assert info.value.key == "test[2].configurations" and "buffer specimen" in str(info.value)
+
+
+def test_settling_longer_than_the_road_is_caught_before_output(tmp_path):
+    path = _write(tmp_path, BASE.replace("duration_s = 4.0", "duration_s = 1.0"))
+    with pytest.raises(ConfigError) as info:
+        cp.load_campaign(path)
+    assert info.value.key == "test[0].duration_s" and info.value.line == _line(path, "duration_s = 1.0")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_missing_campaign_table_and_file(tmp_path):
+    path = _write(tmp_path, BASE.split("[[test]]")[0].replace("[campaign]\n", "[campaing]\n"))
+    with pytest.raises(ConfigError, match="unknown key; allowed: campaign, test"):
+        cp.load_campaign(path)
+    with pytest.raises(ConfigError, match="file not found"):
+        cp.load_campaign(tmp_path / "none.toml")
+
+
+# -- protocols --------------------------------------------------------------------------------------
+
+
+def test_registry_is_read_only():
+    with pytest.raises(TypeError):
+        pr.PROTOCOLS["x"] = pr.RandomRoad  # type: ignore[index]
+    with pytest.raises(ConfigError, match="unknown protocol 'nope'; allowed: sbds_characterisation"):
+        pr.protocol_class("nope")
+
+
+def test_frequency_point_amplitude_rule():
+    w = 2 * math.pi
+    assert pr.FrequencyPoint(frequency_hz=1.0).played_amplitude_m == pytest.approx(0.1 / w)
+    assert pr.FrequencyPoint(frequency_hz=30.0).played_amplitude_m == pytest.approx(0.1 / (30 * w))
+    # Displacement limited at low frequency, acceleration limited at high frequency.
+    assert pr.FrequencyPoint(frequency_hz=0.1).played_amplitude_m == pytest.approx(0.05)
+    fast = pr.FrequencyPoint(frequency_hz=30.0, velocity_amplitude_mps=1.0)
+    assert fast.played_amplitude_m == pytest.approx(30.0 / (30 * w) ** 2)
+    assert pr.FrequencyPoint(frequency_hz=5.0, amplitude_m=0.002).played_amplitude_m == 0.002
+
+
+def test_drives_set_up_the_rig(params):
+    fd = pr.ForceDisplacement().drive(params, configuration="original")
+    assert fd.rig == pr.RigSetup("suspension", False, sprung_fixed=True, torsion_bar=False)
+    assert np.max(np.abs(fd.zr_m)) == pytest.approx(0.08, rel=1e-6)
+    road = pr.RandomRoad(road="D", speed_kmh=60.0).drive(params)
+    assert road.rig.sbds_fitted and not road.rig.sprung_fixed and len(road.zr_m) == 200_000
+    # Derived settling: three time constants of the slowest mode (original: 1.29 1/s).
+    orig = pr.RandomRoad().drive(params, configuration="original")
+    assert orig.settle_s == pytest.approx(3.0 / pr.slowest_decay_rate_per_s(params, "original"))
+    assert 2.0 < orig.settle_s < 2.6
+    ch = pr.SbdsCharacterisation().drive(params)
+    assert ch.rig.specimen == "buffer" and ch.settle_s == 1.0 and ch.duration_s == pytest.approx(6.0, abs=1e-3)
+    with pytest.raises(ConfigError, match="not allowed for sbds_characterisation"):
+        pr.SbdsCharacterisation().drive(params, configuration="original")
+
+
+def test_duty_sweep_schedule_covers_the_drive(params):
+    proto = pr.DutySweep(points=3, frequency_hz=2.0, cycles=2, settle_cycles=1)
+    drive = proto.drive(params)
+    sched = drive.duty_schedule
+    assert [s.duty for s in sched] == [0.0, 0.5, 1.0]
+    assert sched[0].t_start_s == pytest.approx(1.0)  # after the 2-cycle ramp at 2 Hz
+    assert all(b.t_start_s == pytest.approx(a.t_end_s) for a, b in zip(sched, sched[1:]))
+    assert all(s.analyse_from_s == pytest.approx(s.t_start_s + 0.5) for s in sched)
+    assert drive.duration_s >= sched[-1].t_end_s
+    assert np.max(np.abs(np.gradient(drive.zr_m, 1e-4))) == pytest.approx(0.2, rel=1e-3)
+
+
+def test_buffer_parameters_with_provenance(tmp_path):
+    b = load_buffer()
+    assert (b.kb, b.cb, b.hb) == (386_000.0, 603.0, 0.61)
+    assert b.k_suspension_n_per_m == pytest.approx(235_460.0)
+    assert {k: q.source for k, q in b.provenance.items()} == {"kb": "paper", "cb": "paper", "hb": "paper",
+                                                               "mb": "assumed"}
+    bad = tmp_path / "buffer.toml"
+    bad.write_text(default_buffer_path().read_text().replace('unit = "N/m"', 'unit = "N/mm"'))
+    with pytest.raises(ConfigError) as info:
+        load_buffer(bad)
+    assert info.value.key == "kb" and info.value.file == str(bad) and info.value.line == 6
