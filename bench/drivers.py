@@ -24,9 +24,9 @@ from typing import Any, Self
 import serial
 
 from protocols.daq_wire import (AssembledSamples, BlockChecker, ControlMessage, Frame, FrameDecoder, SampleBlock,
-                                StreamEventKind, StreamReport, assemble_blocks, encode_frame)
+                                StreamEventKind, StreamReport, assemble_blocks, encode_frame, read_available)
 from protocols.errors import StreamError
-from protocols.rig_wire import RigClient, RigState, ScpiErrorEntry, SprungMass
+from protocols.rig_wire import RigClient, RigState, ScpiErrorEntry, Specimen, SprungMass
 
 #: Longest wait for one rig reply [s] (a query is answered within one simulation period).
 RIG_REPLY_TIMEOUT_S = 5.0
@@ -40,8 +40,6 @@ DAQ_REPLY_TIMEOUT_S = 5.0
 WRITE_TIMEOUT_S = 5.0
 #: Bytes asked of the DAQ link per read.
 DAQ_READ_BYTES = 1024 * 1024
-#: Specimen values of ``CONF:SPEC`` (see firmware_sim.instruments).
-SPECIMENS = ("SUSP", "BUFFER")
 
 
 class RigError(StreamError):
@@ -166,7 +164,7 @@ class RigDriver(_Link):
             raise RigError(f"rig {self.url} reported: " + "; ".join(e.format() for e in entries), entries)
 
     def configure(self, *, sbds: bool | None = None, sprung: SprungMass | str | None = None,
-                  tbar: bool | None = None, specimen: str | None = None) -> None:
+                  tbar: bool | None = None, specimen: Specimen | str | None = None) -> None:
         """Set up the rig (None leaves a setting alone); only while IDLE.
 
         Parameters
@@ -182,16 +180,11 @@ class RigDriver(_Link):
         Raises
         ------
         ValueError
-            An unknown specimen.
+            An unknown sprung-mass or specimen value (nothing is sent).
         RigError
             The rig refused (e.g. ``-221`` while RUNNING or DONE: STOP first).
         """
-        if specimen is not None:
-            if str(specimen).upper() not in SPECIMENS:
-                raise ValueError(f"specimen {specimen!r}; allowed: {', '.join(SPECIMENS)}")
-            # Not (yet) a rig_wire header: sent as a plain line (firmware_sim.instruments).
-            self._write(f"CONF:SPEC {str(specimen).upper()}\n".encode("ascii"))
-        self.client.configure(sbds=sbds, sprung=sprung, tbar=tbar)
+        self.client.configure(sbds=sbds, sprung=sprung, tbar=tbar, specimen=specimen)
         self.check()
 
     def upload_drive(self, displacement_m: Any, rate_hz: float) -> None:
@@ -322,18 +315,10 @@ class DaqDriver(_Link):
 
     # -- link --------------------------------------------------------------------------------
     def _read(self, wait_s: float) -> bytes:
-        # pyserial's socket:// reports at most 1 byte waiting, so wait for one byte, then take
-        # whatever else is there without waiting (timeout 0).
-        port = self.port
         try:
-            port.timeout = wait_s
-            first = port.read(1)
-            if not first:
-                return b""
-            port.timeout = 0
-            return first + port.read(self.read_bytes)
-        except (serial.SerialException, OSError) as exc:
-            raise self._failure(exc) from exc
+            return read_available(self.port, self.read_bytes, wait_s)
+        except StreamError as exc:
+            raise self._failure(exc.__cause__ or exc) from exc
 
     def _take(self, frames: list[Frame]) -> list[SampleBlock]:
         accepted = []

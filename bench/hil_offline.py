@@ -102,7 +102,7 @@ def run_offline_hil(zr_m: np.ndarray, *, configuration: str = "sbds", law: str =
         ct.plant_period_s = period
         index = 0
         for k in range(n_periods):
-            fw.send_sensors(k)
+            fw.send_sensors(k, request=True)
             if k % status_every == 0:
                 fw.send_status()
             clock.t += 0.5 * period

@@ -104,6 +104,7 @@ class Hil:
         self.wait_for_valid = wait_valid
         self.bridge: RemoteBridge | None = None
         self.children: dict[str, Child] = {}
+        self.retired: list[Child] = []
         self.monitor: Any = None
         self.bus_args: list[str] = []
 
@@ -153,6 +154,33 @@ class Hil:
         child = Child(name, proc, log_path, fh)
         self.children[name] = child
         return child
+
+    def restart_controller(self, controller_args: Sequence[str]) -> None:
+        """Replace the controller (new law or config) and wait until the streams are VALID."""
+        if "controller" in self.children:
+            self.terminate("controller")
+            old = self.children.pop("controller")
+            old.log_path.replace(old.log_path.with_name(f"controller-{len(self.retired) + 1}.log"))
+            self.retired.append(old)
+        self.controller_args = list(controller_args)
+        self._spawn("controller", "controller.daemon", self.controller_args)
+        self.with_controller = True
+        if self.wait_for_valid:
+            self.wait_valid()
+
+    def firmware_ports(self, timeout_s: float | None = None) -> dict[str, str]:
+        """``{"rig": "127.0.0.1:PORT", "daq": ...}`` from the firmware's ports line (rig mode)."""
+        deadline = time.monotonic() + (timeout_s or self.startup_timeout_s)
+        child = self.children["firmware"]
+        while time.monotonic() < deadline:
+            self.check_children()
+            for line in child.log_lines():
+                fields = dict(part.split("=", 1) for part in line.split() if "=" in part)
+                if "rig" in fields and "event" not in fields:
+                    return fields
+            if self.monitor is not None:
+                self.monitor.recv(timeout=0.05)
+        raise HilError(f"firmware printed no rig/daq ports within {timeout_s or self.startup_timeout_s:g} s")
 
     def check_children(self) -> None:
         """Raise HilError when a child has died (with the end of its log)."""

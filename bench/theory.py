@@ -20,7 +20,6 @@ import numpy as np
 from bench import plots
 from firmware_sim.physics import calibration as cal
 from firmware_sim.physics import frequency as fr
-from firmware_sim.physics.network import build_network
 from firmware_sim.physics.parameters import PUBLIC_KEYS, SuspensionParameters, load_parameters
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
 from protocols.errors import ConfigError

@@ -61,6 +61,8 @@ class ActuatorEcu:
         self.unlatch_frames = max(1, int(unlatch_frames))
         self._fresh = 0
         self.clock = clock
+        self.lockstep = False
+        self.pending_since_s: float | None = None
         self.latched = True  # boot: PASSIVE until the stream is VALID
         self.last_valid_s: float | None = None
         self.last_refusal: Refusal | None = None
@@ -92,6 +94,7 @@ class ActuatorEcu:
                 self.counters.rejected += 1
                 return False
         self.last_valid_s = now
+        self.pending_since_s = None
         self.latched = False
         sig = frame.signals
         faults = self.faults | (Fault.CONTROLLER if sig.get("ControllerFault") else Fault.NONE)
@@ -106,12 +109,27 @@ class ActuatorEcu:
             self.passive_since_s = now
         return True
 
+    def request_sent(self, now_s: float | None = None) -> None:
+        """Lockstep: the plant has just asked for a command (sent its sensor frame).
+
+        From then on the watchdog times the oldest unanswered request instead of the last
+        command: in lockstep the controller speaks only when asked, so a firmware that was
+        itself busy between two requests must not count that as the controller's silence.
+        """
+        self.lockstep = True
+        if self.pending_since_s is None:
+            self.pending_since_s = self.clock() if now_s is None else now_s
+
     def tick(self, now_s: float | None = None) -> bool:
         """Run the watchdog; return True when it has just tripped to PASSIVE."""
         now = self.clock() if now_s is None else now_s
         if self.latched:
             return False
-        if self.last_valid_s is None or now - self.last_valid_s > self.command_timeout_s:
+        if self.lockstep:
+            late = self.pending_since_s is not None and now - self.pending_since_s > self.command_timeout_s
+        else:
+            late = self.last_valid_s is None or now - self.last_valid_s > self.command_timeout_s
+        if late:
             self.trip(now)
             return True
         return False

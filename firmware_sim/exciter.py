@@ -29,7 +29,6 @@ All of this runs in the simulation loop's thread: the rig server hands parsed co
 from __future__ import annotations
 
 import dataclasses
-import enum
 import math
 from collections.abc import Callable
 from typing import Any
@@ -40,7 +39,7 @@ from firmware_sim.daq import DaqSource, SuspensionSource
 from firmware_sim.hil import FirmwareSim
 from firmware_sim.physics.buffer import BufferSpecimen, load_buffer
 from protocols.errors import ConfigError, SbdsError
-from protocols.rig_wire import ErrorQueue, RigCommand, RigHeader, RigState, ScpiCode, SprungMass
+from protocols.rig_wire import ErrorQueue, RigCommand, RigHeader, RigState, ScpiCode, Specimen, SprungMass
 
 #: ``*IDN?`` reply: manufacturer, model, serial, firmware version (IEEE 488.2 fields).
 IDENTITY = "SBDS-HIL,MTS exciter (simulated),0,0.1.0"
@@ -51,13 +50,6 @@ DEFAULT_DRIVE_RATE_HZ = 10_000.0
 MAX_DISPLACEMENT_M = 0.25
 #: Longest drive after resampling, in plant steps (1 h at 10 kHz; bounds memory).
 MAX_DRIVE_STEPS = 36_000_000
-
-
-class Specimen(enum.StrEnum):
-    """What is mounted on the exciter (SCPI ``CONF:SPEC SUSP|BUFFER``)."""
-
-    SUSPENSION = "SUSP"
-    BUFFER = "BUFFER"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -251,6 +243,7 @@ class Exciter:
             RigHeader.SBDS: lambda v: self.configure(sbds=v),
             RigHeader.SPRUNG: lambda v: self.configure(sprung=v),
             RigHeader.TBAR: lambda v: self.configure(torsion_bar=v),
+            RigHeader.SPEC: lambda v: self.configure(specimen=v),
             RigHeader.UPLOAD: lambda v: self.load_drive(v),
             RigHeader.RATE: lambda v: self.set_drive_rate(v),
             RigHeader.START: lambda _: self.start(),

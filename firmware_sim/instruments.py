@@ -19,10 +19,6 @@ simulation loop's thread, which calls :meth:`RigStation.period` once per period:
 So the plant, the exciter and the acquisition are touched by one thread only; the
 hand-over is a locked queue of received bytes each way.
 
-Specimen selection: ``CONF:SPEC BUFFER|SUSP`` (long form ``CONFigure:SPECimen``, values
-also ``BUFFer``, ``SUSPension``) is handled here, in front of the rig_wire parser, until
-``protocols.rig_wire`` knows the header; everything else goes through that parser as is.
-
 Fault injection (tests and demonstrations): a :class:`FaultInjection` given to
 :class:`DaqServer` drops, corrupts or repeats chosen blocks on the wire, so the bench's
 gap, CRC and duplicate detection can be shown to work end to end.
@@ -41,12 +37,11 @@ from types import TracebackType
 from typing import Any
 
 from firmware_sim.daq import Acquisition, DaqRequestError, ERR_BAD_REQUEST
-from firmware_sim.exciter import Exciter, Specimen
+from firmware_sim.exciter import Exciter
 from protocols.daq_wire import ControlMessage, FrameDecoder, SampleBlock, encode_frame
 from protocols.errors import SbdsError
 from protocols.logfmt import get_logger
-from protocols.rig_wire import (MAX_DRIVE_BYTES, MAX_LINE_BYTES, ErrorQueue, RigCommand, RigCommandParser,
-                                ScpiCode, format_reply)
+from protocols.rig_wire import MAX_DRIVE_BYTES, RigCommandParser, format_reply
 
 #: Default address every server binds (RELIABILITY.md "Security").
 DEFAULT_HOST = "127.0.0.1"
@@ -407,127 +402,6 @@ class InstrumentServer:
 
 # -- the rig link -------------------------------------------------------------------------------
 
-#: Header forms of the specimen command (SCPI long/short forms of ``CONFigure:SPECimen``).
-SPEC_HEADERS = frozenset({"CONF:SPEC", "CONF:SPECIMEN", "CONFIGURE:SPEC", "CONFIGURE:SPECIMEN"})
-#: Its values (long and short forms) and the specimen each names.
-SPEC_VALUES: dict[str, Specimen] = {"SUSP": Specimen.SUSPENSION, "SUSPENSION": Specimen.SUSPENSION,
-                                    "BUFF": Specimen.BUFFER, "BUFFER": Specimen.BUFFER}
-
-
-def _spec_argument(line: bytes) -> str | None:
-    """The argument text of a ``CONF:SPEC`` line ("" if none); None if the line is not one."""
-    try:
-        text = line.decode("ascii").strip()
-    except UnicodeDecodeError:
-        return None  # not ours: the rig_wire parser reports it
-    head, _, arg = text.partition(" ")
-    return arg.strip() if head.lstrip(":").upper() in SPEC_HEADERS else None
-
-
-def _spec_value(arg: str, errors: ErrorQueue) -> Specimen | None:
-    """The specimen ``arg`` names, or None with the fault queued."""
-    if not arg:
-        errors.push(ScpiCode.MISSING_PARAMETER, "expected BUFFER or SUSP")
-    elif "," in arg:
-        errors.push(ScpiCode.PARAMETER_NOT_ALLOWED, f"{arg[:40]}; one parameter at most")
-    elif arg.upper() not in SPEC_VALUES:
-        errors.push(ScpiCode.ILLEGAL_PARAMETER_VALUE, f"{arg[:40]}; allowed: BUFFER, SUSP")
-    else:
-        return SPEC_VALUES[arg.upper()]
-    return None
-
-
-class SpecimenRouter:
-    """Take ``CONF:SPEC`` lines out of the rig byte stream; pass the rest to the rig_wire parser.
-
-    Follows the parser's framing exactly where it matters: a line starts after a newline
-    that is not inside a definite-length block (``#<d><len><data>``), a block's bytes are
-    passed through uninspected, and after a block, a malformed block header or an overlong
-    line everything up to the next newline belongs to the same command. Commands come out
-    in stream order.
-
-    Parameters
-    ----------
-    parser : RigCommandParser
-        Receives every byte that is not a specimen command.
-    max_line_bytes : int
-        As the parser's.
-    """
-
-    def __init__(self, parser: RigCommandParser, *, max_line_bytes: int = MAX_LINE_BYTES) -> None:
-        self.parser = parser
-        self.max_line_bytes = max_line_bytes
-        self._buf = bytearray()
-        self._block_left = 0
-        self._to_eol = False
-
-    def feed(self, data: bytes) -> list[RigCommand | Specimen]:
-        """Add received bytes; return the commands they complete, in order."""
-        buf = self._buf
-        buf += data
-        out: list[RigCommand | Specimen] = []
-        passed = bytearray()
-
-        def pass_on(n: int) -> None:
-            passed.extend(buf[:n])
-            del buf[:n]
-
-        while buf:
-            if self._block_left:
-                n = min(self._block_left, len(buf))
-                pass_on(n)
-                self._block_left -= n
-                self._to_eol = self._block_left == 0
-                continue
-            if self._to_eol:
-                nl = buf.find(b"\n")
-                pass_on(len(buf) if nl < 0 else nl + 1)
-                self._to_eol = nl < 0
-                continue
-            nl = buf.find(b"\n", 0, self.max_line_bytes + 1)
-            hs = buf.find(b"#", 0, nl if nl >= 0 else self.max_line_bytes + 1)
-            if hs >= 0:
-                if not self._route_block(hs, pass_on):
-                    break
-                continue
-            if nl < 0:
-                if len(buf) > self.max_line_bytes:
-                    pass_on(len(buf))
-                    self._to_eol = True
-                break
-            arg = _spec_argument(bytes(buf[:nl]))
-            if arg is None:
-                pass_on(nl + 1)
-                continue
-            del buf[:nl + 1]
-            # What came before goes first, so commands and their errors keep stream order.
-            out += self.parser.feed(passed)
-            passed.clear()
-            spec = _spec_value(arg, self.parser.errors)
-            if spec is not None:
-                out.append(spec)
-        out += self.parser.feed(passed)
-        return out
-
-    def _route_block(self, hs: int, pass_on: Callable[[int], None]) -> bool:
-        buf = self._buf
-        if len(buf) < hs + 2:
-            return False
-        n_digits = buf[hs + 1] - ord("0")
-        if not 1 <= n_digits <= 9:
-            pass_on(hs + 1)  # the parser refuses it and skips the rest of the line
-            self._to_eol = True
-            return True
-        if len(buf) < hs + 2 + n_digits:
-            return False
-        digits = bytes(buf[hs + 2:hs + 2 + n_digits])
-        pass_on(hs + 2 + n_digits if digits.isdigit() else hs + 2)
-        if digits.isdigit():
-            self._block_left = int(digits)
-        self._to_eol = self._block_left == 0
-        return True
-
-
 class RigServer(InstrumentServer):
     """The exciter's SCPI link on TCP.
 
@@ -544,25 +418,21 @@ class RigServer(InstrumentServer):
         super().__init__(host, port, name="rig", input_event=input_event)
         self.exciter = exciter
         self.commands = 0
-        self._router: SpecimenRouter | None = None
+        self._parser: RigCommandParser | None = None
 
     def _on_open(self, conn: int) -> None:
         # Framing state is per connection; the error queue is the instrument's.
-        self._router = SpecimenRouter(RigCommandParser(self.exciter.errors))
+        self._parser = RigCommandParser(self.exciter.errors)
 
     def _on_close(self) -> None:
-        self._router = None
+        self._parser = None
 
     def _on_data(self, conn: int, data: bytes) -> None:
         """Parse the bytes and have the exciter carry the commands out; queue the replies."""
-        ex = self.exciter
-        assert self._router is not None
-        for command in self._router.feed(data):
+        assert self._parser is not None
+        for command in self._parser.feed(data):
             self.commands += 1
-            if isinstance(command, Specimen):
-                reply = ex.guarded(lambda v: ex.configure(specimen=v), command)
-            else:
-                reply = ex.execute(command)
+            reply = self.exciter.execute(command)
             if reply is not None:
                 self._send(conn, format_reply(reply))
 

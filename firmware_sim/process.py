@@ -166,8 +166,11 @@ class FirmwareLink:
             log.warning("watchdog", mode="PASSIVE", latched=True, plant_time_s=round(self.sim.time_s, 4))
         return got
 
-    def send_sensors(self, plant_step: int) -> None:
+    def send_sensors(self, plant_step: int, *, request: bool = False) -> None:
+        """Send the SensorFrame of ``plant_step``; ``request``: lockstep, a command is owed."""
         self.bus.send(self.codec.encode("SensorFrame", self.sim.sensor_signals(plant_step), saturate=True))
+        if request and self.load_box_duty is None:
+            self.sim.ecu.request_sent()
 
     def send_status(self) -> None:
         self.bus.send(self.codec.encode("ActuatorStatus", self.sim.status_signals(self.codec.counters),
@@ -192,7 +195,7 @@ def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: Stop,
     k = 0
     while not stop.requested and _more(sim, run_s, station):
         period_start = time.monotonic()
-        link.send_sensors(k)
+        link.send_sensors(k, request=True)
         if k % status_every == 0:
             link.send_status()
         want = k & 0xFFFF

@@ -46,6 +46,8 @@ MAX_CHANNEL_NAME_CHARS = 64
 MAX_RATE_HZ = 1.0e6
 #: Events kept in a report (counts are never capped).
 MAX_EVENTS = 1000
+#: Most bytes one read of a link takes (:func:`read_available`, :class:`FrameLink`).
+READ_BYTES = 1024 * 1024
 #: Longest assembled recording, in samples per channel (1 h at 10 kHz).
 MAX_ASSEMBLED_SAMPLES = 36_000_000
 CONTROL_KINDS = ("configure", "start", "stop", "status", "ack", "error")
@@ -569,31 +571,66 @@ def _flush(port: Any) -> None:
         flush()
 
 
-def read_available(port: Any, max_bytes: int) -> bytes:
-    """Read what a port has, waiting at most its own timeout for the first byte.
+def read_available(port: Any, max_bytes: int, timeout_s: float | None = None) -> bytes:
+    """Read what a port has, waiting only for the first byte.
 
-    pyserial ports (``in_waiting``) are asked for what is buffered, or one byte (which waits
-    up to the port timeout; ``b""`` then means nothing came). Other streams (socket files)
-    return what one ``read`` gives; for them ``b""`` is the end of the stream, and a socket
-    timeout gives ``b""`` too.
+    A pyserial port waits up to ``timeout_s`` (default: its own timeout) for one byte
+    (``b""`` then means nothing came), then takes what else has already arrived without
+    waiting (timeout 0), in reads of up to ``max_bytes`` in all, until a read comes back
+    short; the port's timeout is restored. ``in_waiting`` cannot size the read: over
+    ``socket://`` it only says 0 or 1. Other streams (socket files) return what one ``read``
+    gives; for them ``b""`` is the end of the stream, and a socket timeout gives ``b""`` too.
+
+    Parameters
+    ----------
+    port : pyserial port or binary socket file
+    max_bytes : int
+        Most bytes returned.
+    timeout_s : float, optional
+        Longest wait for the first byte (pyserial ports; a socket file's own timeout rules).
 
     Raises
     ------
     StreamError
-        The transport failed or a non-serial stream ended (wraps OSError and pyserial's
-        SerialException, which is one).
+        The transport failed or the peer closed the link (wraps OSError and pyserial's
+        SerialException, which is one). Bytes that came before the end are returned
+        first; the next call raises.
     """
-    waiting = getattr(port, "in_waiting", None)
-    size = max_bytes if waiting is None else max(1, min(max_bytes, waiting))
     try:
-        data = port.read(size)
-    except TimeoutError:
+        if hasattr(port, "in_waiting"):  # pyserial
+            return _read_burst(port, max_bytes, timeout_s)
+        data = port.read(max_bytes)
+    except TimeoutError:  # a socket file's timeout
         return b""
     except OSError as exc:
         raise StreamError(f"link read failed: {exc}") from exc
-    if not data and waiting is None:
+    if not data:
         raise StreamError("link closed by the peer (end of stream)")
-    return bytes(data or b"")
+    return bytes(data)
+
+
+def _read_burst(port: Any, max_bytes: int, timeout_s: float | None) -> bytes:
+    own_timeout_s = port.timeout
+    try:
+        if timeout_s is not None:
+            port.timeout = timeout_s
+        data = bytearray(port.read(1))
+        if not data:
+            return b""
+        port.timeout = 0
+        while len(data) < max_bytes:
+            want = max_bytes - len(data)
+            try:
+                chunk = port.read(want)
+            except OSError:
+                break  # the peer went away after these bytes: the next call reports it
+            data += chunk
+            if len(chunk) < want:
+                break
+        return bytes(data)
+    finally:
+        if port.timeout != own_timeout_s:
+            port.timeout = own_timeout_s
 
 
 class FrameLink:
@@ -603,7 +640,7 @@ class FrameLink:
     ----------
     port : pyserial port or binary socket file
         Opened by the caller (e.g. ``serial.serial_for_url(url, timeout=0.05)``); its timeout
-        bounds each read.
+        bounds the wait of each read (see :func:`read_available`).
     decoder : FrameDecoder, optional
         A new one (with its own report) by default.
     read_size : int
@@ -612,7 +649,7 @@ class FrameLink:
         Monotonic seconds, for :meth:`recv` deadlines.
     """
 
-    def __init__(self, port: Any, *, decoder: FrameDecoder | None = None, read_size: int = 65536,
+    def __init__(self, port: Any, *, decoder: FrameDecoder | None = None, read_size: int = READ_BYTES,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.port = port
         self.decoder = decoder if decoder is not None else FrameDecoder()

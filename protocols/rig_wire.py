@@ -9,6 +9,7 @@ case-insensitive, may start with ``:`` and accept SCPI long and short forms
 ``CONF:SBDS ON|OFF``                    SBDS fitted or removed (also ``1|0``)
 ``CONF:SPRUNG FIXED|FREE``              sprung mass fixed or free
 ``CONF:TBAR ON|OFF``                    torsion bar connected
+``CONF:SPEC BUFFer|SUSPension``         specimen: the buffer alone or the road-wheel station
 ``DRIVE:UPLOAD #<d><len><data>``        drive file: IEEE 488.2 definite-length block whose
                                         ``<len>`` bytes are float64 little-endian road
                                         displacements in metres (``<d>`` = digits of len)
@@ -33,7 +34,7 @@ import enum
 import math
 import re
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -48,6 +49,7 @@ DRIVE_RATE_RANGE_HZ = (1.0, 100_000.0)
 #: Errors the queue holds before it reports an overflow.
 ERROR_QUEUE_CAPACITY = 16
 _DRIVE_DTYPE = np.dtype("<f8")
+_E = TypeVar("_E", bound=enum.StrEnum)
 _NR3 = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?(\s*HZ)?", re.IGNORECASE)
 
 
@@ -60,6 +62,7 @@ class RigHeader(enum.StrEnum):
     SBDS = "CONF:SBDS"
     SPRUNG = "CONF:SPRUNG"
     TBAR = "CONF:TBAR"
+    SPEC = "CONF:SPEC"
     UPLOAD = "DRIVE:UPLOAD"
     RATE = "DRIVE:RATE"
     START = "START"
@@ -87,6 +90,13 @@ class SprungMass(enum.StrEnum):
 
     FIXED = "FIXED"
     FREE = "FREE"
+
+
+class Specimen(enum.StrEnum):
+    """``CONF:SPEC`` values: what is mounted on the exciter (long forms ``SUSPension``, ``BUFFer``)."""
+
+    SUSPENSION = "SUSP"
+    BUFFER = "BUFFER"
 
 
 class ScpiCode(enum.IntEnum):
@@ -194,8 +204,8 @@ class RigCommand:
     ----------
     header : RigHeader
     value : Any
-        ``bool`` for CONF:SBDS and CONF:TBAR, :class:`SprungMass` for CONF:SPRUNG, ``float``
-        Hz for DRIVE:RATE, a float64 array of displacements (m) for DRIVE:UPLOAD, else None.
+        ``bool`` for CONF:SBDS and CONF:TBAR, :class:`SprungMass` for CONF:SPRUNG,
+        :class:`Specimen` for CONF:SPEC, ``float`` Hz for DRIVE:RATE, a float64 array of displacements (m) for DRIVE:UPLOAD, else None.
     """
 
     header: RigHeader
@@ -223,13 +233,24 @@ def _bool_param(arg: str | None) -> bool:
     return values[arg.upper()]
 
 
-def _sprung_param(arg: str | None) -> SprungMass:
-    if arg is None:
-        raise _Fault(ScpiCode.MISSING_PARAMETER, "expected FIXED or FREE")
-    try:
-        return SprungMass(arg.upper())
-    except ValueError:
-        raise _Fault(ScpiCode.ILLEGAL_PARAMETER_VALUE, f"{arg[:40]}; allowed: FIXED, FREE") from None
+def _choice_param(patterns: dict[str, enum.StrEnum]) -> Callable[[str | None], enum.StrEnum]:
+    """A parser of SCPI character data: each value by its mnemonic pattern (``SUSPension``)."""
+    forms = {form: value for pattern, value in patterns.items()
+             for form in (pattern.upper(), "".join(c for c in pattern if not c.islower()))}
+    names = [str(value) for value in patterns.values()]
+
+    def parse(arg: str | None) -> enum.StrEnum:
+        if arg is None:
+            raise _Fault(ScpiCode.MISSING_PARAMETER, f"expected {' or '.join(names)}")
+        try:
+            return forms[arg.upper()]
+        except KeyError:
+            raise _Fault(ScpiCode.ILLEGAL_PARAMETER_VALUE, f"{arg[:40]}; allowed: {', '.join(names)}") from None
+    return parse
+
+
+_sprung_param = _choice_param({"FIXED": SprungMass.FIXED, "FREE": SprungMass.FREE})
+_specimen_param = _choice_param({"BUFFer": Specimen.BUFFER, "SUSPension": Specimen.SUSPENSION})
 
 
 def _rate_param(arg: str | None) -> float:
@@ -264,6 +285,7 @@ _COMMANDS: dict[RigHeader, tuple[str, Any]] = {
     RigHeader.SBDS: ("CONFigure:SBDS", _bool_param),
     RigHeader.SPRUNG: ("CONFigure:SPRung", _sprung_param),
     RigHeader.TBAR: ("CONFigure:TBAR", _bool_param),
+    RigHeader.SPEC: ("CONFigure:SPECimen", _specimen_param),
     RigHeader.UPLOAD: ("DRIVe:UPLoad", _BLOCK),
     RigHeader.RATE: ("DRIVe:RATE", _rate_param),
     RigHeader.START: ("STARt", _no_param),
@@ -530,6 +552,13 @@ def format_reply(text: str) -> bytes:
     return text.encode("ascii") + b"\n"
 
 
+def _member(kind: type[_E], value: _E | str, what: str) -> _E:
+    try:
+        return kind(str(value).upper())
+    except ValueError:
+        raise ValueError(f"{what} {value!r}; allowed: {', '.join(kind)}") from None
+
+
 class RigClient:
     """Bench side of the rig link.
 
@@ -597,12 +626,26 @@ class RigClient:
         self.write(RigHeader.RST)
 
     def configure(self, *, sbds: bool | None = None, sprung: SprungMass | str | None = None,
-                  tbar: bool | None = None) -> None:
-        """Send the given CONF commands (None leaves a setting alone)."""
+                  tbar: bool | None = None, specimen: Specimen | str | None = None) -> None:
+        """Send the given CONF commands (None leaves a setting alone).
+
+        ``sprung`` and ``specimen`` are checked (case-insensitively) before anything is sent.
+
+        Raises
+        ------
+        ValueError
+            ``sprung`` is not FIXED or FREE, or ``specimen`` not SUSP or BUFFER.
+        StreamError
+            The transport failed.
+        """
+        sprung_value = None if sprung is None else _member(SprungMass, sprung, "sprung")
+        specimen_value = None if specimen is None else _member(Specimen, specimen, "specimen")
+        if specimen_value is not None:
+            self.write(RigHeader.SPEC, specimen_value)
         if sbds is not None:
             self.write(RigHeader.SBDS, sbds)
-        if sprung is not None:
-            self.write(RigHeader.SPRUNG, SprungMass(sprung))
+        if sprung_value is not None:
+            self.write(RigHeader.SPRUNG, sprung_value)
         if tbar is not None:
             self.write(RigHeader.TBAR, tbar)
 

@@ -7,6 +7,7 @@ import socket
 import struct
 import zlib
 from collections.abc import Iterator
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -338,3 +339,43 @@ def test_link_over_tcp_socket(tcp_pair: tuple[serial.SerialBase, socket.socket])
         server.shutdown(socket.SHUT_WR)
         with pytest.raises(StreamError):  # the peer went away: a clear error, not a hang
             client.recv(timeout_s=5.0)
+
+
+class CountingPort:
+    """A pyserial port that counts the reads asked of it."""
+
+    def __init__(self, port: serial.SerialBase) -> None:
+        self._port = port
+        self.reads = 0
+
+    def read(self, size: int = 1) -> bytes:
+        self.reads += 1
+        return self._port.read(size)
+
+    @property
+    def timeout(self) -> float | None:
+        return self._port.timeout
+
+    @timeout.setter
+    def timeout(self, value: float | None) -> None:
+        self._port.timeout = value
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._port, name)
+
+
+def test_a_burst_over_tcp_is_read_in_few_reads_and_nothing_before_the_end_is_lost(
+        tcp_pair: tuple[serial.SerialBase, socket.socket]) -> None:
+    client_port, server = tcp_pair
+    port = CountingPort(client_port)
+    link = FrameLink(port)
+    n_blocks = 80  # 0.4 s at 10 kHz, ~55 kB: fits the socket buffers, so sendall cannot stall
+    server.sendall(b"".join(encode_frame(make_block(s)) for s in range(n_blocks)))
+    server.shutdown(socket.SHUT_WR)  # the end of the stream right behind the burst
+    frames = [link.recv(timeout_s=5.0) for _ in range(n_blocks)]
+    assert [f.seq for f in frames] == list(range(n_blocks)) and link.decoder.report.clean
+    with pytest.raises(StreamError, match="link read failed"):
+        link.recv(timeout_s=5.0)
+    # pyserial's socket:// says at most 1 byte is waiting; read by that, this took ~55,000 reads.
+    assert port.reads <= 10
+    assert client_port.timeout == 0.05  # the port's own timeout is restored after each read

@@ -21,8 +21,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from bench.drivers import DaqDriver, RigDriver, RigError
 from firmware_sim.actuator.circuit import Actuator
@@ -31,13 +29,12 @@ from firmware_sim.actuator.modes import Mode
 from firmware_sim.daq import SUSPENSION_CHANNELS, Acquisition, DaqRequestError
 from firmware_sim.exciter import BufferBench, Exciter, RigSetup, Specimen, resample_drive
 from firmware_sim.hil import FirmwareSim
-from firmware_sim.instruments import FaultInjection, ListenError, RigStation, SpecimenRouter
+from firmware_sim.instruments import FaultInjection, ListenError, RigStation
 from firmware_sim.physics.buffer import BufferSpecimen, load_buffer
 from firmware_sim.physics.parameters import load_parameters
 from protocols.daq_wire import SampleBlock, encode_frame
 from protocols.errors import StreamError
-from protocols.rig_wire import (RigCommandParser, RigHeader, RigState, ScpiCode, encode_drive, format_block,
-                                format_command)
+from protocols.rig_wire import RigState, ScpiCode
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Bound on every wait of these tests [s]; nothing here normally takes more than a second.
@@ -344,40 +341,6 @@ def test_daq_driver_checks_blocks_over_loop_url() -> None:
         assert [blk.seq for blk in got] == [0, 1, 3]
         assert (daq.report.counts["gap"], daq.report.counts["duplicate"]) == (1, 1)
         assert daq.assembled().gaps == [(2, 1)]
-
-
-# --- the specimen router keeps the rig_wire parser's framing -------------------------------------
-
-_FRAGMENTS = [b"*IDN?\n", b"STAT?\n", b"START\n", b"CONF:SBDS ON\n", b"CONF:SBDS\n", b"FOO\n", b"\n", b"#",
-              b"DRIVE:UPLOAD ", b"#18" + bytes(8), b"#216" + b"CONF:SPEC BUFF\n\n", b"#0", b"#2x", b"\r\n", b"x" * 50,
-              format_command(RigHeader.UPLOAD, encode_drive([0.0, 0.01])), b"DRIVE:RATE 5e3\n"]
-
-
-@settings(max_examples=300, deadline=None)
-@given(st.lists(st.sampled_from(_FRAGMENTS), max_size=30), st.integers(1, 7))
-def test_router_is_transparent_to_everything_but_the_specimen_command(parts: list[bytes], chunk: int) -> None:
-    data = b"".join(parts)
-    plain = RigCommandParser(max_line_bytes=64)
-    routed = SpecimenRouter(RigCommandParser(max_line_bytes=64), max_line_bytes=64)
-    expected = plain.feed(data)
-    got = []
-    for i in range(0, len(data), chunk):
-        got += routed.feed(data[i:i + chunk])
-    assert [(c.header, repr(c.value)) for c in got] == [(c.header, repr(c.value)) for c in expected]
-    assert [routed.parser.errors.pop() for _ in range(len(routed.parser.errors))] == \
-        [plain.errors.pop() for _ in range(len(plain.errors))]
-
-
-def test_router_takes_specimen_lines_in_order_even_next_to_blocks() -> None:
-    block = b"CONF:SPEC BUFFER\n#9xyz\nCONF"  # framing characters inside a drive block
-    data = (b"DRIVE:UPLOAD " + format_block(block[:24]) + b"\nconf:spec buff\nSTART\n:CONFIGURE:SPECIMEN susp\n"
-            b"FOO\nCONF:SPEC\nCONF:SPEC X,Y\n*IDN?\n")
-    router = SpecimenRouter(RigCommandParser())
-    out = [c if isinstance(c, Specimen) else c.header for c in router.feed(data)]
-    assert out == [RigHeader.UPLOAD, Specimen.BUFFER, RigHeader.START, Specimen.SUSPENSION, RigHeader.IDN]
-    errors = router.parser.errors
-    assert [errors.pop().code for _ in range(len(errors))] == [
-        ScpiCode.UNDEFINED_HEADER, ScpiCode.MISSING_PARAMETER, ScpiCode.PARAMETER_NOT_ALLOWED]
 
 
 # --- the firmware process in rig mode with a load box -----------------------------------------------

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from protocols.errors import StreamError
 from protocols.rig_wire import (MAX_LINE_BYTES, NO_ERROR, ErrorQueue, RigClient, RigCommandParser, RigHeader,
-                                RigState, ScpiCode, ScpiErrorEntry, SprungMass, encode_drive, format_block,
+                                RigState, ScpiCode, ScpiErrorEntry, Specimen, SprungMass, encode_drive, format_block,
                                 format_command, format_reply)
 
 
@@ -41,6 +41,10 @@ def parse(data: bytes, **kwargs: Any) -> tuple[list[tuple[str, Any]], list[int]]
     (b"CONF:SPRUNG FIXED", RigHeader.SPRUNG, SprungMass.FIXED),
     (b"CONF:SPR free", RigHeader.SPRUNG, SprungMass.FREE),
     (b"CONF:TBAR 0", RigHeader.TBAR, False),
+    (b"CONF:SPEC BUFFER", RigHeader.SPEC, Specimen.BUFFER),
+    (b"conf:spec buff", RigHeader.SPEC, Specimen.BUFFER),
+    (b"CONF:SPECIMEN SUSP", RigHeader.SPEC, Specimen.SUSPENSION),
+    (b":CONFIGURE:SPECIMEN suspension", RigHeader.SPEC, Specimen.SUSPENSION),
     (b"DRIVE:RATE 10000", RigHeader.RATE, 10000.0),
     (b"DRIV:RATE 2.5e3 Hz", RigHeader.RATE, 2500.0),
     (b"drive:rate .5E+1", RigHeader.RATE, 5.0),
@@ -65,6 +69,11 @@ def test_each_command_parses(line: bytes, header: RigHeader, value: Any) -> None
     (b"CONF:SBDS", ScpiCode.MISSING_PARAMETER),
     (b"CONF:SBDS MAYBE", ScpiCode.ILLEGAL_PARAMETER_VALUE),
     (b"CONF:SPRUNG LOOSE", ScpiCode.ILLEGAL_PARAMETER_VALUE),
+    (b"CONF:SPEC", ScpiCode.MISSING_PARAMETER),
+    (b"CONF:SPEC TYRE", ScpiCode.ILLEGAL_PARAMETER_VALUE),
+    (b"CONF:SPEC BUF", ScpiCode.ILLEGAL_PARAMETER_VALUE),  # neither long nor short form
+    (b"CONF:SPEC BUFF,SUSP", ScpiCode.PARAMETER_NOT_ALLOWED),
+    (b"CONF:SPECI BUFF", ScpiCode.UNDEFINED_HEADER),
     (b"CONF:TBAR ON,OFF", ScpiCode.PARAMETER_NOT_ALLOWED),
     (b"START NOW", ScpiCode.PARAMETER_NOT_ALLOWED),
     (b"DRIVE:RATE", ScpiCode.MISSING_PARAMETER),
@@ -115,6 +124,18 @@ def test_block_holding_newlines_and_hashes_is_taken_whole() -> None:
 ])
 def test_bad_blocks_queue_one_error_and_stay_in_step(data: bytes, code: ScpiCode) -> None:
     assert parse(data + b"*IDN?\n") == ([(RigHeader.IDN, None)], [code])
+
+
+def test_specimen_lines_keep_stream_order_and_are_data_inside_blocks() -> None:
+    block = b"CONF:SPEC BUFFER\n#9xyz\nCONF"  # framing characters inside a drive block
+    data = (b"DRIVE:UPLOAD " + format_block(block[:24]) + b"\nconf:spec buff\nSTART\n:CONFIGURE:SPECIMEN susp\n"
+            b"FOO\nCONF:SPEC\nCONF:SPEC X,Y\n*IDN?\n")
+    commands, codes = parse(data)
+    assert [h for h, _ in commands] == [RigHeader.UPLOAD, RigHeader.SPEC, RigHeader.START, RigHeader.SPEC,
+                                        RigHeader.IDN]
+    assert commands[0][1].tobytes() == block[:24]
+    assert [commands[1][1], commands[3][1]] == [Specimen.BUFFER, Specimen.SUSPENSION]
+    assert codes == [ScpiCode.UNDEFINED_HEADER, ScpiCode.MISSING_PARAMETER, ScpiCode.PARAMETER_NOT_ALLOWED]
 
 
 def test_oversized_block_is_refused_and_skipped_without_buffering() -> None:
@@ -185,6 +206,30 @@ def test_chunking_never_changes_the_outcome(lines: list[bytes], chunk: int) -> N
     assert [h for h, _ in commands] == [h for h, _ in whole[0]] and codes == whole[1]
 
 
+_FRAGMENTS = [b"*IDN?\n", b"START\n", b"CONF:SBDS ON\n", b"CONF:SPEC BUFF\n", b"conf:specimen susp\r\n",
+              b"CONF:SPEC\n", b"CONF:SPEC TYRE\n", b"FOO\n", b"\n", b"#", b"DRIVE:UPLOAD ", b"CONF:SPEC ",
+              b"#18" + bytes(8), b"#216" + b"CONF:SPEC BUFF\n\n", b"#0", b"#2x", b"\r\n", b"x" * 50,
+              format_command(RigHeader.UPLOAD, encode_drive([0.0, 0.01])), b"DRIVE:RATE 5e3\n"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(parts=st.lists(st.sampled_from(_FRAGMENTS), max_size=30), chunk=st.integers(1, 7))
+def test_specimen_commands_parse_alike_in_any_chunking_next_to_blocks(parts: list[bytes], chunk: int) -> None:
+    data = b"".join(parts)
+    whole = RigCommandParser(max_line_bytes=64)
+    expected = whole.feed(data)
+    parser = RigCommandParser(max_line_bytes=64)
+    got = []
+    for i in range(0, len(data), chunk):
+        got += parser.feed(data[i:i + chunk])
+    assert [(c.header, repr(c.value)) for c in got] == [(c.header, repr(c.value)) for c in expected]
+    assert [parser.errors.pop() for _ in range(len(parser.errors))] == \
+        [whole.errors.pop() for _ in range(len(whole.errors))]
+    # Only a specimen line standing on its own is the command: never one inside a block.
+    assert sum(c.header is RigHeader.SPEC for c in got) <= sum(p in (b"CONF:SPEC BUFF\n", b"conf:specimen susp\r\n")
+                                                               for p in parts)
+
+
 @settings(max_examples=200, deadline=None)
 @given(data=st.binary(max_size=3000), chunk=st.integers(1, 500))
 def test_random_bytes_never_raise_and_memory_stays_bounded(data: bytes, chunk: int) -> None:
@@ -200,11 +245,13 @@ def test_random_bytes_never_raise_and_memory_stays_bounded(data: bytes, chunk: i
        drive=st.lists(st.floats(-1.0, 1.0), min_size=1, max_size=50))
 def test_formatted_commands_parse_back(rate_hz: float, on: bool, drive: list[float]) -> None:
     data = (format_command(RigHeader.RATE, rate_hz) + format_command(RigHeader.TBAR, on)
-            + format_command(RigHeader.SPRUNG, SprungMass.FIXED) + format_command("DRIVE:UPLOAD", encode_drive(drive)))
+            + format_command(RigHeader.SPRUNG, SprungMass.FIXED) + format_command(RigHeader.SPEC, Specimen.BUFFER)
+            + format_command("DRIVE:UPLOAD", encode_drive(drive)))
     commands, codes = parse(data)
     assert codes == []
-    assert commands[:3] == [(RigHeader.RATE, rate_hz), (RigHeader.TBAR, on), (RigHeader.SPRUNG, SprungMass.FIXED)]
-    np.testing.assert_array_equal(commands[3][1], drive)
+    assert commands[:4] == [(RigHeader.RATE, rate_hz), (RigHeader.TBAR, on), (RigHeader.SPRUNG, SprungMass.FIXED),
+                            (RigHeader.SPEC, Specimen.BUFFER)]
+    np.testing.assert_array_equal(commands[4][1], drive)
 
 
 def test_formatting_refuses_what_cannot_travel() -> None:
@@ -278,7 +325,9 @@ def test_client_drives_a_rig_over_a_socket_file(socketpair_client: tuple[RigClie
     client.start()  # no drive file yet: the rig refuses and queues why
     with pytest.raises(StreamError, match='-221,"Settings conflict;no drive file"'):
         client.check_errors()
-    client.configure(sbds=False, sprung="FREE", tbar=True)
+    with pytest.raises(ValueError, match="specimen 'TYRE'; allowed: SUSP, BUFFER"):
+        client.configure(sbds=True, specimen="TYRE")  # refused before anything is sent
+    client.configure(sbds=False, sprung="free", tbar=True, specimen="buffer")
     drive_m = np.linspace(0.0, 0.02, 5000)
     client.upload_drive(drive_m, rate_hz=10_000.0)
     client.port.write(b"BOGUS:CMD\n")  # what format_command would refuse to build
@@ -287,7 +336,7 @@ def test_client_drives_a_rig_over_a_socket_file(socketpair_client: tuple[RigClie
     assert [e.code for e in client.errors()] == [ScpiCode.UNDEFINED_HEADER]
     client.check_errors()
     assert rig.settings == {RigHeader.SBDS: False, RigHeader.SPRUNG: SprungMass.FREE, RigHeader.TBAR: True,
-                            RigHeader.RATE: 10_000.0}
+                            RigHeader.SPEC: Specimen.BUFFER, RigHeader.RATE: 10_000.0}
     np.testing.assert_array_equal(rig.drive_m, drive_m)
 
 

@@ -1,0 +1,340 @@
+"""Run a campaign on the HIL: every test through the rig and DAQ links, recorded crash-safe.
+
+One HIL (``bench.launch.Hil``: firmware in rig mode + controller) serves the whole campaign;
+the controller is restarted only when a test needs another law or damping. Per test:
+configure the rig, upload the drive, start the DAQ and the drive, stream every DAQ block
+into the test's recording (``bench.recorder``) while the CAN traffic is logged, then mark
+the test done. An interrupted campaign keeps what it finished: ``--resume`` skips tests
+whose recording is complete and runs the rest.
+
+The duty sweep holds one duty per stretch: each stretch is played as its own drive with
+the fixed law at the damping the controller's model gives for that duty (the controller
+inverts it back to the duty), and the stretches are joined in order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.analysis import TestData
+from bench.campaign import Campaign, TestSpec
+from bench.drivers import DaqDriver, RigDriver
+from bench.launch import BusChoice, Hil
+from bench.protocols import Drive
+from bench.recorder import CanLogger, Recorder, can_log_to_blf, git_revision, read_test_recording
+from controller.damping import load_actuator_model
+from firmware_sim.daq import SUSPENSION_CHANNELS
+from firmware_sim.exciter import BufferBench
+from firmware_sim.physics.parameters import SuspensionParameters, write_parameters
+from protocols.can_codec import Mode
+from protocols.errors import SbdsError, StreamError
+
+#: Wall-clock allowance per second of drive, plus a fixed margin [s] (lockstep runs at
+#: least ~2x real time here; UML and loaded machines are slower).
+DRIVE_TIMEOUT_PER_S = 20.0
+DRIVE_TIMEOUT_MARGIN_S = 60.0
+
+
+@dataclasses.dataclass
+class RunSummary:
+    """What a campaign run did."""
+
+    run_dir: Path
+    ran: list[str]
+    skipped: list[str]
+    failed: dict[str, str]
+    wall_s: float
+
+
+def _say(msg: str) -> None:
+    print(f"[sbds-bench] {msg}", flush=True)
+
+
+def _rig_args(spec: TestSpec, drive: Drive) -> dict[str, Any]:
+    rig = drive.rig
+    return {"sbds": rig.sbds_fitted, "sprung": "FIXED" if rig.sprung_fixed else "FREE", "tbar": rig.torsion_bar,
+            "specimen": "BUFFER" if rig.specimen == "buffer" else "SUSP"}
+
+
+def _channels(drive: Drive) -> tuple[str, ...]:
+    return BufferBench.daq_channels if drive.rig.specimen == "buffer" else SUSPENSION_CHANNELS
+
+
+class CampaignRunner:
+    """Runs the tests of a campaign on one HIL (see the module docstring).
+
+    Parameters
+    ----------
+    campaign : Campaign
+    run_dir : Path
+        Created by the caller; every file of the run goes below it.
+    params : SuspensionParameters
+        The suspension the firmware simulates (written into the run directory).
+    bus : BusChoice
+    progress : callable
+        Receives one line of progress at a time.
+    """
+
+    def __init__(self, campaign: Campaign, run_dir: Path, params: SuspensionParameters, *,
+                 bus: BusChoice | None = None, progress: Callable[[str], None] = _say) -> None:
+        self.campaign = campaign
+        self.run_dir = Path(run_dir)
+        self.params = params
+        self.bus = bus or BusChoice()
+        self.say = progress
+        self.tests_dir = self.run_dir / "tests"
+        self.model = load_actuator_model()
+        self._controller_key: tuple[Any, ...] | None = None
+
+    # -- files ---------------------------------------------------------------------------------
+    def recording_path(self, name: str) -> Path:
+        return self.tests_dir / f"{name}.rec"
+
+    def done_path(self, name: str) -> Path:
+        return self.tests_dir / f"{name}.done.json"
+
+    def is_done(self, name: str) -> bool:
+        """A test counts as done when its marker exists and its recording reads back complete."""
+        if not self.done_path(name).is_file():
+            return False
+        paths = json.loads(self.done_path(name).read_text()).get("recordings", [])
+        for p in paths:
+            rec = read_test_recording(self.tests_dir / p)
+            if rec.error is not None or rec.report is None:
+                return False
+        return bool(paths)
+
+    def write_run_files(self) -> None:
+        """The campaign as run, the parameters, the revision (once per run directory)."""
+        self.tests_dir.mkdir(parents=True, exist_ok=True)
+        if self.campaign.text and not (self.run_dir / "campaign.toml").exists():
+            (self.run_dir / "campaign.toml").write_text(self.campaign.text, encoding="utf-8")
+        if not (self.run_dir / "parameters.toml").exists():
+            write_parameters(self.params, self.run_dir / "parameters.toml", header="parameters of this run")
+        info = {"campaign": self.campaign.name, "file": self.campaign.file, "git_revision": git_revision(),
+                "python": sys.version.split()[0], "argv": sys.argv, "started_unix_s": time.time()}
+        with (self.run_dir / "run.json").open("a", encoding="utf-8") as fh:
+            fh.write(json.dumps(info) + "\n")
+
+    # -- HIL -----------------------------------------------------------------------------------
+    def _controller_args(self, spec: TestSpec, damping: float | None) -> list[str]:
+        law = spec.control_law
+        args = ["--clock", spec.clock, "--rate-hz", f"{spec.loop_rate_hz:g}", "--law", law,
+                # Comparisons at fixed damping must not wander into REGEN and, when the storage
+                # fills, to PASSIVE: the study's load box dissipated everything.
+                "--set", "modes.allow_regen=false"]
+        if law == "fixed":
+            c = damping if damping is not None else (spec.damping_n_s_per_m or self.params.cs)
+            args += ["--set", f"laws.fixed.c={c!r}"]
+        return args
+
+    def _ensure_controller(self, hil: Hil, spec: TestSpec, damping: float | None = None) -> None:
+        args = self._controller_args(spec, damping)
+        key = tuple(args)
+        if key != self._controller_key:
+            t0 = time.monotonic()
+            hil.restart_controller(args)
+            self._controller_key = key
+            # Planned: the firmware's watchdog trips while the old controller is gone.
+            with (self.run_dir / "hil" / "restarts.jsonl").open("a", encoding="utf-8") as fh:
+                fh.write(json.dumps({"from_mono": t0, "to_mono": time.monotonic(), "args": args}) + "\n")
+
+    def start_hil(self) -> Hil:
+        """Firmware in rig mode (lockstep unless the campaign says otherwise), no controller yet."""
+        first = self.campaign.tests[0]
+        fw_args = ["--clock", first.clock, "--rate-hz", f"{first.loop_rate_hz:g}", "--rig-port", "0",
+                   "--daq-port", "0", "--params", str(self.run_dir / "parameters.toml"), "--seed",
+                   str(self.campaign.header.defaults.seed)]
+        hil = Hil(self.run_dir / "hil", bus=self.bus, firmware_args=fw_args, controller=False)
+        hil.start()
+        return hil
+
+    # -- one drive -----------------------------------------------------------------------------
+    def play(self, hil: Hil, rig: RigDriver, daq: DaqDriver, spec: TestSpec, drive: Drive, zr_m: np.ndarray,
+             path: Path, label: str) -> None:
+        """Play one drive and record it to ``path`` (a complete recording or an exception)."""
+        channels = _channels(drive)
+        tmp = path.with_suffix(".partial")
+        if tmp.exists():
+            tmp.unlink()
+        can_tmp = path.with_suffix(".can.partial")
+        if can_tmp.exists():
+            can_tmp.unlink()
+        rig.configure(**_rig_args(spec, drive))
+        rig.upload_drive(zr_m, drive.rate_hz)
+        meta = spec.meta(drive)
+        duration = len(zr_m) / drive.rate_hz
+        with Recorder(tmp, test=spec.name, protocol=spec.protocol_name, configuration=_rig_args(spec, drive),
+                      channels=channels, rate_hz=drive.rate_hz, meta=meta) as rec, \
+                CanLogger(hil.monitor, can_tmp) as canlog:
+            canlog.start()
+            daq.on_block = rec.add_block
+            daq.configure(channels, rate_hz=drive.rate_hz)
+            daq.start()
+            rig.start()
+            last = [0.0]
+
+            def progress(state: Any, waited: float) -> None:
+                daq.poll()
+                hil.check_children()
+                if waited - last[0] >= 5.0:
+                    last[0] = waited
+                    self.say(f"  {label}: {state.name.lower()} after {waited:.0f} s")
+
+            rig.wait_done(DRIVE_TIMEOUT_MARGIN_S + DRIVE_TIMEOUT_PER_S * duration, progress)
+            daq.stop()
+            rig.stop()
+            rec.finish(daq.report, rig_state="DONE", duration_s=duration)
+        daq.on_block = None
+        tmp.replace(path)
+        conv = can_log_to_blf(can_tmp, path.with_suffix(".blf"))
+        can_tmp.unlink(missing_ok=True)
+        if conv.error is not None:
+            self.say(f"  {label}: CAN log: {conv.error}")
+
+    def run_test(self, hil: Hil, rig: RigDriver, daq: DaqDriver, spec: TestSpec) -> list[str]:
+        """Run one test (all its drives); returns the recording file names."""
+        drive = spec.drive(self.params)
+        if not drive.duty_schedule:
+            self._ensure_controller(hil, spec)
+            path = self.recording_path(spec.name)
+            self.play(hil, rig, daq, spec, drive, drive.zr_m, path, spec.name)
+            return [path.name]
+        names = []
+        sched = drive.duty_schedule
+        for i, seg in enumerate(sched):
+            damping = float(self.model.damping_n_s_per_m(seg.duty, Mode.ENERGY))
+            self._ensure_controller(hil, dataclasses.replace(spec, control_law="fixed"), damping)
+            # The stretches partition the whole drive (the lead-in goes with the first, the
+            # tail with the last), so the joined recording keeps the schedule's time base.
+            i0 = 0 if i == 0 else int(round(seg.t_start_s * drive.rate_hz))
+            i1 = len(drive.zr_m) if i == len(sched) - 1 else int(round(sched[i + 1].t_start_s * drive.rate_hz))
+            path = self.tests_dir / f"{spec.name}.seg{i:02d}.rec"
+            self.play(hil, rig, daq, spec, drive, drive.zr_m[i0:i1], path,
+                      f"{spec.name} duty {seg.duty:.2f}")
+            names.append(path.name)
+        return names
+
+    # -- the campaign --------------------------------------------------------------------------
+    def run(self, *, resume: bool = True, only: Sequence[str] | None = None) -> RunSummary:
+        """Run every test not yet done (all of them with ``resume=False``)."""
+        start = time.monotonic()
+        self.write_run_files()
+        todo = [t for t in self.campaign.tests if only is None or t.name in only]
+        skipped = [t.name for t in todo if resume and self.is_done(t.name)]
+        todo = [t for t in todo if t.name not in skipped]
+        for name in skipped:
+            self.say(f"skip {name} (done)")
+        ran, failed = [], {}
+        if todo:
+            hil = self.start_hil()
+            try:
+                ports = hil.firmware_ports()
+                with RigDriver(f"socket://{ports['rig']}") as rig, DaqDriver(f"socket://{ports['daq']}") as daq:
+                    self.say(f"rig {rig.identify()} on {ports['rig']}, DAQ on {ports['daq']}")
+                    for n, spec in enumerate(todo, 1):
+                        t0 = time.monotonic()
+                        self.say(f"[{n}/{len(todo)}] {spec.name}")
+                        try:
+                            names = self.run_test(hil, rig, daq, spec)
+                        except (StreamError, SbdsError) as exc:
+                            failed[spec.name] = str(exc).splitlines()[0]
+                            self.say(f"  FAILED {spec.name}: {failed[spec.name]}")
+                            try:
+                                rig.stop()
+                            except SbdsError:
+                                pass
+                            continue
+                        marker = {"test": spec.name, "recordings": names, "wall_s": time.monotonic() - t0}
+                        tmp = self.done_path(spec.name).with_suffix(".tmp")
+                        tmp.write_text(json.dumps(marker))
+                        os.replace(tmp, self.done_path(spec.name))
+                        ran.append(spec.name)
+                        self.say(f"  done in {time.monotonic() - t0:.1f} s")
+            finally:
+                # Planned too: the watchdog trips when the controller goes first at teardown.
+                with (self.run_dir / "hil" / "restarts.jsonl").open("a", encoding="utf-8") as fh:
+                    fh.write(json.dumps({"from_mono": time.monotonic(), "to_mono": float("inf"),
+                                         "args": ["teardown"]}) + "\n")
+                hil.stop()
+        return RunSummary(self.run_dir, ran, skipped, failed, time.monotonic() - start)
+
+
+# -- reading a run back -----------------------------------------------------------------------------
+
+
+def _test_data(spec: TestSpec, recordings: list[Path], params: SuspensionParameters) -> TestData:
+    parts = [read_test_recording(p) for p in recordings]
+    faults, gaps = [], []
+    arrays: dict[str, list[np.ndarray]] = {}
+    offset = 0.0
+    rate = None
+    meta: dict[str, Any] = {}
+    for path, rec in zip(recordings, parts):
+        if rec.error is not None:
+            faults.append(f"{path.name}: {rec.error}")
+        if rec.samples is None:
+            faults.append(f"{path.name}: no DAQ data")
+            continue
+        rate = rec.samples.rate_hz
+        meta = dict(rec.header.get("meta", {}))
+        report = rec.report or {}
+        counts = report.get("counts", {})
+        bad = {k: v for k, v in counts.items() if v and k not in ("blocks", "accepted")}
+        if bad:
+            faults.append(f"{path.name}: DAQ stream {bad}")
+        for start, length in rec.samples.gaps:
+            gaps.append((offset + start / rate, offset + (start + length) / rate))
+        n = len(rec.samples.valid)
+        for ch, data in rec.samples.data.items():
+            arrays.setdefault(ch, []).append(np.asarray(data, dtype=float))
+        offset += n / rate
+    channels = {ch: np.concatenate(v) for ch, v in arrays.items()}
+    if "exciter_disp" not in channels and "buffer_disp" in channels:
+        channels["exciter_disp"] = channels["buffer_disp"]
+    return TestData(spec.name, spec.protocol_name, spec.configuration, meta or spec.meta(spec.drive(params)),
+                    float(rate or spec.rate_hz), channels, gaps, faults)
+
+
+def load_run_tests(campaign: Campaign, run_dir: Path, params: SuspensionParameters) -> list[TestData]:
+    """TestData of every test of ``campaign`` that is done in ``run_dir``."""
+    out = []
+    tests_dir = Path(run_dir) / "tests"
+    for spec in campaign.tests:
+        marker = tests_dir / f"{spec.name}.done.json"
+        if not marker.is_file():
+            continue
+        names = json.loads(marker.read_text())["recordings"]
+        out.append(_test_data(spec, [tests_dir / n for n in names], params))
+    return out
+
+
+def hil_faults(run_dir: Path) -> list[str]:
+    """Watchdog trips the firmware logged during the run, except those of planned controller
+    restarts (between tests, when a test needs another law or damping)."""
+    from protocols.logfmt import parse_line
+
+    hil_dir = Path(run_dir) / "hil"
+    planned = []
+    if (hil_dir / "restarts.jsonl").is_file():
+        planned = [json.loads(line) for line in (hil_dir / "restarts.jsonl").read_text().splitlines() if line]
+    out = []
+    for log in sorted(hil_dir.glob("firmware*.log")):
+        for line in log.read_text(errors="replace").splitlines():
+            ev = parse_line(line)
+            if ev.get("event") != "watchdog":
+                continue
+            mono = float(ev.get("mono", "nan"))
+            if any(r["from_mono"] <= mono <= r["to_mono"] + 1.0 for r in planned):
+                continue
+            out.append(f"{log.stem}: watchdog tripped to PASSIVE at plant time {ev.get('plant_time_s')} s")
+    return out
