@@ -153,6 +153,47 @@ def derived_settle_s(params: SuspensionParameters, configuration: str, *, sprung
     return SETTLE_TIME_CONSTANTS / rate
 
 
+#: Exciter stroke (the simulated MTS actuator's travel each way) [m] (assumed; the rig's
+#: exciter refuses drives beyond it with SCPI -222).
+EXCITER_STROKE_M = 0.25
+#: Drive files of roads and replays are high-passed here before upload, as rig drive files
+#: are: the exciter cannot follow the road's sub-hertz undulation within its stroke, and the
+#: suspension moves rigidly there anyway (assumed 0.3 Hz, 2nd-order Butterworth run forwards
+#: and backwards: 0.4 % attenuation at the 1.2 Hz body mode, none above).
+DRIVE_HIGHPASS_HZ = 0.3
+#: Cosine fade at both ends of a prepared drive, so it starts and ends at rest [s] (assumed).
+DRIVE_FADE_S = 0.5
+
+
+def prepare_drive(zr_m: FloatArray, rate_hz: float, *, highpass_hz: float = DRIVE_HIGHPASS_HZ,
+                  fade_s: float = DRIVE_FADE_S) -> FloatArray:
+    """A road or time history made playable: mean and sub-``highpass_hz`` content removed,
+    faded in and out.
+
+    Raises
+    ------
+    ConfigError
+        The prepared drive still exceeds :data:`EXCITER_STROKE_M`.
+    """
+    from scipy.signal import butter, sosfiltfilt
+
+    z = np.asarray(zr_m, dtype=float) - float(np.mean(zr_m))
+    if len(z) > 30:
+        sos = butter(2, highpass_hz, btype="highpass", fs=rate_hz, output="sos")
+        z = sosfiltfilt(sos, z)
+    n_fade = min(int(fade_s * rate_hz), len(z) // 4)
+    if n_fade > 1:
+        ramp = 0.5 - 0.5 * np.cos(np.linspace(0.0, np.pi, n_fade))
+        z[:n_fade] *= ramp
+        z[-n_fade:] *= ramp[::-1]
+    peak = float(np.max(np.abs(z))) if len(z) else 0.0
+    if peak > EXCITER_STROKE_M:
+        raise ConfigError(f"drive reaches {peak:.3g} m after the {highpass_hz:g} Hz high-pass; allowed: "
+                          f"+-{EXCITER_STROKE_M:g} m (exciter stroke): a milder road class or lower speed",
+                          key="road")
+    return z
+
+
 def _check_configuration(cls: type[Protocol], configuration: str) -> None:
     if configuration not in cls.allowed_configurations:
         raise ConfigError(f"configuration {configuration!r} is not allowed for {cls.name}; allowed: "
@@ -416,8 +457,8 @@ class RandomRoad(Protocol):
             raise ConfigError(f"settling {settle:.3g} s leaves nothing of {self.duration_s:g} s to analyse; "
                               f"allowed: duration_s > settle_s", key="duration_s")
         prof = generate_road(self.road_spec(rate_hz))
-        return Drive(np.array(prof.zr_m), rate_hz, RigSetup("suspension", configuration == "sbds"), settle,
-                     source=prof.source)
+        return Drive(prepare_drive(prof.zr_m, rate_hz), rate_hz, RigSetup("suspension", configuration == "sbds"),
+                     max(settle, DRIVE_FADE_S), source=f"{prof.source}, high-passed {DRIVE_HIGHPASS_HZ:g} Hz")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -528,8 +569,8 @@ class Replay(Protocol):
             raise ConfigError(f"settling {settle:.3g} s leaves nothing of the {prof.duration_s:.3g} s history to "
                               "analyse; allowed: a longer file or a smaller settle_s", file=self.path,
                               key="settle_s")
-        return Drive(np.array(prof.zr_m), rate_hz, RigSetup("suspension", configuration == "sbds"), settle,
-                     source=prof.source)
+        return Drive(prepare_drive(prof.zr_m, rate_hz), rate_hz, RigSetup("suspension", configuration == "sbds"),
+                     max(settle, DRIVE_FADE_S), source=f"{prof.source}, high-passed {DRIVE_HIGHPASS_HZ:g} Hz")
 
 
 #: Every protocol by its name (read-only: protocols register here, in this module only).

@@ -100,8 +100,10 @@ def test_f20_does_not_excite_the_sbds_wheel_hop(params):
 def test_rms_equals_simulate_without_settling(params):
     td = an.synthesize_test_data("random_road", "sbds", road="E", speed_kmh=40.0, duration_s=2.0, seed=5,
                                  settle_s=0.5, params=params)
-    res = simulate(Plant.from_parameters(params, "sbds"),
-                   generate_road(RoadSpec(road_class="E", speed_kmh=40.0, duration_s=2.0, seed=5)).zr_m)
+    # The rig plays the prepared drive (high-passed, faded), and so does the synthesis.
+    from bench.protocols import prepare_drive
+    road = generate_road(RoadSpec(road_class="E", speed_kmh=40.0, duration_s=2.0, seed=5)).zr_m
+    res = simulate(Plant.from_parameters(params, "sbds"), prepare_drive(road, 1e4))
     got = an.rms(td, settle_s=0.0)
     want = res.rms(an.OUTPUTS)
     for k in an.OUTPUTS:

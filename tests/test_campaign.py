@@ -281,3 +281,16 @@ def test_buffer_parameters_with_provenance(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_buffer(bad)
     assert info.value.key == "kb" and info.value.file == str(bad) and info.value.line == 6
+
+
+def test_drives_are_prepared_for_the_exciter_stroke():
+    from bench.protocols import DRIVE_HIGHPASS_HZ, EXCITER_STROKE_M, RandomRoad
+    from firmware_sim.physics.parameters import load_parameters
+
+    p = load_parameters()
+    drive = RandomRoad(road="F", speed_kmh=20.0, duration_s=20.0).drive(p)
+    assert np.max(np.abs(drive.zr_m)) <= EXCITER_STROKE_M
+    assert drive.zr_m[0] == 0.0 and drive.zr_m[-1] == 0.0
+    assert str(DRIVE_HIGHPASS_HZ) in drive.source
+    with pytest.raises(ConfigError, match="exciter stroke"):
+        RandomRoad(road="H", speed_kmh=20.0, duration_s=20.0).drive(p)
