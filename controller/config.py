@@ -63,7 +63,8 @@ class ModeConfig:
         ``regen_soc_low`` not below ``regen_soc_high``.
     """
 
-    allow_regen: bool = bounded(True, doc="request REGEN when the storage can take charge")
+    allow_regen: bool = bounded(False, doc="request REGEN when the storage can take charge (off by default: "
+                                           "the default loop commands energy-consumption mode)")
     regen_soc_high: float = bounded(0.95, lo=0.0, hi=1.0, doc="REGEN stops at or above this state of charge")
     regen_soc_low: float = bounded(0.90, lo=0.0, hi=1.0, doc="REGEN allowed again at or below this")
 

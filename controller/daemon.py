@@ -33,7 +33,7 @@ from protocols.can_codec import Codec
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
 from protocols.e2e import E2EConfig, E2EState
 from protocols.errors import ConfigError
-from protocols.logfmt import get_logger
+from protocols.logfmt import get_logger, install_logging
 
 log = get_logger("controller")
 
@@ -303,6 +303,7 @@ def _flags(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _body(args: argparse.Namespace) -> int:
+    install_logging(log.proc)
     config = load_config(args.config, flags=_flags(args))
     core = ControlCore.from_config(config)
     stop = Stop()

@@ -47,7 +47,7 @@ from protocols.can_codec import Codec
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
 from protocols.e2e import E2EConfig, E2EState
 from protocols.errors import ConfigError
-from protocols.logfmt import get_logger
+from protocols.logfmt import get_logger, install_logging
 
 #: ActuatorStatus period [s] (DBC cycle time).
 STATUS_PERIOD_S = 0.01
@@ -311,6 +311,7 @@ def build_station(args: argparse.Namespace, sim: FirmwareSim) -> RigStation:
 
 
 def _body(args: argparse.Namespace) -> int:
+    install_logging(log.proc)
     _check(args)
     sim = build_sim(args)
     if args.load_box is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 from typing import Any, TextIO
@@ -61,3 +62,28 @@ def parse_line(line: str) -> dict[str, str]:
 def get_logger(proc: str) -> StructuredLogger:
     """Logger for process ``proc``."""
     return StructuredLogger(proc)
+
+
+class LogfmtHandler(logging.Handler):
+    """A ``logging`` handler that writes records as logfmt lines of process ``proc``.
+
+    So the rate-limited warnings of the codec and the controller core come out in the same
+    structured form as the daemons' own events (``event=log``, ``logger=...``, ``msg=...``).
+    """
+
+    LEVELS = {"WARNING": "warning", "ERROR": "error", "CRITICAL": "error"}
+
+    def __init__(self, proc: str) -> None:
+        super().__init__()
+        self.logger = StructuredLogger(proc)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.logger._emit(self.LEVELS.get(record.levelname, "info"), "log",
+                          {"logger": record.name, "msg": record.getMessage()})
+
+
+def install_logging(proc: str, level: int | None = None) -> None:
+    """Route the ``logging`` records of this process to logfmt lines on stderr."""
+    root = logging.getLogger()
+    root.handlers[:] = [LogfmtHandler(proc)]
+    root.setLevel(logging.INFO if level is None else level)

@@ -205,7 +205,7 @@ def status(soc: float = 0.5, mode: Mode = Mode.ENERGY, faults: int = 0) -> Actua
 
 @pytest.fixture
 def manager(model: ActuatorModel) -> ModeManager:
-    return ModeManager(ModeConfig(), model)
+    return ModeManager(ModeConfig(allow_regen=True), model)
 
 
 def test_mode_values_are_the_dbc_value_table() -> None:
@@ -248,7 +248,7 @@ def test_regen_soc_hysteresis(manager: ModeManager, model: ActuatorModel) -> Non
 
 def test_no_regen_on_fault_full_storage_or_config(model: ActuatorModel) -> None:
     target = model.damping_range(Mode.REGEN).min_n_s_per_m * 2
-    m = ModeManager(ModeConfig(), model)
+    m = ModeManager(ModeConfig(allow_regen=True), model)
     assert m.decide(target, fault_active=True, status=status(0.1)) .mode is Mode.PASSIVE
     full = status(0.1, faults=ActuatorFaultBits.STORAGE_FULL)
     assert m.decide(target, fault_active=False, status=full).mode is Mode.ENERGY
@@ -367,9 +367,12 @@ def test_extra_faults_and_stop(model: ActuatorModel) -> None:
 
 
 def test_regen_in_the_loop_with_a_status(model: ActuatorModel) -> None:
-    core = make_core(model, warmup_periods=0, law="fixed")
+    core = make_core(model, warmup_periods=0, law="fixed", modes=ModeConfig(allow_regen=True))
     out = run_valid(core, 5, actuator=status(0.3))
     assert all(o.mode is Mode.REGEN for o in out)  # 12 kN*s/m is inside the converter's range
+    # By default the loop stays in energy-consumption mode.
+    default = run_valid(make_core(model, warmup_periods=0, law="fixed"), 5, actuator=status(0.3))
+    assert all(o.mode is Mode.ENERGY for o in default)
     assert out[-1].target_damping == pytest.approx(12_000.0, rel=1e-9)
 
 
