@@ -151,8 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
 
     def bus(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("--interface", default="remote",
-                        help="remote: a loopback bridge on 127.0.0.1 (default); or socketcan etc.")
+        sp.add_argument("--interface", default="auto",
+                        help="auto: socketcan vcan0 where it exists, else a loopback bridge on 127.0.0.1 "
+                             "(default); remote; or any python-can interface")
         sp.add_argument("--channel", help="bus channel (socketcan: vcan0)")
         sp.add_argument("--params", metavar="TOML", help="suspension parameters (default: shipped)")
         sp.add_argument("--no-resume", action="store_true", help="run finished tests again")

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from protocols.bus import RemoteBridge, open_bus
+from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, open_bus, socketcan_available
 from protocols.can_codec import Codec
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
 from protocols.e2e import E2EState
@@ -39,10 +39,22 @@ class HilError(SbdsError, RuntimeError):
 
 @dataclasses.dataclass
 class BusChoice:
-    """Which bus the HIL runs on: ``remote`` starts a loopback bridge; else interface+channel."""
+    """Which bus the HIL runs on.
 
-    interface: str = "remote"
+    ``auto`` (default): socketcan vcan0 where it exists (the production default), else a
+    loopback bridge; ``remote`` without a channel: a loopback bridge; anything else: that
+    python-can interface and channel.
+    """
+
+    interface: str = "auto"
     channel: str | None = None
+
+    def resolved(self) -> BusChoice:
+        if self.interface != "auto":
+            return self
+        if socketcan_available(DEFAULT_CHANNEL):
+            return BusChoice("socketcan", self.channel or DEFAULT_CHANNEL)
+        return BusChoice("remote", None)
 
     def needs_bridge(self) -> bool:
         return self.interface == "remote" and not self.channel
@@ -96,7 +108,7 @@ class Hil:
                  controller: bool = True, startup_timeout_s: float = STARTUP_TIMEOUT_S,
                  wait_valid: bool = True) -> None:
         self.workdir = Path(workdir)
-        self.bus = bus or BusChoice()
+        self.bus = (bus or BusChoice()).resolved()
         self.firmware_args = list(firmware_args)
         self.controller_args = list(controller_args)
         self.with_controller = controller
@@ -250,7 +262,8 @@ class Hil:
 
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="python -m bench.launch", description="run a live HIL until Ctrl-C")
-    p.add_argument("--interface", default="remote", help="remote (loopback bridge) or a python-can interface")
+    p.add_argument("--interface", default="auto",
+                   help="auto (vcan0 if it exists, else a loopback bridge), remote, or a python-can interface")
     p.add_argument("--channel", help="bus channel (socketcan: vcan0)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     p.add_argument("--law", default="skyhook")
