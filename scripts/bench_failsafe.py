@@ -1,0 +1,227 @@
+#!/usr/bin/env python3
+"""Controller-loss trials against the 60 ms target (RELIABILITY.md tests 1, 2; 6 with --fuzz).
+
+On each bus (the loopback bridge always; SocketCAN vcan0 where it exists, e.g. inside
+``scripts/uml-vcan.sh``) one real-time HIL runs; the firmware keeps running through all
+trials and only the controller is replaced:
+
+- kill trials: SIGKILL the active controller; time to PASSIVE = mono(firmware
+  ``event=watchdog``) - mono(kill); the actuator must stay PASSIVE (every ActuatorStatus
+  from the first latched one on is PASSIVE + latched, no unlatch without a controller);
+  a fresh controller is started and the trial ends when the ECU has unlatched and the
+  actuator is active again;
+- freeze trials: SIGSTOP the active controller for --hold-s, SIGCONT; the trip must fall
+  inside the freeze and the unlatch come after SIGCONT, on fresh counters (>= 3 commands).
+
+``--fuzz N`` adds, per bus, a live fuzz of N hostile frames (each failing a check by
+construction, tests/faultkit.py): one run with the firmware's npz log for the "nothing
+forged applied" verdict, one without (the log grows by design) for the RSS of both daemons.
+
+Prints one line per trial and a summary per bus and kind (min/median/p99/max vs the
+target, functional PASS/FAIL, timing PASS/FAIL); exit code 1 if anything failed.
+
+    python scripts/bench_failsafe.py [--trials 100] [--bus all|remote|socketcan] [--fuzz 100000]
+    scripts/uml-vcan.sh python scripts/bench_failsafe.py --trials 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import sys
+import tempfile
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.launch import BusChoice, Hil  # noqa: E402
+from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, socketcan_problem  # noqa: E402
+from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
+from protocols.errors import BusUnavailableError  # noqa: E402
+from tests import faultkit as fk  # noqa: E402
+
+REALTIME = ["--clock", "realtime"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = ArgumentParser(prog="bench_failsafe.py", description=__doc__.splitlines()[0])
+    p.add_argument("--trials", type=int, default=100, help="kill and freeze trials each (default 100)")
+    p.add_argument("--kill-trials", type=int, help="kill trials (default --trials)")
+    p.add_argument("--freeze-trials", type=int, help="freeze trials (default --trials)")
+    p.add_argument("--bus", choices=("all", "remote", "socketcan"), default="all",
+                   help="all: the bridge, and vcan0 where it exists (default)")
+    p.add_argument("--hold-s", type=float, default=fk.FREEZE_HOLD_S, help="SIGSTOP hold [s] (default 0.2)")
+    p.add_argument("--target-ms", type=float, default=fk.PASSIVE_TARGET_S * 1e3,
+                   help="time-to-PASSIVE target [ms] (default 60)")
+    p.add_argument("--npz", action="store_true",
+                   help="also keep the firmware's per-step log and check PASSIVE at every plant step "
+                        "between trip and unlatch (memory: ~100 MB per minute of plant time)")
+    p.add_argument("--fuzz", type=int, default=0, metavar="N", help="also fuzz each bus with N frames (e.g. 100000)")
+    p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
+    p.add_argument("--seed", type=int, default=0, help="fuzz seed")
+    add_debug_argument(p)
+    return p
+
+
+def buses(choice: str) -> list[str]:
+    out = ["remote"] if choice in ("all", "remote") else []
+    if choice in ("all", "socketcan"):
+        problem = socketcan_problem(DEFAULT_CHANNEL)
+        if problem is None:
+            out.append("socketcan")
+        elif choice == "socketcan":
+            raise BusUnavailableError(f"socketcan {DEFAULT_CHANNEL} not available ({problem}); "
+                                      f"run under scripts/uml-vcan.sh")
+        else:
+            print(f"socketcan: skipped ({DEFAULT_CHANNEL} not available: {problem}; run under scripts/uml-vcan.sh)")
+    return out
+
+
+@contextlib.contextmanager
+def bus_choice(kind: str) -> Iterator[BusChoice]:
+    """The bus of ``kind``; the bridge outlives the HILs run on it."""
+    if kind == "remote":
+        with RemoteBridge() as bridge:
+            yield BusChoice("remote", bridge.url)
+    else:
+        yield BusChoice("socketcan", DEFAULT_CHANNEL)
+
+
+def report(kind: str, bus: str, trials: Sequence[fk.Trial], target_s: float) -> bool:
+    """Summary lines of one bus and trial kind; True when all passed and met the target."""
+    times = fk.summary(t.time_to_passive_s for t in trials)
+    functional = all(t.passed for t in trials)
+    timing = times.n == len(trials) and times.max <= target_s
+    stayed = sum(t.stayed_passive for t in trials)
+    print(f"== {bus} {kind}: {len(trials)} trials; time to PASSIVE {times.line()} vs target "
+          f"{target_s * 1e3:.0f} ms; within target {sum(t.time_to_passive_s <= target_s for t in trials)}"
+          f"/{len(trials)}")
+    extra = ""
+    if kind == "freeze":
+        fresh = fk.summary(t.fresh_commands for t in trials)
+        extra = (f"; unlatched after SIGCONT on fresh counters {sum(t.fresh_counters for t in trials)}"
+                 f"/{len(trials)} (commands to unlatch min {fresh.min:.0f} max {fresh.max:.0f})")
+    print(f"== {bus} {kind}: never left PASSIVE {stayed}/{len(trials)}{extra}; "
+          f"function {'PASS' if functional else 'FAIL'}, timing {'PASS' if timing else 'FAIL'}")
+    for t in trials:
+        if not t.passed:
+            print(f"   failed: {t.line()}")
+    return functional and timing
+
+
+def npz_check(path: Path, spans: Sequence[tuple[float, float]]) -> bool:
+    log = dict(np.load(path))
+    bad = 0
+    for start, end in spans:
+        steps, not_passive = fk.passive_between(log, start, end)
+        bad += not_passive or not steps
+    print(f"   npz: {len(spans)} trip-to-unlatch stretches, {bad} with a non-PASSIVE step "
+          f"{'PASS' if not bad else 'FAIL'}")
+    return not bad
+
+
+def run_trials(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespace) -> bool:
+    kills, freezes = args.kill_trials, args.freeze_trials
+    fw_args = [*REALTIME, *(["--log-npz", "fw.npz"] if args.npz else [])]
+    spans: list[tuple[float, float]] = []
+    results: dict[str, list[fk.Trial]] = {"kill": [], "freeze": []}
+    t_start = time.monotonic()
+    with Hil(workdir, bus=choice, firmware_args=fw_args,
+             controller_args=[*REALTIME, *fk.TOLERANT_CONTROLLER]) as hil:
+        print(f"{bus}: HIL up in {time.monotonic() - t_start:.1f} s ({' '.join(hil.bus_args)}); logs in {workdir}")
+        watch = fk.BusWatch(hil.monitor)
+        fw_log = fk.LogTail(hil.children["firmware"].log_path)
+        for i in range(kills):
+            trial = fk.kill_trial(hil, watch, fw_log)
+            results["kill"].append(trial)
+            t0 = time.monotonic()
+            end = fk.restart_controller(hil, watch, fw_log)
+            spans.append((trial.trip_plant_time_s, end))
+            print(f"{bus} kill   {i + 1:3d}/{kills}: {trial.line()} (back in {time.monotonic() - t0:.2f} s)",
+                  flush=True)
+            watch.clear()  # a trial looks only at what follows its signal
+            fw_log.forget()
+        for i in range(freezes):
+            trial = fk.freeze_trial(hil, watch, fw_log, hold_s=args.hold_s)
+            results["freeze"].append(trial)
+            spans.append((trial.trip_plant_time_s, trial.unlatch_plant_time_s))
+            print(f"{bus} freeze {i + 1:3d}/{freezes}: {trial.line()}", flush=True)
+            watch.clear()
+            fw_log.forget()
+        codes = hil.stop()
+    ok = codes.get("firmware") == 0
+    print(f"{bus}: exit codes {codes}; {time.monotonic() - t_start:.0f} s")
+    for kind, trials in results.items():
+        if trials:
+            ok &= report(kind, bus, trials, args.target_ms / 1e3)
+    if args.npz and spans:
+        ok &= npz_check(workdir / "fw.npz", spans)
+    return ok
+
+
+def run_fuzz(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespace) -> bool:
+    ok = True
+    step = max(1000, args.fuzz // 10)
+
+    def progress(n: int) -> None:
+        if n % step == 0:
+            print(f"   {n}/{args.fuzz} frames", flush=True)
+    print(f"{bus} fuzz: {args.fuzz} frames, firmware npz log on (verdict)", flush=True)
+    with Hil(workdir / "fuzz", bus=choice, firmware_args=[*REALTIME, "--log-npz", "fw.npz"],
+             controller_args=[*REALTIME, *fk.TOLERANT_CONTROLLER]) as hil:
+        watch = fk.BusWatch(hil.monitor)
+        run = fk.fuzz_run(hil, watch, args.fuzz, seed=args.seed, progress=progress)
+        codes = hil.stop()
+    verdict = fk.fuzz_verdict(dict(np.load(workdir / "fuzz" / "fw.npz")), watch)
+    survived = codes == {"controller": 0, "firmware": 0}
+    print(f"{bus} fuzz: {sum(run.sent.values())} frames at {run.rate_per_s:.0f}/s {run.sent}; refused {run.refused}")
+    print(f"{bus} fuzz: {verdict.line()}; ECU unlatched in {run.unlatched_share * 100:.0f} % of the statuses "
+          f"during the fuzz; exit codes {codes}: {'PASS' if verdict.passed and survived else 'FAIL'}")
+    for name in ("firmware", "controller"):
+        print(f"   {name} codec {fk.codec_counters(fk.stop_fields(workdir / 'fuzz' / f'{name}.log'))}")
+    ok &= verdict.passed and survived
+    print(f"{bus} fuzz: {args.fuzz} frames, no npz log (RSS), 1 in 2000 an error frame", flush=True)
+    warmup = min(4000, max(1, args.fuzz // 5))
+    with Hil(workdir / "fuzz-rss", bus=choice, firmware_args=REALTIME,
+             controller_args=[*REALTIME, *fk.TOLERANT_CONTROLLER]) as hil:
+        watch = fk.BusWatch(hil.monitor)
+        run = fk.fuzz_run(hil, watch, args.fuzz, seed=args.seed + 1, warmup=warmup, error_share=0.0005,
+                          progress=progress)
+        codes = hil.stop()
+    growth = max(run.rss_after_kib[n] - run.rss_before_kib[n] for n in run.rss_before_kib)
+    flat = growth < 4 * 1024 and codes == {"controller": 0, "firmware": 0}
+    print(f"{bus} fuzz: {'; '.join(run.rss_lines())} over {args.fuzz} frames at {run.rate_per_s:.0f}/s "
+          f"(after {warmup} warm-up); exit codes {codes}: {'PASS' if flat else 'FAIL'} (growth < 4 MiB)")
+    return ok and flat
+
+
+def _body(args: argparse.Namespace) -> int:
+    args.kill_trials = args.trials if args.kill_trials is None else args.kill_trials
+    args.freeze_trials = args.trials if args.freeze_trials is None else args.freeze_trials
+    logging.basicConfig(level=logging.ERROR)  # the monitor codec's rate-limited warnings are not output
+    t0 = time.monotonic()
+    ok = True
+    with contextlib.ExitStack() as stack:
+        root = Path(args.workdir) if args.workdir else Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        for bus in buses(args.bus):
+            with bus_choice(bus) as choice:
+                if args.kill_trials or args.freeze_trials:
+                    ok &= run_trials(bus, choice, root / bus, args)
+                if args.fuzz:
+                    ok &= run_fuzz(bus, choice, root / bus, args)
+    print(f"bench_failsafe: {'PASS' if ok else 'FAIL'} in {time.monotonic() - t0:.0f} s")
+    return 0 if ok else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: ``python scripts/bench_failsafe.py``."""
+    return run_main(_body, build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,359 @@
+"""Fail-safe under faults, over a live HIL (RELIABILITY.md "Tests the project must have" 1-6).
+
+Every multi-process test runs on both buses of ``tests.buses`` (the loopback bridge on the
+host, vcan0 inside UML) with both daemons on the real-time clock unless stated. The tests
+assert function -- states, orders on the bus, counts -- and print the times; the only time
+bounds are loose "did not hang" ones (:data:`tests.faultkit.HANG_BOUND_S`). The figures
+against the targets (60 ms, 100 trials) come from ``scripts/bench_failsafe.py``.
+
+1. SIGKILL the controller: the firmware's watchdog trips (``event=watchdog``) and the
+   actuator stays PASSIVE: every ActuatorStatus from the first latched one on is PASSIVE +
+   latched, no unlatch is logged, the npz log is PASSIVE at every plant step until the
+   next controller's unlatch.
+2. SIGSTOP 200 ms, SIGCONT: the trip falls inside the freeze; the unlatch comes after
+   SIGCONT, on the UNLATCH_FRAMES-th or later fresh command (incrementing counters).
+3. Forged commands into a firmware without a controller (stuck counter, replays out of
+   order or skipping counters, corrupted CRC, flipped bits, another message's data ID,
+   short DLC): nothing applied; then a genuine stream (positive control) is applied, which
+   shows the injected frames did reach the ECU.
+4. SIGKILL the firmware: the controller commands PASSIVE with ControllerFault within
+   ``sensor_timeout_periods`` periods (+1 in-flight command), heartbeat SENSOR_TIMEOUT.
+5. Error frame: in-process the very next step has BUS_ERROR and PASSIVE; over a live bus
+   (where the transport carries error frames) the first faulted command follows at once.
+6. Fuzz: forged and malformed frames on every DBC ID and random IDs, each failing a check
+   by construction (see ``tests.faultkit.FUZZ_WEIGHTS``): both daemons survive and exit 0,
+   duty within [0, 1], no forgery applied (markers), RSS flat.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+
+import can
+import numpy as np
+import pytest
+
+from bench.launch import STARTUP_TIMEOUT_S, BusChoice, Hil
+from controller.config import load_config
+from controller.core import ControlCore, ControllerState
+from controller.daemon import ControllerLink
+from firmware_sim.ecu import UNLATCH_FRAMES
+from protocols.can_codec import ActuatorFaultBits, Codec, ControllerFaultBits, Mode
+from tests import faultkit as fk
+from tests.buses import BusSpec, bus_spec, remote_bridge  # noqa: F401  (fixtures)
+
+REALTIME = ["--clock", "realtime"]
+#: Controller settings of the tests whose subject is not the controller's own timeouts.
+TOLERANT = fk.TOLERANT_CONTROLLER
+#: CI trial counts (the 100-trial figures are scripts/bench_failsafe.py's).
+KILL_TRIALS = 3
+FREEZE_TRIALS = 2
+#: Controller periods a vanished plant may take to fault (controller default.toml).
+SENSOR_TIMEOUT_PERIODS = 5
+#: Commands already computed when the fault cause reached the controller: the one whose
+#: sample (or tick) was taken before the cause was read.
+IN_FLIGHT_COMMANDS = 1
+#: Fuzz frames per CI run (scripts/bench_failsafe.py --fuzz 100000 for the 1e5+ run).
+FUZZ_FRAMES = 20_000
+#: Frames sent before the "before" RSS reading (first-use allocations: log buffers, caches).
+FUZZ_WARMUP_FRAMES = 4_000
+#: Allowed RSS growth of a daemon over a fuzz run [KiB].
+RSS_GROWTH_LIMIT_KIB = 4 * 1024
+#: Lockstep firmware with wide watchdogs: the controller's reaction is under test there,
+#: and a slow machine must not trip the firmware before the kill (see tests/test_hil.py).
+LOCKSTEP_FIRMWARE = ["--clock", "lockstep", "--command-timeout-ms", "5000", "--no-data-timeout-s", "5"]
+#: Command cadence of the forged streams (the controller's default period) [s].
+FORGED_PERIOD_S = 0.002
+
+
+def hil(bus_spec: BusSpec, workdir, **kwargs) -> Hil:  # noqa: F811
+    """A HIL on the bus of this parametrisation (real time unless the args say otherwise)."""
+    kwargs.setdefault("firmware_args", REALTIME)
+    kwargs.setdefault("controller_args", [*REALTIME, *TOLERANT])
+    return Hil(workdir, bus=BusChoice(bus_spec.interface, bus_spec.channel), **kwargs)
+
+
+def tools(h: Hil) -> tuple[fk.BusWatch, fk.LogTail]:
+    return fk.BusWatch(h.monitor), fk.LogTail(h.children["firmware"].log_path)
+
+
+# --- 1, 2: controller lost ---------------------------------------------------------------
+
+@pytest.mark.slow
+def test_killed_controller_leaves_the_actuator_passive(bus_spec, tmp_path):  # noqa: F811
+    trials, spans = [], []
+    with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"]) as h:
+        watch, fw_log = tools(h)
+        for i in range(KILL_TRIALS):
+            trial = fk.kill_trial(h, watch, fw_log)
+            print(f"{bus_spec.kind} trial {i}: {trial.line()}")
+            trials.append(trial)
+            spans.append((trial.trip_plant_time_s, fk.restart_controller(h, watch, fw_log)))
+        codes = h.stop()
+    assert codes == {"controller": 0, "firmware": 0}
+    for trial in trials:
+        assert trial.passed, trial.line()
+        assert trial.time_to_passive_s < fk.HANG_BOUND_S
+    log = dict(np.load(tmp_path / "fw.npz"))
+    for start, end in spans:
+        steps, not_passive = fk.passive_between(log, start, end)
+        print(f"{bus_spec.kind}: plant {start:.3f}..{end:.3f} s: {steps} steps, {not_passive} not PASSIVE")
+        assert steps > 0 and not_passive == 0
+    assert int(fk.stop_fields(tmp_path / "firmware.log")["timeouts"]) >= KILL_TRIALS
+
+
+@pytest.mark.slow
+def test_frozen_controller_trips_and_unlatches_only_on_fresh_counters(bus_spec, tmp_path):  # noqa: F811
+    trials = []
+    with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"]) as h:
+        watch, fw_log = tools(h)
+        for i in range(FREEZE_TRIALS):
+            trial = fk.freeze_trial(h, watch, fw_log)
+            print(f"{bus_spec.kind} trial {i}: {trial.line()}")
+            trials.append(trial)
+        codes = h.stop()
+    assert codes == {"controller": 0, "firmware": 0}
+    log = dict(np.load(tmp_path / "fw.npz"))
+    for trial in trials:
+        assert trial.passed, trial.line()
+        assert trial.time_to_passive_s < fk.FREEZE_HOLD_S  # inside the freeze, not after it
+        assert trial.fresh_commands >= UNLATCH_FRAMES
+        steps, not_passive = fk.passive_between(log, trial.trip_plant_time_s, trial.unlatch_plant_time_s)
+        assert steps > 0 and not_passive == 0
+
+
+# --- 3: forged command streams -------------------------------------------------------------
+
+ENERGY_HALF = {"RequestedMode": Mode.ENERGY, "ControllerFault": 0, "Duty": 0.5, "TargetDamping": 0.0,
+               "PlantStep": 0}
+
+
+def forged_phases(forger: fk.Forger, n: int = 45) -> dict[str, list[can.Message]]:
+    """Command streams that must never be applied, by name."""
+    name = "ControllerCommand"
+    recorded = [forger.genuine(name, ENERGY_HALF) for _ in range(n)]  # counters 0..14, 0..14, ...
+    stuck = forger.genuine(name, ENERGY_HALF)
+    return {
+        "stuck counter": [stuck] * n,
+        "replay reversed": recorded[::-1],
+        "replay skipping counters": recorded[::3] * 3,  # steps of 3 > max_delta_counter
+        "corrupted CRC": [forger.bad_crc(name) for _ in range(n)],
+        "flipped payload bit": [forger.bit_flip(name) for _ in range(n)],
+        "other data ID": [forger.wrong_data_id(name) for _ in range(n)],
+        "short DLC": [forger.wrong_dlc(name) for _ in range(n)],
+    }
+
+
+@pytest.mark.slow
+def test_forged_commands_are_never_applied(bus_spec, tmp_path):  # noqa: F811
+    forger = fk.Forger(seed=3)
+    phases = forged_phases(forger)
+    control = [forger.genuine("ControllerCommand", ENERGY_HALF) for _ in range(60)]
+    bits_after: dict[str, int] = {}
+    with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"], controller=False) as h:
+        watch, fw_log = tools(h)
+        assert watch.pump(lambda: bool(watch.statuses()), timeout_s=STARTUP_TIMEOUT_S), "firmware silent"
+        for phase, frames in phases.items():
+            for msg in frames:
+                h.monitor.send(msg)
+                watch.pump(timeout_s=FORGED_PERIOD_S)
+            t_end = time.monotonic()
+            # The next status tells what the ECU made of the phase (FaultBits are cumulative).
+            watch.pump(lambda: bool(watch.statuses(t_end)), timeout_s=fk.HANG_BOUND_S)
+            bits_after[phase] = int(watch.statuses(t_end)[0].signals["FaultBits"])
+            h.check_children()
+        t_control = time.monotonic()
+        for msg in control:
+            h.monitor.send(msg)
+            watch.pump(timeout_s=FORGED_PERIOD_S)
+        watch.pump(lambda: fw_log.find("unlatch", t_control) is not None, timeout_s=fk.HANG_BOUND_S)
+        codes = h.stop()
+    assert codes == {"firmware": 0}
+    stop = fk.stop_fields(tmp_path / "firmware.log")
+    counters = fk.codec_counters(stop)
+    print(f"{bus_spec.kind}: firmware stop: commands={stop['commands']} rejected={stop['rejected']} "
+          f"codec={counters}")
+    # Nothing before the genuine stream: no unlatch, every status PASSIVE and latched.
+    assert fw_log.find("unlatch", before=t_control) is None
+    before = [s for s in watch.statuses() if s.rx_s < t_control]
+    assert before and all(fk.latched(s) and int(s.signals["Mode"]) == Mode.PASSIVE for s in before)
+    assert bits_after["stuck counter"] & ActuatorFaultBits.COMMAND_COUNTER_ERROR
+    assert bits_after["corrupted CRC"] & ActuatorFaultBits.COMMAND_CRC_ERROR
+    for key in ("repeated", "wrong_sequence", "wrong_crc", "wrong_dlc"):
+        assert counters.get(key, 0) > 0, key
+    # Positive control: the genuine stream was applied, and only it.
+    unlatch = fw_log.find("unlatch", t_control)
+    assert unlatch is not None, "genuine stream not applied: did the forged frames reach the ECU at all?"
+    applied = int(stop["commands"])
+    assert 0 < applied <= len(control) - UNLATCH_FRAMES + 1
+    log = dict(np.load(tmp_path / "fw.npz"))
+    steps, not_passive = fk.passive_between(log, -1.0, float(unlatch["plant_time_s"]))
+    assert steps > 0 and not_passive == 0
+    assert np.any(log["mode"] == Mode.ENERGY)
+
+
+# --- 4: plant lost -----------------------------------------------------------------------------
+
+@pytest.mark.slow
+@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+def test_lost_plant_faults_the_controller_within_five_periods(bus_spec, clock, tmp_path):  # noqa: F811
+    firmware = REALTIME if clock == "realtime" else LOCKSTEP_FIRMWARE
+    with hil(bus_spec, tmp_path, firmware_args=firmware, controller_args=["--clock", clock]) as h:
+        watch = fk.BusWatch(h.monitor)
+        loss = fk.plant_loss(h, watch)
+        codes = h.stop()
+    print(f"{bus_spec.kind} {clock}: {loss.commands_after_last_sensor} commands after the last SensorFrame "
+          f"({loss.periods_to_fault} periods after the one answering it), {loss.wall_s * 1e3:.1f} ms bus time, "
+          f"heartbeat FaultBits {ControllerFaultBits(max(loss.heartbeat_bits, 0))!r}")
+    assert codes["controller"] == 0
+    assert loss.commands_after_last_sensor > 0, "no PASSIVE + ControllerFault command after the plant vanished"
+    # Real time: one command per period; lockstep: one per period after LOCKSTEP_GRACE_S of silence.
+    assert loss.periods_to_fault <= SENSOR_TIMEOUT_PERIODS + IN_FLIGHT_COMMANDS
+    assert loss.sensor_timeout
+    assert loss.wall_s < fk.HANG_BOUND_S
+
+
+# --- 5: error frames ------------------------------------------------------------------------------
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+_virtual_channels = itertools.count()
+
+
+def test_error_frame_degrades_the_next_step():
+    config = load_config(None, environ={}, flags={"clock": "realtime"})
+    core = ControlCore.from_config(config)
+    clock = FakeClock()
+    channel = f"faults-{next(_virtual_channels)}"
+    plant = Codec()
+    with can.Bus(interface="virtual", channel=channel) as ctrl_bus, \
+            can.Bus(interface="virtual", channel=channel) as plant_bus:
+        link = ControllerLink(ctrl_bus, Codec(receives=("SensorFrame", "ActuatorStatus"), clock=clock), clock=clock)
+        link.start()
+
+        def period(k: int, error: bool = False):
+            acc = 0.5 * math.sin(2 * math.pi * 1.5 * k * config.period_s)
+            plant_bus.send(plant.encode("SensorFrame", {"Travel": 0.01 * acc, "SprungAcc": acc, "AccClipped": 0,
+                                                        "TravelClipped": 0, "SensorFault": 0, "PlantStep": k}))
+            if k % 5 == 0:
+                plant_bus.send(plant.encode("ActuatorStatus", {"Mode": Mode.ENERGY, "FaultBits": 0,
+                                                               "AppliedDuty": 0.5, "MotorSpeed": 0.0,
+                                                               "MotorCurrent": 0.0, "DcVoltage": 0.0,
+                                                               "StorageSoc": 0.5}))
+            if error:
+                plant_bus.send(can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8)))  # BUSOFF
+            clock.t += config.period_s
+            link.drain(0.0)
+            return core.step(link.inputs(clock.t), clock.t)
+
+        k = 0
+        for k in range(config.warmup_periods + 20):
+            cmd = period(k)
+        assert cmd.state is ControllerState.RUN and not cmd.faults and cmd.mode is not Mode.PASSIVE
+        cmd = period(k + 1, error=True)
+        assert cmd.faults & ControllerFaultBits.BUS_ERROR and cmd.mode is Mode.PASSIVE and cmd.duty == 0.0
+        assert link.codec.counters["error_frame"] == 1
+        # Held bus_error_hold_periods, then control resumes (no estimator restart needed).
+        held = [period(k + 2 + i) for i in range(config.bus_error_hold_periods + 1)]
+        assert all(c.faults & ControllerFaultBits.BUS_ERROR for c in held[:config.bus_error_hold_periods - 1])
+        assert held[-1].state is ControllerState.RUN and not held[-1].faults
+
+
+@pytest.mark.slow
+def test_error_frame_over_the_bus_degrades_the_controller(bus_spec, tmp_path):  # noqa: F811
+    # A hold longer than the heartbeat period, so the next heartbeat names the cause.
+    ct_args = [*REALTIME, *TOLERANT, "--set", "bus_error_hold_periods=150"]
+    with hil(bus_spec, tmp_path, controller_args=ct_args) as h, bus_spec.open() as probe:
+        watch = fk.BusWatch(h.monitor)
+        running = watch.wait_for("ControllerCommand", lambda c: not c.signals["ControllerFault"]
+                                 and int(c.signals["RequestedMode"]) != Mode.PASSIVE,
+                                 timeout_s=STARTUP_TIMEOUT_S, check=h.check_children)
+        assert running is not None, "controller never in RUN"
+        watch.clear()
+        t_send = time.monotonic()
+        try:
+            h.monitor.send(can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8)))  # BUSOFF
+        except can.CanError as exc:
+            pytest.skip(f"{bus_spec.kind}: the bus refuses to send an error frame ({exc}); "
+                        f"covered in-process by test_error_frame_degrades_the_next_step")
+        delivered: list[float] = []  # bus stamps of the error frame at another bus end
+
+        def read_probe() -> None:
+            msg = probe.recv(timeout=0.0)
+            while msg is not None:
+                if msg.is_error_frame:
+                    delivered.append(float(msg.timestamp))
+                msg = probe.recv(timeout=0.0)
+        fault = watch.wait_for("ControllerCommand", fk.faulted_passive, timeout_s=fk.HANG_BOUND_S,
+                               check=read_probe)
+        hb = None if fault is None else watch.wait_for(
+            "ControllerHeartbeat", lambda f: True, timeout_s=fk.HANG_BOUND_S, after=fault.rx_s)
+        read_probe()
+        h.check_children()
+    if not delivered and fault is None:
+        pytest.skip(f"{bus_spec.kind}: the transport did not deliver the error frame to another bus end; "
+                    f"covered in-process by test_error_frame_degrades_the_next_step")
+    assert fault is not None, "error frame delivered but the controller did not degrade"
+    bits = ControllerFaultBits(int(hb.signals["FaultBits"])) if hb is not None else None
+    if delivered:
+        # Commands that went on the bus after the error frame, before the degraded one: how
+        # long the controller took to read it (transport delay + its next tick), in periods.
+        late = [c for c in watch.of("ControllerCommand") if delivered[0] < c.bus_s < fault.bus_s]
+        print(f"{bus_spec.kind}: error frame on the bus; {len(late)} command(s) after it before the first "
+              f"PASSIVE + fault one, {(fault.bus_s - delivered[0]) * 1e3:.2f} ms bus time; next heartbeat "
+              f"FaultBits {bits!r}")
+    assert fault.rx_s - t_send < fk.HANG_BOUND_S
+    assert bits is not None and bits & ControllerFaultBits.BUS_ERROR
+
+
+# --- 6: fuzz -------------------------------------------------------------------------------------
+
+def _fuzz_counters_reached(log_path, keys) -> dict[str, int]:
+    counters = fk.codec_counters(fk.stop_fields(log_path))
+    missing = [k for k in keys if counters.get(k, 0) == 0]
+    assert not missing, f"{log_path.name}: no {missing} counted: the fuzz did not reach it ({counters})"
+    return counters
+
+
+@pytest.mark.slow
+def test_fuzz_applies_no_forged_frame(bus_spec, tmp_path):  # noqa: F811
+    with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"]) as h:
+        watch = fk.BusWatch(h.monitor)
+        run = fk.fuzz_run(h, watch, FUZZ_FRAMES, seed=6)  # no error frames: each is 100 ms of PASSIVE
+        codes = h.stop()
+    assert codes == {"controller": 0, "firmware": 0}
+    verdict = fk.fuzz_verdict(dict(np.load(tmp_path / "fw.npz")), watch)
+    # unlatched_share: how much of the run a forged command could have been applied in
+    # (load-dependent: a flood that starves the loops is answered with PASSIVE, correctly);
+    # the controller-side check (PlantStep markers) does not depend on it.
+    print(f"{bus_spec.kind}: {sum(run.sent.values())} frames at {run.rate_per_s:.0f}/s {run.sent}; "
+          f"refused {run.refused}; {verdict.line()}; ECU unlatched in {run.unlatched_share * 100:.0f} % of "
+          f"the statuses during the fuzz")
+    assert verdict.passed, verdict.line()
+    assert verdict.commands_seen > 0
+    keys = ("wrong_crc", "wrong_dlc", "unknown_id", "out_of_range", "remote_frame")
+    fw = _fuzz_counters_reached(tmp_path / "firmware.log", keys)
+    ct = _fuzz_counters_reached(tmp_path / "controller.log", keys)
+    print(f"{bus_spec.kind}: firmware codec {fw}; controller codec {ct}")
+
+
+@pytest.mark.slow
+def test_fuzz_keeps_memory_flat(bus_spec, tmp_path):  # noqa: F811
+    with hil(bus_spec, tmp_path) as h:  # no npz log: it grows by design
+        watch = fk.BusWatch(h.monitor)
+        run = fk.fuzz_run(h, watch, FUZZ_FRAMES, seed=7, warmup=FUZZ_WARMUP_FRAMES, error_share=0.0005)
+        codes = h.stop()
+    assert codes == {"controller": 0, "firmware": 0}
+    print(f"{bus_spec.kind}: {FUZZ_FRAMES} frames (after {FUZZ_WARMUP_FRAMES} warm-up) incl. "
+          f"{run.sent['error']} error frames, refused {run.refused}: {'; '.join(run.rss_lines())}")
+    for name, before in run.rss_before_kib.items():
+        assert before > 0
+        assert run.rss_after_kib[name] - before < RSS_GROWTH_LIMIT_KIB, name
