@@ -101,13 +101,18 @@ class Hil:
         Bound on coming up.
     wait_valid : bool
         Wait in :meth:`start` until every stream in :data:`STREAMS` is VALID.
+    realtime_setup : bool
+        Give real-time children ``--realtime-setup`` (SCHED_FIFO where permitted, the
+        controller above the firmware): on a machine with few cores shared with the bridge
+        and the bench, this is what keeps the control loop on its deadlines.
     """
 
     def __init__(self, workdir: str | Path, *, bus: BusChoice | None = None,
                  firmware_args: Sequence[str] = (), controller_args: Sequence[str] = (),
                  controller: bool = True, startup_timeout_s: float = STARTUP_TIMEOUT_S,
-                 wait_valid: bool = True) -> None:
+                 wait_valid: bool = True, realtime_setup: bool = True) -> None:
         self.workdir = Path(workdir)
+        self.realtime_setup = realtime_setup
         self.bus = (bus or BusChoice()).resolved()
         self.firmware_args = list(firmware_args)
         self.controller_args = list(controller_args)
@@ -161,6 +166,9 @@ class Hil:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         root = str(Path(__file__).resolve().parent.parent)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        args = list(args)
+        if self.realtime_setup and _realtime(args) and "--realtime-setup" not in args:
+            args.append("--realtime-setup")
         proc = subprocess.Popen([sys.executable, "-m", module, *self.bus_args, *args], stdin=subprocess.DEVNULL,
                                 stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=self.workdir)
         child = Child(name, proc, log_path, fh)
@@ -258,6 +266,17 @@ class Hil:
             self.bridge.stop()
             self.bridge = None
         return codes
+
+
+def _realtime(args: Sequence[str]) -> bool:
+    """Whether a daemon's arguments leave it on the wall clock (both default to real time)."""
+    clock = "realtime"
+    for i, arg in enumerate(args):
+        if arg == "--clock" and i + 1 < len(args):
+            clock = args[i + 1]
+        elif arg.startswith("--clock="):
+            clock = arg.partition("=")[2]
+    return clock == "realtime"
 
 
 def build_parser() -> argparse.ArgumentParser:

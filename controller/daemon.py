@@ -12,22 +12,26 @@ SIGTERM/SIGINT: the core is told to stop, a PASSIVE command goes out, exit code 
 from __future__ import annotations
 
 import argparse
+import array
 import math
 import signal
 import sys
 import time
 import tomllib
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 
 from controller.config import CLOCKS, ControllerConfig, load_config
 from controller.core import CommandOut, ControlCore, StepInputs
 from controller.estimator import SensorSample
 from controller.laws import LAW_NAMES
 from controller.modes import ActuatorStatus
-from controller.scheduler import LoopScheduler, realtime_setup
+from controller.scheduler import LoopScheduler, Tick
+from protocols.realtime import realtime_setup
 from protocols.bus import add_bus_arguments, open_bus
 from protocols.can_codec import Codec
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
@@ -201,8 +205,35 @@ class ControllerLink:
         self.bus.send(self.codec.encode("ControllerHeartbeat", core.heartbeat(stats).signals(), saturate=True))
 
 
+class TimingTrace:
+    """Per-tick loop timing for benchmarks (``--timing-npz``): cheap appends, saved at exit.
+
+    Columns: ``period_error_s`` (release minus the first due deadline, as the heartbeat's
+    statistics), ``missed`` (periods skipped), ``overrun`` (flag), ``compute_s`` (release
+    to command sent).
+    """
+
+    def __init__(self) -> None:
+        self.error = array.array("d")
+        self.missed = array.array("q")
+        self.overrun = array.array("b")
+        self.compute = array.array("d")
+
+    def add(self, tick: Tick, sent_s: float, period_s: float) -> None:
+        self.error.append(tick.late_s + tick.missed * period_s)
+        self.missed.append(tick.missed)
+        self.overrun.append(tick.overrun)
+        self.compute.append(sent_s - tick.now)
+
+    def save(self, path: str | Path) -> None:
+        np.savez(path, period_error_s=np.frombuffer(self.error, dtype=float),
+                 missed=np.frombuffer(self.missed, dtype=np.int64),
+                 overrun=np.frombuffer(self.overrun, dtype=np.int8).astype(bool),
+                 compute_s=np.frombuffer(self.compute, dtype=float))
+
+
 def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: Stop,
-                 run_s: float = math.inf) -> LoopScheduler:
+                 run_s: float = math.inf, trace: TimingTrace | None = None) -> LoopScheduler:
     """Fixed-rate loop on absolute deadlines: drain, step, send; heartbeat every 100 ms."""
     sched = LoopScheduler(config.period_s, overrun_limit=config.overrun_limit,
                           overrun_recovery_ticks=config.overrun_recovery_periods, stats_window=config.stats_window)
@@ -214,6 +245,8 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
         link.drain(0.0)
         cmd = core.step(link.inputs(tick.now, overrun=sched.overrun_tripped), tick.now)
         link.send_command(cmd)
+        if trace is not None:
+            trace.add(tick, link.clock(), config.period_s)
         if tick.now >= next_hb:
             link.send_heartbeat(core, sched)
             next_hb = tick.now + config.heartbeat_period_s
@@ -267,6 +300,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="any config key, e.g. laws.fixed.c=7300 (repeatable)")
     p.add_argument("--run-s", type=float, default=math.inf, help="stop after this many seconds (wall clock)")
     p.add_argument("--realtime-setup", action="store_true", help="try SCHED_FIFO, mlockall, gc.freeze")
+    p.add_argument("--timing-npz", metavar="FILE",
+                   help="real time: write per-tick period error, overrun and compute time here at exit")
     p.add_argument("--lockstep-grace-s", type=float, default=LOCKSTEP_GRACE_S,
                    help="lockstep: wall-clock silence before stepping on its own clock [s]")
     p.add_argument("--no-data-timeout-s", type=float, default=E2EConfig().no_data_timeout_s,
@@ -325,7 +360,12 @@ def _body(args: argparse.Namespace) -> int:
             if config.clock == "lockstep":
                 run_lockstep(core, link, config, stop, args.run_s, args.lockstep_grace_s)
             else:
-                sched = run_realtime(core, link, config, stop, args.run_s)
+                trace = TimingTrace() if args.timing_npz else None
+                try:
+                    sched = run_realtime(core, link, config, stop, args.run_s, trace)
+                finally:
+                    if trace is not None:
+                        trace.save(args.timing_npz)
         finally:
             core.stop()
             # Fail safe on the way out: PASSIVE, answering the last plant step.

@@ -284,6 +284,8 @@ class ActuatorModel:
         DampingDomainError
             Target NaN, infinite or negative; unknown mode.
         """
+        if isinstance(target_n_s_per_m, float):
+            return self._duty_for_scalar(target_n_s_per_m, _mode(mode))
         target = _as_array(target_n_s_per_m, "target damping")
         m = _mode(mode)
         rng = self.damping_range(m)
@@ -300,6 +302,32 @@ class ActuatorModel:
             g = excess / (self.gain_n_s_ohm_per_m - self.Rm * excess)  # c(g) inverted
             duty = np.clip((g - g0) / dg, 0.0, 1.0)
         return DutyResult(duty, clamped, self.damping_n_s_per_m(duty, m))
+
+    def _duty_for_scalar(self, target: float, m: Mode) -> DutyResult:
+        """:meth:`duty_for_damping` of one float, in plain float arithmetic (the control
+        loop calls it every period; numpy's per-call overhead dominates for one value).
+        The same formulas in the same order; 0-d results."""
+        if not math.isfinite(target):
+            raise DampingDomainError("target damping must be finite (got NaN or inf); allowed: finite numbers >= 0")
+        if target < 0.0:
+            raise DampingDomainError(f"target damping {target:g} is negative; allowed: >= 0")
+        g0, dg = self._conductance_span(m)
+        c_lo = float(self._damping_of_conductance(g0))
+        c_hi = float(self._damping_of_conductance(g0 + dg))
+        lo, hi = c_lo, c_hi
+        if lo == hi:
+            tol = FIXED_MODE_RTOL * max(abs(lo), 1.0)
+            lo, hi = lo - tol, hi + tol
+        clamp = Clamp.LOW if target < lo else (Clamp.HIGH if target > hi else Clamp.NONE)
+        if dg == 0.0:
+            duty = 0.0
+        else:
+            excess = min(max(target, c_lo), c_hi) - self.c0
+            g = excess / (self.gain_n_s_ohm_per_m - self.Rm * excess)
+            duty = min(max((g - g0) / dg, 0.0), 1.0)
+        damping = self._damping_of_conductance(g0 + dg * duty)
+        return DutyResult(np.asarray(duty, dtype=np.float64), np.asarray(int(clamp), dtype=np.int8),
+                          np.asarray(damping, dtype=np.float64))
 
     def linearity_deviation(self, mode: int = Mode.ENERGY) -> LinearityDeviation:
         """Largest deviation of c(du) from its straight line, in closed form.

@@ -14,12 +14,8 @@ drive the scheduler with a fake clock and never sleep in wall time (RELIABILITY.
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import dataclasses
-import gc
 import math
-import os
 import time
 from collections.abc import Callable
 
@@ -31,17 +27,11 @@ DEFAULT_OVERRUN_LIMIT = 5
 DEFAULT_OVERRUN_RECOVERY_TICKS = 250
 #: Ticks kept for the window statistics (20 s at 500 Hz).
 DEFAULT_STATS_WINDOW = 10_000
-#: SCHED_FIFO priority requested by :func:`realtime_setup` (1..99; cyclictest uses 80-99,
-#: a daemon beside other real-time work should stay in the middle).
-DEFAULT_FIFO_PRIORITY = 50
 
 #: A deadline this close is reached: a sleep that keeps returning early by a fraction
 #: (signals, a coarse or fake clock) must not spin towards it forever [s].
 RELEASE_TOLERANCE_S = 1e-9
 
-# Linux values of <sys/mman.h> (ctypes has no header access).
-_MCL_CURRENT = 1
-_MCL_FUTURE = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -283,105 +273,3 @@ class LoopScheduler:
         if (self.overrun_tripped and self.overrun_recovery_ticks
                 and self._on_time_run >= self.overrun_recovery_ticks):
             self.overrun_tripped = False
-
-
-# --- optional real-time setup --------------------------------------------------------
-
-@dataclasses.dataclass(frozen=True)
-class RealtimeItem:
-    """Outcome of one real-time measure: applied or not, and why."""
-
-    name: str
-    applied: bool
-    detail: str
-
-
-@dataclasses.dataclass(frozen=True)
-class RealtimeReport:
-    """What :func:`realtime_setup` did (for the log and the run report)."""
-
-    items: tuple[RealtimeItem, ...]
-
-    def lines(self) -> list[str]:
-        """One human-readable line per measure."""
-        return [f"{i.name}: {'applied' if i.applied else 'not applied'} ({i.detail})" for i in self.items]
-
-
-def _libc_mlockall(flags: int) -> int:
-    libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
-    if libc.mlockall(flags) != 0:
-        err = ctypes.get_errno()
-        raise OSError(err, os.strerror(err))
-    return 0
-
-
-def _memlock_unlimited() -> bool:
-    try:
-        import resource
-        soft, _hard = resource.getrlimit(resource.RLIMIT_MEMLOCK)
-        return soft == resource.RLIM_INFINITY
-    except (ImportError, OSError, AttributeError):
-        return False
-
-
-def realtime_setup(*, fifo_priority: int | None = DEFAULT_FIFO_PRIORITY, lock_memory: bool = True,
-                   freeze_gc: bool = True,
-                   sched_setscheduler: Callable[[int, int, object], object] | None = None,
-                   mlockall: Callable[[int], object] = _libc_mlockall,
-                   gc_freeze: Callable[[], object] = gc.freeze,
-                   memlock_unlimited: Callable[[], bool] = _memlock_unlimited,
-                   is_root: Callable[[], bool] = lambda: os.geteuid() == 0) -> RealtimeReport:
-    """Try SCHED_FIFO, mlockall and gc.freeze() for the calling process; never fail.
-
-    Each measure is attempted only where the platform offers it and reported either way;
-    a refusal (no CAP_SYS_NICE, RLIMIT_MEMLOCK, container) is a line in the report, not
-    an error: the controller is soft real-time and runs without them.
-
-    Parameters
-    ----------
-    fifo_priority : int or None
-        SCHED_FIFO priority (1..99); None skips the scheduler change.
-    lock_memory : bool
-        Try ``mlockall(MCL_CURRENT | MCL_FUTURE)``.
-    freeze_gc : bool
-        Call ``gc.freeze()`` (moves the startup heap out of the collector's sight, so
-        collections in the loop scan only what the loop allocates).
-    sched_setscheduler, mlockall, gc_freeze, memlock_unlimited, is_root : callable
-        The system calls, injectable so tests never change the test process.
-
-    Returns
-    -------
-    RealtimeReport
-        One item per measure.
-    """
-    items: list[RealtimeItem] = []
-    if fifo_priority is not None:
-        setter = sched_setscheduler or getattr(os, "sched_setscheduler", None)
-        policy = getattr(os, "SCHED_FIFO", None)
-        if setter is None or policy is None:
-            items.append(RealtimeItem("SCHED_FIFO", False, "not offered by this platform"))
-        else:
-            try:
-                setter(0, policy, os.sched_param(fifo_priority))
-                items.append(RealtimeItem("SCHED_FIFO", True, f"priority {fifo_priority}"))
-            except (OSError, ValueError, AttributeError) as exc:
-                items.append(RealtimeItem("SCHED_FIFO", False, str(exc)))
-    if lock_memory:
-        # With a finite RLIMIT_MEMLOCK a successful MCL_FUTURE makes every later
-        # allocation past the limit fail (MemoryError mid-run): only lock when the
-        # limit cannot bite.
-        if not (is_root() or memlock_unlimited()):
-            items.append(RealtimeItem("mlockall", False, "RLIMIT_MEMLOCK is finite and not root: skipped"))
-        else:
-            try:
-                mlockall(_MCL_CURRENT | _MCL_FUTURE)
-                items.append(RealtimeItem("mlockall", True, "MCL_CURRENT | MCL_FUTURE"))
-            except (OSError, AttributeError, TypeError) as exc:
-                items.append(RealtimeItem("mlockall", False, str(exc)))
-    if freeze_gc:
-        try:
-            gc_freeze()
-            items.append(RealtimeItem("gc.freeze", True, "startup objects frozen"))
-        except (AttributeError, RuntimeError) as exc:
-            items.append(RealtimeItem("gc.freeze", False, str(exc)))
-    return RealtimeReport(tuple(items))

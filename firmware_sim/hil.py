@@ -166,6 +166,8 @@ class FirmwareSim:
         for node, sign in ((self._upper, 1.0), (self._lower, -1.0)):
             if node in plant.net.nodes:
                 sel[n + plant.net.nodes.index(node)] = sign
+        if self.log is None and self._hot_loop(n_steps, sel):
+            return
         for _ in range(n_steps):
             nxt = self._road_index + 1
             if nxt >= len(self.zr):
@@ -176,6 +178,12 @@ class FirmwareSim:
                 # Restart the road from where the plant stands: keep continuity.
                 self.zr = self.zr - self.zr[0] + self.zr[-1]
             v_rel = float(sel @ plant.x)
+            if self.log is None:
+                force, self.last_current_a, self.last_dc_voltage_v = act.step_force(v_rel, dt)
+                plant.step(self.zr[nxt], force_n=force, cs=0.0)
+                self._road_index = nxt
+                self.step_index += 1
+                continue
             out = act.step(v_rel, dt)
             plant.step(self.zr[nxt], force_n=out.force_n, cs=0.0)
             self._road_index = nxt
@@ -188,6 +196,66 @@ class FirmwareSim:
                                  y["inertial_acc"], y["inertial_force"], out.force_n + y["inertial_force"],
                                  y.get("sbds_deformation", 0.0), v_rel, float(out.mode), out.duty,
                                  out.current_a, out.soc))
+
+    def _hot_loop(self, n_steps: int, sel: np.ndarray) -> bool:
+        """:meth:`advance` without a log, fused: the same arithmetic as ``Actuator.step`` +
+        ``Plant.step`` per step, with no calls or objects in the loop (the real-time
+        firmware spends most of its CPU here). False (nothing done) where the actuator
+        needs its own step (REGEN, switching model) or the road ends or wraps within the
+        block; an end-stop regime change within a step goes through the plant's own
+        contact location.
+        """
+        plant, act, dt = self.plant, self.actuator, self.dt_s
+        consts = act.hot_loop_constants()
+        end = self._road_index + n_steps
+        if consts is None or end >= len(self.zr):
+            return False
+        kem, drop, gain, kforce, c0, rm = consts
+        sys_ = plant.system(plant.regime, 0.0)
+        phi, g, g1 = sys_.Phi, sys_.G, sys_.G1
+        d_row, stroke, stops = plant._d_row, plant.stroke_m, plant.end_stops
+        zr = self.zr
+        x = plant.x
+        zr_now = plant.zr
+        regime = plant.regime
+        emf = fric = copper = diodes = load = 0.0
+        i = link = force = vr = 0.0
+        for k in range(self._road_index + 1, end + 1):
+            v = float(sel @ x)
+            e = kem * v
+            drive = e - 0.5 * (abs(e + drop) - abs(e - drop))
+            i = abs(drive) * gain
+            link = abs(drive) - rm * i
+            force = kforce * drive + c0 * v
+            emf += kem * abs(v) * i
+            fric += c0 * v * v
+            copper += rm * i * i
+            diodes += drop * i
+            load += link * i
+            z_next = float(zr[k])
+            dz = z_next - zr_now
+            vr = dz / dt
+            u = np.array((zr_now, vr, force, 1.0))
+            x_new = phi @ x + g @ u + g1 * dz
+            if stops:
+                d = float(d_row @ x_new)
+                new = 1 if d > stroke else (-1 if d < -stroke else 0)
+                if new != regime:
+                    x_new, new, _ = plant.contact_step(x, u, regime, sys_.cs, x_new)
+                    regime = new
+                    sys_ = plant.system(regime, 0.0)
+                    phi, g, g1 = sys_.Phi, sys_.G, sys_.G1
+            x = x_new
+            zr_now = z_next
+        plant.x, plant.zr, plant.vr, plant.force_n = x, zr_now, vr, force
+        plant.cs, plant.regime = sys_.cs, regime
+        plant.steps += n_steps
+        act.book_hot_loop(emf_vas=emf, friction_w=fric, copper_w=copper, diodes_w=diodes, load_w=load, dt_s=dt,
+                          current_a=i, link_v=link)
+        self._road_index = end
+        self.step_index += n_steps
+        self.last_current_a, self.last_dc_voltage_v = i, link
+        return True
 
     def absorber_velocity(self) -> float:
         """Relative velocity of the absorber's ends (upper minus lower) [m/s]."""

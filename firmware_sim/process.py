@@ -48,6 +48,7 @@ from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
 from protocols.e2e import E2EConfig, E2EState
 from protocols.errors import ConfigError
 from protocols.logfmt import get_logger, install_logging
+from protocols.realtime import FIRMWARE_FIFO_PRIORITY, realtime_setup
 
 #: ActuatorStatus period [s] (DBC cycle time).
 STATUS_PERIOD_S = 0.01
@@ -270,6 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-data-timeout-s", type=float, default=E2EConfig().no_data_timeout_s,
                    help="E2E: silence after which a receive stream counts NO_NEW_DATA [s]")
     p.add_argument("--log-npz", metavar="FILE", help="write the per-step channels here at exit")
+    p.add_argument("--realtime-setup", action="store_true",
+                   help="real time: try SCHED_FIFO (below the controller's priority) and gc.freeze")
     rig = p.add_argument_group("rig mode", "the exciter and the DAQ as TCP instruments (SYSTEM.md)")
     rig.add_argument("--rig-port", type=int, metavar="N", help="exciter SCPI server port (0: a free port)")
     rig.add_argument("--daq-port", type=int, metavar="N", help="DAQ block server port (0: a free port)")
@@ -319,6 +322,10 @@ def _body(args: argparse.Namespace) -> int:
     stop = Stop()
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
+    if args.realtime_setup and args.clock == "realtime":
+        # No mlockall: the per-step log may grow for the whole run.
+        for line in realtime_setup(fifo_priority=FIRMWARE_FIFO_PRIORITY, lock_memory=False).lines():
+            log.info("realtime_setup", detail=line)
     station = build_station(args, sim) if rig_mode(args) else None
     with open_bus(args) as bus, (station or contextlib.nullcontext()):
         codec = Codec(receives=("ControllerCommand", "ControllerHeartbeat"),

@@ -272,6 +272,11 @@ class RemoteBridge:
             raise BusUnavailableError("remote bridge is not running; call start() or use it as a context manager")
         return self._url
 
+    @property
+    def pid(self) -> int | None:
+        """Process ID of the server child (None when not running)."""
+        return self._proc.pid if self._proc is not None else None
+
     def bus_config(self) -> dict[str, str]:
         """``{"interface": "remote", "channel": url}`` for :func:`open_bus` or :func:`can.Bus`."""
         return {"interface": "remote", "channel": self.url}

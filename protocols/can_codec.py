@@ -227,6 +227,20 @@ def signal_resolutions(db: Database | None = None) -> dict[str, dict[str, float]
             for m in db.messages}
 
 
+def _signal_limits(message: Message) -> list[tuple[str, float, float, float, float, Any]]:
+    """Per application signal of ``message``: name, accepted low/high (half a step of slack:
+    raw * scale can miss a limit by a rounding ulp), clamp low/high, enum type or None."""
+    out = []
+    for sig in message.signals:
+        if sig.name in HEADER_SIGNALS:
+            continue
+        half_step = abs(float(sig.scale)) / 2.0
+        lo = -math.inf if sig.minimum is None else float(sig.minimum)
+        hi = math.inf if sig.maximum is None else float(sig.maximum)
+        out.append((sig.name, lo - half_step, hi + half_step, lo, hi, ENUM_SIGNALS.get(sig.name)))
+    return out
+
+
 class Codec:
     """Encode and decode every DBC message with E2E protection; drop bad frames.
 
@@ -258,6 +272,7 @@ class Codec:
         self.e2e_config = e2e_config or E2EConfig()
         self._by_name: dict[str, Message] = {m.name: m for m in self.db.messages}
         self._by_id: dict[int, Message] = {m.frame_id: m for m in self.db.messages if not m.is_extended_frame}
+        self._limits: dict[str, list[tuple[str, float, float, float, float, Any]]] = {}
         self._data_ids = {m.name: self._read_data_id(m) for m in self.db.messages}
         self._app_signals = {m.name: tuple(s.name for s in m.signals if s.name not in HEADER_SIGNALS)
                              for m in self.db.messages}
@@ -379,7 +394,9 @@ class Codec:
                 continue
             values[sig.name] = self._checked(name, sig, signals[sig.name], saturate)
         try:
-            data = bytearray(message.encode(values, strict=True))
+            # _checked() above already held every value to its DBC range; cantools'
+            # own strict re-check costs a third of the encode on the plant's hot path.
+            data = bytearray(message.encode(values, strict=False))
         except Exception as exc:  # cantools EncodeError and friends: a contract bug
             raise FrameError(f"{name}: cannot encode: {exc}") from exc
         self.sender(name).protect(data)
@@ -455,26 +472,21 @@ class Codec:
                          result.status.value, data[1] & 0x0F)
         return DecodedFrame(name, signals, result.status, result.state)
 
-    @staticmethod
-    def _decode_signals(message: Message, data: bytes) -> dict[str, Any] | None:
+    def _decode_signals(self, message: Message, data: bytes) -> dict[str, Any] | None:
         try:
             raw = message.decode(data, decode_choices=False, scaling=True)
         except Exception:  # a DBC/cantools mismatch must not escape the receive path
             return None
+        limits = self._limits.get(message.name)
+        if limits is None:
+            limits = self._limits[message.name] = _signal_limits(message)
         out: dict[str, Any] = {}
-        for sig in message.signals:
-            if sig.name in HEADER_SIGNALS:
-                continue
-            value = raw[sig.name]
-            half_step = abs(float(sig.scale)) / 2.0
-            lo, hi = sig.minimum, sig.maximum
-            # Half a step of slack: raw * scale can miss the limit by a rounding ulp.
-            if (lo is not None and value < lo - half_step) or (hi is not None and value > hi + half_step):
+        for name, lo_ok, hi_ok, lo, hi, enum_type in limits:
+            value = raw[name]
+            if value < lo_ok or value > hi_ok:
                 return None
-            if lo is not None and hi is not None:
-                value = min(max(value, lo), hi)
-            enum_type = ENUM_SIGNALS.get(sig.name)
-            out[sig.name] = enum_type(int(value)) if enum_type is not None else value
+            value = min(max(value, lo), hi)
+            out[name] = enum_type(int(value)) if enum_type is not None else value
         return out
 
     def poll(self, now_s: float | None = None) -> dict[str, E2EResult]:

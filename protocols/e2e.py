@@ -193,6 +193,7 @@ class E2EReceiver:
         self.data_id = data_id
         self.config = config or E2EConfig()
         self._window: collections.deque[Status] = collections.deque(maxlen=self.config.window_size)
+        self._window_ok = self._window_errors = 0
         self.state = E2EState.INIT
         self._last_counter: int | None = None
         self._last_rx_s = now_s
@@ -201,6 +202,7 @@ class E2EReceiver:
     def reset(self, now_s: float) -> None:
         """Forget history: state INIT, next frame's counter accepted as the start."""
         self._window.clear()
+        self._window_ok = self._window_errors = 0
         self.state = E2EState.INIT
         self._last_counter = None
         self._last_rx_s = now_s
@@ -282,8 +284,16 @@ class E2EReceiver:
 
     def _feed(self, status: Status) -> E2EResult:
         self.counts[status] += 1
-        self._window.append(status)
-        self.state = next_state(self.state, self._window, self.config)
+        # Running counts of the window (one look per frame, not a rescan of it).
+        window = self._window
+        if len(window) == window.maxlen:
+            leaving = window[0]
+            self._window_ok -= leaving in OK_STATUSES
+            self._window_errors -= leaving in ERROR_STATUSES
+        window.append(status)
+        self._window_ok += status in OK_STATUSES
+        self._window_errors += status in ERROR_STATUSES
+        self.state = state_from_counts(self.state, self._window_ok, self._window_errors, self.config)
         return E2EResult(status, self.state)
 
 
@@ -310,6 +320,11 @@ def next_state(state: E2EState, window: Iterable[Status], config: E2EConfig) -> 
     statuses = list(window)
     ok = sum(s in OK_STATUSES for s in statuses)
     errors = sum(s in ERROR_STATUSES for s in statuses)
+    return state_from_counts(state, ok, errors, config)
+
+
+def state_from_counts(state: E2EState, ok: int, errors: int, config: E2EConfig) -> E2EState:
+    """:func:`next_state` from the window's OK and error counts."""
     if state is E2EState.INIT:
         if errors > config.max_error_init:
             return E2EState.INVALID

@@ -176,3 +176,15 @@ def test_controller_does_not_import_firmware_sim() -> None:
     imported = [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
     imported += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
     assert not [m for m in imported if m.startswith("firmware_sim")]
+
+
+@settings(max_examples=300, deadline=None)
+@given(target=st.floats(0.0, 80_000.0), mode=st.sampled_from(list(Mode)))
+def test_scalar_fast_path_equals_the_array_path(target: float, mode: Mode) -> None:
+    # duty_for_damping(float) runs in plain float arithmetic (the loop's hot path); an
+    # array of one element takes the numpy path: both must agree, flags included.
+    scalar = MODEL.duty_for_damping(target, mode)
+    array = MODEL.duty_for_damping(np.array([target]), mode)
+    assert scalar.duty.shape == () and int(scalar.clamped) == int(array.clamped[0])
+    assert float(scalar.duty) == pytest.approx(float(array.duty[0]), rel=1e-12, abs=1e-15)
+    assert float(scalar.damping_n_s_per_m) == pytest.approx(float(array.damping_n_s_per_m[0]), rel=1e-12)

@@ -109,3 +109,27 @@ def test_actuator_damps_the_plant_in_energy_mode(rig):
     # Booted PASSIVE: the absorber force follows c(Rb) * v (plus the inerter).
     assert np.all(log["mode"] == Mode.PASSIVE)
     assert np.max(np.abs(log["absorber_force"])) > 100.0
+
+
+@pytest.mark.parametrize(("mode", "duty"), [(Mode.ENERGY, 0.7), (Mode.ENERGY, 0.05), (Mode.PASSIVE, 0.0),
+                                            (Mode.OPEN, 0.0)])
+def test_fused_hot_loop_equals_the_step_by_step_path(mode, duty):
+    # A rough road that drives the SBDS into its end stops, so the fused loop's contact
+    # handling is exercised; the logged sim takes the generic Actuator.step + Plant.step path.
+    t = np.arange(20_001) * 1e-4
+    zr = 0.04 * np.sin(2 * np.pi * 8.0 * t) + np.cumsum(np.random.default_rng(5).normal(0.0, 1e-5, t.size))
+    fast, slow = FirmwareSim(zr, log=False, repeat=False), FirmwareSim(zr, log=True, repeat=False)
+    for sim in (fast, slow):
+        sim.actuator.command(mode, duty)
+        for _ in range(1_000):
+            sim.advance(10)
+    assert fast.step_index == slow.step_index == 10_000
+    assert slow.log is not None
+    deformation = slow.log.arrays()["sbds_deformation"]
+    assert np.max(np.abs(deformation)) > slow.plant.stroke_m  # the end stops did engage
+    np.testing.assert_allclose(fast.plant.x, slow.plant.x, rtol=1e-9, atol=1e-12)
+    assert fast.plant.regime == slow.plant.regime
+    for field in ("mechanical_in_j", "friction_j", "motor_copper_j", "diodes_j", "rh_j", "rb_j"):
+        a, b = getattr(fast.actuator.ledger, field), getattr(slow.actuator.ledger, field)
+        assert a == pytest.approx(b, rel=1e-9, abs=1e-12), field
+    assert fast.last_current_a == pytest.approx(slow.last_current_a, rel=1e-9, abs=1e-12)

@@ -11,7 +11,8 @@ import random
 import numpy as np
 import pytest
 
-from controller.scheduler import LoopScheduler, PeriodStats, Tick, realtime_setup
+from controller.scheduler import LoopScheduler, PeriodStats, Tick
+from protocols.realtime import realtime_setup
 
 PERIOD_S = 0.002
 

@@ -357,10 +357,56 @@ class Actuator:
             out = self.run(np.array([v_mps], dtype=np.float64), dt_s)
             return ActuatorOutput(**{f.name: getattr(out, f.name)[0].item()
                                      for f in dataclasses.fields(ActuatorOutput)})
-        v = float(_finite_array(v_mps, "velocity v_mps"))
+        try:  # the scalar path runs every plant step: no array round trip
+            v = float(v_mps)
+        except (TypeError, ValueError) as exc:
+            raise ActuatorInputError(f"velocity v_mps must be a number, got {type(v_mps).__name__}") from exc
+        if not math.isfinite(v):
+            raise ActuatorInputError("velocity v_mps must be a finite number (got NaN or inf)")
         self._check_step(dt_s)
-        ds, mode, duty = self._ds, self._mode, self._duty
-        i, link, em = _averaged_sample(ds, v, load_conductance_s(ds, mode, duty, storage_full=self.storage_full))
+        mode, duty = self._mode, self._duty
+        i, link, em = self._averaged_step(v, dt_s)
+        return _output(self._ds, v, i, link, em, self._storage_j, int(mode), duty)
+
+    def step_force(self, v_mps: float, dt_s: float) -> tuple[float, float, float]:
+        """:meth:`step` for the plant's hot loop: ``(force_n, current_a, dc_link_voltage_v)`` only.
+
+        Same state update and ledger as :meth:`step`; the caller guarantees a finite float
+        velocity and a valid step (the HIL reads them off its own state).
+        """
+        if self._switching:
+            out = self.step(v_mps, dt_s)
+            return out.force_n, out.current_a, out.dc_link_voltage_v
+        i, link, em = self._averaged_step(v_mps, dt_s)
+        return em + self._ds.c0 * v_mps, i, link
+
+    def hot_loop_constants(self) -> tuple[float, float, float, float, float, float] | None:
+        """Constants of the cycle-averaged model in the present mode, for a fused plant loop.
+
+        ``(kem, drop, gain, kforce, c0, Rm)``: back-EMF per velocity ke*i_g*k_theta [V s/m],
+        the two diode drops [V], 1/(Rm + 1/g) [S], force per rectified volt [N/V], friction
+        [N s/m] and motor resistance [ohm] -- the arithmetic of :func:`_averaged_sample`.
+        None where a step is more than algebra (switching model; REGEN, whose storage
+        fills step by step): then :meth:`step` must be used.
+        """
+        if self._switching or self._mode is Mode.REGEN:
+            return None
+        ds = self._ds
+        g = load_conductance_s(ds, self._mode, self._duty, storage_full=self.storage_full)
+        gain = g / (1.0 + ds.Rm * g)
+        return ds.ke * ds.motion_ratio, 2.0 * ds.diode_drop_v, gain, ds.motion_ratio * ds.kt * gain, ds.c0, ds.Rm
+
+    def book_hot_loop(self, *, emf_vas: float, friction_w: float, copper_w: float, diodes_w: float,
+                      load_w: float, dt_s: float, current_a: float, link_v: float) -> None:
+        """Book a fused loop's summed powers (each times ``dt_s``) and its last electrical state."""
+        self._book(emf_j=emf_vas * dt_s, friction_j=friction_w * dt_s, copper_j=copper_w * dt_s,
+                   diodes_j=diodes_w * dt_s, load_j=load_w * dt_s, stored_j=0.0)
+        self._current_a, self._link_v = current_a, link_v
+
+    def _averaged_step(self, v: float, dt_s: float) -> tuple[float, float, float]:
+        ds, mode = self._ds, self._mode
+        i, link, em = _averaged_sample(ds, v, load_conductance_s(ds, mode, self._duty,
+                                                                 storage_full=self.storage_full))
         stored, filled = 0.0, False
         if mode is Mode.REGEN:
             offered = ds.converter_efficiency * link * i * dt_s
@@ -370,7 +416,7 @@ class Actuator:
         self._store(stored, filled)
         self._current_a, self._link_v = i, link
         self._fall_back_if_full()
-        return _output(ds, v, i, link, em, self._storage_j, int(mode), duty)
+        return i, link, em
 
     def run(self, v_mps: npt.ArrayLike, dt_s: float) -> ActuatorOutput:
         """Advance one plant step per element of ``v_mps`` (vectorised when averaged).

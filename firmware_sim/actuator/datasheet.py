@@ -8,6 +8,7 @@ the two agree.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
@@ -108,7 +109,7 @@ class Datasheet:
             raise ConfigError(f"storage_v_min_v {self.storage_v_min_v:g} must be below "
                               f"storage_v_max_v {self.storage_v_max_v:g}", key="storage_v_min_v")
 
-    @property
+    @functools.cached_property
     def motion_ratio(self) -> float:
         """Motor angle per absorber travel, i_g * k_theta [rad/m]."""
         return self.i_g * self.k_theta

@@ -1,0 +1,244 @@
+#!/usr/bin/env python3
+"""Real-time loop across processes: period error, overruns, latency, frames/s, CPU (issue 4).
+
+For each bus (the loopback bridge always; SocketCAN vcan0 where it exists, e.g. inside
+``scripts/uml-vcan.sh``) and each rate, one real-time HIL runs for ``--duration-s``:
+firmware (plant, actuator, ECU; sensors every 1 ms) and controller at the rate, both on
+the wall clock. Figures:
+
+- period error (release minus due deadline, cyclictest style) p50/p99/max and overruns,
+  from the controller's own per-tick trace (``sbds-controller --timing-npz``);
+- sensor-to-command latency p50/p99: for every ControllerCommand, the time from the
+  SensorFrame whose PlantStep it answers to the command, both as stamped on the bus
+  (bridge server time / kernel receive time at the monitor's socket); it includes the
+  wait of a fresh sample for the controller's next tick;
+- frames per second by message, from a monitor that only stores raw frames (decoding is
+  done after the run, so the monitor costs as little CPU as possible);
+- CPU per process (user + system over the run, % of one core).
+
+    python scripts/bench_loop.py [--duration-s 60] [--rates 500,1000] [--bus all|remote|socketcan]
+    scripts/uml-vcan.sh python scripts/bench_loop.py --bus socketcan
+
+The targets (issue 4, idle machine): 1 kHz with p99 period error <= 200 us and overruns
+<= 0.1 %; latency p99 <= 1 ms. The script prints what it measures and PASS/MISS beside
+each target; its exit code is 0 unless a run failed to happen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.launch import BusChoice, Hil  # noqa: E402
+from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, socketcan_problem  # noqa: E402
+from protocols.can_codec import Codec  # noqa: E402
+from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
+from protocols.errors import BusUnavailableError, ConfigError  # noqa: E402
+from tests.faultkit import cpu_s  # noqa: E402
+
+#: Issue-4 targets.
+P99_TARGET_S = 200e-6
+OVERRUN_TARGET = 0.001
+LATENCY_P99_TARGET_S = 1e-3
+#: Ticks dropped from the start of the trace (start-up: imports warm, first frames).
+WARMUP_S = 1.0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = ArgumentParser(prog="bench_loop.py", description=__doc__.splitlines()[0])
+    p.add_argument("--duration-s", type=float, default=60.0, help="measured time per run [s] (default 60)")
+    p.add_argument("--rates", default="500,1000", help="controller rates [Hz], comma-separated (default 500,1000)")
+    p.add_argument("--bus", choices=("all", "remote", "socketcan"), default="all",
+                   help="all: the bridge, and vcan0 where it exists (default)")
+    p.add_argument("--no-realtime-setup", action="store_true",
+                   help="daemons without SCHED_FIFO/mlockall/gc.freeze (the launcher's default is with them)")
+    p.add_argument("--json", metavar="FILE", help="also write the figures here")
+    p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
+    add_debug_argument(p)
+    return p
+
+
+def rates(text: str) -> list[float]:
+    try:
+        out = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"--rates {text!r}: expected comma-separated numbers; allowed: 50..2000 Hz") from None
+    if not out or any(not 50 <= r <= 2000 for r in out):
+        raise ConfigError(f"--rates {text!r}; allowed: 50..2000 Hz each")
+    return out
+
+
+def buses(choice: str) -> list[str]:
+    out = ["remote"] if choice in ("all", "remote") else []
+    if choice in ("all", "socketcan"):
+        problem = socketcan_problem(DEFAULT_CHANNEL)
+        if problem is None:
+            out.append("socketcan")
+        elif choice == "socketcan":
+            raise BusUnavailableError(f"socketcan {DEFAULT_CHANNEL} not available ({problem}); "
+                                      f"run under scripts/uml-vcan.sh")
+        else:
+            print(f"socketcan: skipped ({DEFAULT_CHANNEL} not available: {problem}; run under scripts/uml-vcan.sh)")
+    return out
+
+
+@contextlib.contextmanager
+def bus_choice(kind: str) -> Iterator[tuple[BusChoice, RemoteBridge | None]]:
+    if kind == "remote":
+        with RemoteBridge() as bridge:
+            yield BusChoice("remote", bridge.url), bridge
+    else:
+        yield BusChoice("socketcan", DEFAULT_CHANNEL), None
+
+
+def pct(values: np.ndarray, q: float) -> float:
+    return float(np.percentile(values, q, method="inverted_cdf")) if values.size else float("nan")
+
+
+def latencies(frames: list[tuple[float, int, bytes]], codec: Codec) -> np.ndarray:
+    """Bus time from each answered SensorFrame to the first command answering it [s]."""
+    sensor_id = codec.message("SensorFrame").frame_id
+    command_id = codec.message("ControllerCommand").frame_id
+    sensor_msg, command_msg = codec.message("SensorFrame"), codec.message("ControllerCommand")
+    last_sensor: dict[int, float] = {}
+    answered: set[tuple[int, float]] = set()
+    out = []
+    for stamp, arb_id, data in frames:
+        if arb_id == sensor_id:
+            last_sensor[int(sensor_msg.decode(data, decode_choices=False)["PlantStep"])] = stamp
+        elif arb_id == command_id:
+            step = int(command_msg.decode(data, decode_choices=False)["PlantStep"])
+            sent = last_sensor.get(step)
+            if sent is not None and (step, sent) not in answered:
+                answered.add((step, sent))
+                out.append(stamp - sent)
+    return np.asarray(out)
+
+
+def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: float, workdir: Path,
+            args: argparse.Namespace) -> dict:
+    workdir.mkdir(parents=True, exist_ok=True)
+    trace_path = workdir / "timing.npz"
+    rate = f"{rate_hz:g}"
+    fw_args = ["--clock", "realtime", "--rate-hz", rate]
+    ct_args = ["--clock", "realtime", "--rate-hz", rate, "--timing-npz", str(trace_path)]
+    print(f"{bus} {rate} Hz: {args.duration_s:g} s ...", flush=True)
+    frames: list[tuple[float, int, bytes]] = []
+    with Hil(workdir, bus=choice, firmware_args=fw_args, controller_args=ct_args,
+             realtime_setup=not args.no_realtime_setup) as hil:
+        pids = {name: child.proc.pid for name, child in hil.children.items()}
+        if bridge is not None and bridge.pid is not None:
+            pids["bridge"] = bridge.pid
+        pids["monitor (this)"] = os.getpid()
+        cpu0 = {name: cpu_s(pid) for name, pid in pids.items()}
+        t0 = time.monotonic()
+        next_progress = t0 + 10.0
+        recv = hil.monitor.recv
+        while (now := time.monotonic()) - t0 < args.duration_s:
+            msg = recv(timeout=0.05)
+            while msg is not None:
+                if not msg.is_error_frame:
+                    frames.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
+                msg = recv(timeout=0.0)
+            if now >= next_progress:
+                print(f"   {now - t0:.0f}/{args.duration_s:g} s, {len(frames)} frames", flush=True)
+                next_progress += 10.0
+            hil.check_children()
+        elapsed = time.monotonic() - t0
+        cpu = {name: (cpu_s(pid) - cpu0[name]) / elapsed for name, pid in pids.items()}
+        codes = hil.stop()
+    trace = dict(np.load(trace_path))
+    err, over, missed = trace["period_error_s"], trace["overrun"], trace["missed"]
+    skip = int(WARMUP_S * rate_hz)
+    err, over, missed = err[skip:], over[skip:], missed[skip:]
+    codec = Codec()
+    lat = latencies(frames, codec)
+    names = {codec.message(n).frame_id: n for n in ("SensorFrame", "ControllerCommand", "ActuatorStatus",
+                                                      "ControllerHeartbeat")}
+    counts: dict[str, int] = {}
+    for _, arb_id, _ in frames:
+        key = names.get(arb_id, hex(arb_id))
+        counts[key] = counts.get(key, 0) + 1
+    return {
+        "bus": bus, "rate_hz": rate_hz, "realtime_setup": _setup_lines(workdir), "duration_s": elapsed, "exit_codes": codes, "ticks": int(err.size),
+        "period_error_us": {"p50": pct(err, 50) * 1e6, "p99": pct(err, 99) * 1e6, "max": float(err.max()) * 1e6},
+        "overruns": int(over.sum()), "overrun_share": float(over.mean()), "missed_periods": int(missed.sum()),
+        "compute_us": {"p50": pct(trace["compute_s"][skip:], 50) * 1e6, "p99": pct(trace["compute_s"][skip:], 99) * 1e6},
+        "latency_us": {"n": int(lat.size), "p50": pct(lat, 50) * 1e6, "p99": pct(lat, 99) * 1e6},
+        "frames_per_s": {k: v / elapsed for k, v in sorted(counts.items())},
+        "cpu_pct": {k: 100.0 * v for k, v in cpu.items()},
+    }
+
+
+def _setup_lines(workdir: Path) -> dict[str, list[str]]:
+    """What --realtime-setup did in each daemon, from their logs."""
+    out: dict[str, list[str]] = {}
+    for name in ("controller", "firmware"):
+        path = workdir / f"{name}.log"
+        lines = path.read_text(errors="replace").splitlines() if path.exists() else []
+        out[name] = [ln.split("detail=", 1)[1].strip('"') for ln in lines if "event=realtime_setup" in ln]
+    return out
+
+
+def verdict(ok: bool) -> str:
+    return "PASS" if ok else "MISS"
+
+
+def print_result(r: dict) -> None:
+    pe, lat = r["period_error_us"], r["latency_us"]
+    head = f"== {r['bus']} {r['rate_hz']:g} Hz"
+    print(f"{head}: {r['ticks']} ticks over {r['duration_s']:.1f} s; exit codes {r['exit_codes']}")
+    target = r["rate_hz"] >= 1000
+    p99_note = f" [target <= {P99_TARGET_S * 1e6:.0f}: {verdict(pe['p99'] <= P99_TARGET_S * 1e6)}]" if target else ""
+    ov_note = f" [target <= 0.1 %: {verdict(r['overrun_share'] <= OVERRUN_TARGET)}]" if target else ""
+    print(f"{head}: period error p50 {pe['p50']:.1f} us, p99 {pe['p99']:.1f} us{p99_note}, max {pe['max']:.1f} us")
+    print(f"{head}: overruns {r['overruns']} ({r['overrun_share'] * 100:.3f} %){ov_note}, missed periods "
+          f"{r['missed_periods']}; step compute p50 {r['compute_us']['p50']:.0f} us p99 {r['compute_us']['p99']:.0f} us")
+    print(f"{head}: sensor-to-command latency p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us over {lat['n']} "
+          f"commands [target p99 <= 1000: {verdict(lat['p99'] <= LATENCY_P99_TARGET_S * 1e6)}]")
+    print(f"{head}: frames/s " + ", ".join(f"{k} {v:.0f}" for k, v in r["frames_per_s"].items())
+          + f" (total {sum(r['frames_per_s'].values()):.0f})")
+    for name, lines in r["realtime_setup"].items():
+        print(f"{head}: {name} real-time setup: {'; '.join(lines) if lines else 'none'}")
+    print(f"{head}: CPU % of one core " + ", ".join(f"{k} {v:.0f}" for k, v in r["cpu_pct"].items()))
+
+
+def _body(args: argparse.Namespace) -> int:
+    wanted = rates(args.rates)
+    if not 1 <= args.duration_s <= 3600:
+        raise ConfigError(f"--duration-s {args.duration_s}; allowed: 1..3600 s")
+    logging.basicConfig(level=logging.ERROR)
+    print(f"bench_loop: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start")
+    results = []
+    with contextlib.ExitStack() as stack:
+        root = Path(args.workdir) if args.workdir else Path(stack.enter_context(tempfile.TemporaryDirectory()))
+        for bus in buses(args.bus):
+            with bus_choice(bus) as (choice, bridge):
+                for rate_hz in wanted:
+                    r = run_one(bus, choice, bridge, rate_hz, root / f"{bus}-{rate_hz:g}", args)
+                    print_result(r)
+                    results.append(r)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: ``python scripts/bench_loop.py``."""
+    return run_main(_body, build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
