@@ -22,6 +22,7 @@ from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, open_bus, socketcan_ava
 from protocols.can_codec import Codec
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
 from protocols.e2e import E2EState
+from protocols.realtime import BRIDGE_FIFO_PRIORITY
 from protocols.errors import SbdsError
 from protocols.logfmt import parse_line
 
@@ -147,7 +148,7 @@ class Hil:
         """
         self.workdir.mkdir(parents=True, exist_ok=True)
         if self.bus.needs_bridge():
-            self.bridge = RemoteBridge()
+            self.bridge = RemoteBridge(fifo_priority=BRIDGE_FIFO_PRIORITY if self.realtime_setup else 0)
             self.bridge.start()
             self.bus_args = self.bridge.cli_args()
             self.monitor = self.bridge.open()

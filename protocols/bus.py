@@ -212,8 +212,18 @@ def open_bus(args: argparse.Namespace | None = None, *, prefix: str | None = Non
 #: The child process: a python-can-remote server on a ``virtual`` bus that stops when its
 #: stdin closes (so it also stops when the parent dies).
 _BRIDGE_CHILD = """
-import sys, threading
+import os, sys, threading
 from can_remote.server import RemoteServer
+if int(sys.argv[4]) > 0:
+    # Before any thread exists, so every relay thread inherits it (where permitted).
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(sys.argv[4])))
+    except (OSError, AttributeError):
+        pass
+# Two threads per client relay every frame; with the default 5 ms GIL switch interval a
+# woken relay thread can wait that long behind another, and at 1 kHz a client's queue
+# then grows without bound. A short interval keeps each hop to well under a period.
+sys.setswitchinterval(1e-4)
 host, port, channel = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 server = RemoteServer(host, port, interface="virtual", channel=channel)
 print(server.server_port, flush=True)
@@ -244,10 +254,13 @@ class RemoteBridge:
         Bound on the wait for the server to accept connections.
     stop_timeout_s : float
         Bound on the wait for a clean exit before the child is killed.
+    fifo_priority : int
+        SCHED_FIFO priority of the server and all its relay threads, where permitted
+        (0: the normal scheduler).
     """
 
     def __init__(self, *, host: str = "127.0.0.1", port: int = 0, channel: str = "sbds",
-                 start_timeout_s: float = 20.0, stop_timeout_s: float = 5.0) -> None:
+                 start_timeout_s: float = 20.0, stop_timeout_s: float = 5.0, fifo_priority: int = 0) -> None:
         if not 0 <= port <= 65535:
             raise ConfigError(f"port {port} out of range; allowed: 0..65535 (0 = any free port)")
         self.host = host
@@ -255,6 +268,9 @@ class RemoteBridge:
         self.channel = channel
         self.start_timeout_s = start_timeout_s
         self.stop_timeout_s = stop_timeout_s
+        if not 0 <= fifo_priority <= 99:
+            raise ConfigError(f"fifo_priority {fifo_priority}; allowed: 0 (none) or 1..99")
+        self.fifo_priority = fifo_priority
         self._proc: subprocess.Popen[bytes] | None = None
         self._stderr: IO[bytes] | None = None
         self._url: str | None = None
@@ -306,7 +322,7 @@ class RemoteBridge:
             return self.url
         self._stderr = tempfile.TemporaryFile()
         self._proc = subprocess.Popen(
-            [sys.executable, "-c", _BRIDGE_CHILD, self.host, str(self.port), self.channel],
+            [sys.executable, "-c", _BRIDGE_CHILD, self.host, str(self.port), self.channel, str(self.fifo_priority)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr)
         try:
             port = self._read_port(time.monotonic() + self.start_timeout_s)

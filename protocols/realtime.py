@@ -20,6 +20,10 @@ DEFAULT_FIFO_PRIORITY = 50
 #: deadlines come first; the plant only has to keep up on average.
 FIRMWARE_FIFO_PRIORITY = 40
 
+#: The loopback bridge's, between the two: it plays the CAN hardware, which a slow plant
+#: must not hold up (a starved relay queues frames for every client).
+BRIDGE_FIFO_PRIORITY = 45
+
 # Linux values of <sys/mman.h> (ctypes has no header access).
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2

@@ -42,6 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.launch import BusChoice, Hil  # noqa: E402
+from protocols.realtime import BRIDGE_FIFO_PRIORITY  # noqa: E402
 from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, socketcan_problem  # noqa: E402
 from protocols.can_codec import Codec  # noqa: E402
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
@@ -95,9 +96,9 @@ def buses(choice: str) -> list[str]:
 
 
 @contextlib.contextmanager
-def bus_choice(kind: str) -> Iterator[tuple[BusChoice, RemoteBridge | None]]:
+def bus_choice(kind: str, fifo: bool = True) -> Iterator[tuple[BusChoice, RemoteBridge | None]]:
     if kind == "remote":
-        with RemoteBridge() as bridge:
+        with RemoteBridge(fifo_priority=BRIDGE_FIFO_PRIORITY if fifo else 0) as bridge:
             yield BusChoice("remote", bridge.url), bridge
     else:
         yield BusChoice("socketcan", DEFAULT_CHANNEL), None
@@ -225,7 +226,7 @@ def _body(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         root = Path(args.workdir) if args.workdir else Path(stack.enter_context(tempfile.TemporaryDirectory()))
         for bus in buses(args.bus):
-            with bus_choice(bus) as (choice, bridge):
+            with bus_choice(bus, not args.no_realtime_setup) as (choice, bridge):
                 for rate_hz in wanted:
                     r = run_one(bus, choice, bridge, rate_hz, root / f"{bus}-{rate_hz:g}", args)
                     print_result(r)
