@@ -103,15 +103,16 @@ class Hil:
     wait_valid : bool
         Wait in :meth:`start` until every stream in :data:`STREAMS` is VALID.
     realtime_setup : bool
-        Give real-time children ``--realtime-setup`` (SCHED_FIFO where permitted, the
-        controller above the firmware): on a machine with few cores shared with the bridge
-        and the bench, this is what keeps the control loop on its deadlines.
+        Give real-time children ``--realtime-setup`` and the bridge SCHED_FIFO where
+        permitted (controller 50 > bridge 45 > firmware 40): what keeps the control loop on
+        its deadlines on a machine with few cores. Off by default: the real-time daemons
+        then take nearly all CPU from ordinary processes (a monitor, the bench, pytest).
     """
 
     def __init__(self, workdir: str | Path, *, bus: BusChoice | None = None,
                  firmware_args: Sequence[str] = (), controller_args: Sequence[str] = (),
                  controller: bool = True, startup_timeout_s: float = STARTUP_TIMEOUT_S,
-                 wait_valid: bool = True, realtime_setup: bool = True) -> None:
+                 wait_valid: bool = True, realtime_setup: bool = False) -> None:
         self.workdir = Path(workdir)
         self.realtime_setup = realtime_setup
         self.bus = (bus or BusChoice()).resolved()

@@ -40,7 +40,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.launch import BusChoice, Hil  # noqa: E402
-from protocols.realtime import BRIDGE_FIFO_PRIORITY  # noqa: E402
 from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, socketcan_problem  # noqa: E402
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 from protocols.errors import BusUnavailableError  # noqa: E402
@@ -87,7 +86,9 @@ def buses(choice: str) -> list[str]:
 def bus_choice(kind: str) -> Iterator[BusChoice]:
     """The bus of ``kind``; the bridge outlives the HILs run on it."""
     if kind == "remote":
-        with RemoteBridge(fifo_priority=BRIDGE_FIFO_PRIORITY) as bridge:
+        # Normal scheduling throughout: under SCHED_FIFO daemons this script's own monitor
+        # (which must see every status) starves; the trials measure the default setup.
+        with RemoteBridge() as bridge:
             yield BusChoice("remote", bridge.url)
     else:
         yield BusChoice("socketcan", DEFAULT_CHANNEL)

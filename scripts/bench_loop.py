@@ -149,7 +149,9 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         recv = hil.monitor.recv
         while (now := time.monotonic()) - t0 < args.duration_s:
             msg = recv(timeout=0.05)
-            while msg is not None:
+            for _ in range(10_000):  # bounded: the duration check must come round
+                if msg is None:
+                    break
                 if not msg.is_error_frame:
                     frames.append((msg.timestamp, msg.arbitration_id, bytes(msg.data)))
                 msg = recv(timeout=0.0)

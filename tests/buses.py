@@ -35,7 +35,6 @@ import can
 import pytest
 
 from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, open_bus, socketcan_problem
-from protocols.realtime import BRIDGE_FIFO_PRIORITY
 
 #: The parametrisation: every bus-parametrised test runs once per kind; the socketcan
 #: case carries the ``socketcan`` marker, so ``-m socketcan`` selects it (inside UML) and
@@ -69,7 +68,7 @@ class BusSpec:
 @pytest.fixture(scope="session")
 def remote_bridge() -> Iterator[RemoteBridge]:
     """One loopback bridge for the whole session (clients must shut down per test)."""
-    with RemoteBridge(fifo_priority=BRIDGE_FIFO_PRIORITY) as bridge:
+    with RemoteBridge() as bridge:
         yield bridge
 
 

@@ -232,9 +232,12 @@ class BusWatch:
             if remaining <= 0:
                 return until is None
             msg = self.bus.recv(timeout=min(POLL_S, remaining))
-            while msg is not None:
+            # Bounded: a monitor that reads slower than frames arrive must still time out.
+            while msg is not None and self.clock() < deadline:
                 self._take(msg)
                 msg = self.bus.recv(timeout=0.0)
+            if msg is not None:
+                self._take(msg)
 
     def wait_for(self, name: str, predicate: Callable[[Seen], bool], *, timeout_s: float,
                  after: float = -math.inf, check: Callable[[], object] | None = None) -> Seen | None:

@@ -200,7 +200,10 @@ def test_forged_commands_are_never_applied(bus_spec, tmp_path):  # noqa: F811
 @pytest.mark.parametrize("clock", ["realtime", "lockstep"])
 def test_lost_plant_faults_the_controller_within_five_periods(bus_spec, clock, tmp_path):  # noqa: F811
     firmware = REALTIME if clock == "realtime" else LOCKSTEP_FIRMWARE
-    with hil(bus_spec, tmp_path, firmware_args=firmware, controller_args=["--clock", clock]) as h:
+    # Real time with the default 5-period timeout needs a loop on its deadlines: on a
+    # loaded 2-core machine that takes SCHED_FIFO (where permitted; the check is by bus order).
+    with hil(bus_spec, tmp_path, firmware_args=firmware, controller_args=["--clock", clock],
+             realtime_setup=clock == "realtime") as h:
         watch = fk.BusWatch(h.monitor)
         loss = fk.plant_loss(h, watch)
         codes = h.stop()
