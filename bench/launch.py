@@ -125,6 +125,7 @@ class Hil:
         self.children: dict[str, Child] = {}
         self.retired: list[Child] = []
         self.monitor: Any = None
+        self.monitor_streams: tuple[str, ...] = STREAMS
         self.bus_args: list[str] = []
 
     # -- lifecycle ----------------------------------------------------------------------
@@ -211,18 +212,37 @@ class Hil:
             if code is not None:
                 raise HilError(f"{child.name} exited with {code}: {child.tail()}")
 
+    def filter_monitor(self, names: Sequence[str]) -> None:
+        """Reopen :attr:`monitor` receiving only the DBC messages ``names`` (and error frames).
+
+        The filter runs in the bridge or the kernel, so a monitor in a busy process is not
+        handed the 1 kHz SensorFrames it does not look at (it would fall behind the bus).
+        :meth:`wait_valid` then checks only the streams the monitor still sees.
+        """
+        codec = Codec()
+        filters = [{"can_id": codec.message(n).frame_id, "can_mask": 0x7FF, "extended": False} for n in names]
+        old = self.monitor
+        if self.bridge is not None:
+            self.monitor = self.bridge.open(can_filters=filters)
+        else:
+            self.monitor = open_bus(interface=self.bus.interface, channel=self.bus.channel, can_filters=filters)
+        if old is not None:
+            old.shutdown()
+        self.monitor_streams = tuple(s for s in STREAMS if s in names)
+
     def wait_valid(self, timeout_s: float | None = None) -> None:
-        """Watch the bus until every stream in :data:`STREAMS` is VALID."""
-        codec = Codec(receives=STREAMS)
+        """Watch the bus until every stream the monitor sees (:data:`STREAMS`) is VALID."""
+        streams = self.monitor_streams
+        codec = Codec(receives=streams)
         deadline = time.monotonic() + (timeout_s or self.startup_timeout_s)
         while time.monotonic() < deadline:
             self.check_children()
             msg = self.monitor.recv(timeout=0.05)
             if msg is not None:
                 codec.decode(msg)
-            if all(codec.state(s) is E2EState.VALID for s in STREAMS):
+            if all(codec.state(s) is E2EState.VALID for s in streams):
                 return
-        states = ", ".join(f"{s}={codec.state(s).name}" for s in STREAMS)
+        states = ", ".join(f"{s}={codec.state(s).name}" for s in streams)
         raise HilError(f"HIL not VALID after {timeout_s or self.startup_timeout_s:g} s ({states})")
 
     def wait(self, name: str, timeout_s: float) -> int:

@@ -127,8 +127,34 @@ def npz_check(path: Path, spans: Sequence[tuple[float, float]]) -> bool:
     return not bad
 
 
-def run_trials(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespace) -> bool:
-    kills, freezes = args.kill_trials, args.freeze_trials
+#: Trials per HIL (and per bridge): python-can-remote's server queues without bound for a
+#: client that reads slower than the bus, and over long sessions on a saturated 2-core
+#: machine the monitor's queue grows until it lags the bus; a fresh HIL per batch keeps
+#: every trial in the same conditions.
+BATCH_TRIALS = 20
+
+
+def run_trials(bus: str, args: argparse.Namespace, root: Path) -> bool:
+    """All kill and freeze trials of one bus, in batches of :data:`BATCH_TRIALS` per HIL."""
+    results: dict[str, list[fk.Trial]] = {"kill": [], "freeze": []}
+    ok = True
+    for kind, total in (("kill", args.kill_trials), ("freeze", args.freeze_trials)):
+        for start in range(0, total, BATCH_TRIALS):
+            n = min(BATCH_TRIALS, total - start)
+            with bus_choice(bus) as choice:
+                part, part_ok = run_batch(bus, choice, root / f"{kind}-{start}", args,
+                                          n if kind == "kill" else 0, n if kind == "freeze" else 0, start)
+            ok &= part_ok
+            for k, trials in part.items():
+                results[k].extend(trials)
+    for kind, trials in results.items():
+        if trials:
+            ok &= report(kind, bus, trials, args.target_ms / 1e3)
+    return ok
+
+
+def run_batch(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespace, kills: int, freezes: int,
+              offset: int) -> tuple[dict[str, list[fk.Trial]], bool]:
     fw_args = [*REALTIME, *(["--log-npz", "fw.npz"] if args.npz else [])]
     spans: list[tuple[float, float]] = []
     results: dict[str, list[fk.Trial]] = {"kill": [], "freeze": []}
@@ -136,7 +162,8 @@ def run_trials(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namesp
     with Hil(workdir, bus=choice, firmware_args=fw_args,
              controller_args=[*REALTIME, *fk.TOLERANT_CONTROLLER]) as hil:
         print(f"{bus}: HIL up in {time.monotonic() - t_start:.1f} s ({' '.join(hil.bus_args)}); logs in {workdir}")
-        watch = fk.BusWatch(hil.monitor)
+        hil.filter_monitor(fk.TRIAL_STREAMS)
+        watch = fk.BusWatch(hil.monitor, streams=fk.TRIAL_STREAMS)
         fw_log = fk.LogTail(hil.children["firmware"].log_path)
         for i in range(kills):
             trial = fk.kill_trial(hil, watch, fw_log)
@@ -144,26 +171,23 @@ def run_trials(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namesp
             t0 = time.monotonic()
             end = fk.restart_controller(hil, watch, fw_log)
             spans.append((trial.trip_plant_time_s, end))
-            print(f"{bus} kill   {i + 1:3d}/{kills}: {trial.line()} (back in {time.monotonic() - t0:.2f} s)",
-                  flush=True)
+            print(f"{bus} kill   {offset + i + 1:3d}/{args.kill_trials}: {trial.line()} "
+                  f"(back in {time.monotonic() - t0:.2f} s)", flush=True)
             watch.clear()  # a trial looks only at what follows its signal
             fw_log.forget()
         for i in range(freezes):
             trial = fk.freeze_trial(hil, watch, fw_log, hold_s=args.hold_s)
             results["freeze"].append(trial)
             spans.append((trial.trip_plant_time_s, trial.unlatch_plant_time_s))
-            print(f"{bus} freeze {i + 1:3d}/{freezes}: {trial.line()}", flush=True)
+            print(f"{bus} freeze {offset + i + 1:3d}/{args.freeze_trials}: {trial.line()}", flush=True)
             watch.clear()
             fw_log.forget()
         codes = hil.stop()
     ok = codes.get("firmware") == 0
-    print(f"{bus}: exit codes {codes}; {time.monotonic() - t_start:.0f} s")
-    for kind, trials in results.items():
-        if trials:
-            ok &= report(kind, bus, trials, args.target_ms / 1e3)
+    print(f"{bus}: batch exit codes {codes}; {time.monotonic() - t_start:.0f} s")
     if args.npz and spans:
         ok &= npz_check(workdir / "fw.npz", spans)
-    return ok
+    return results, ok
 
 
 def run_fuzz(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespace) -> bool:
@@ -211,10 +235,10 @@ def _body(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         root = Path(args.workdir) if args.workdir else Path(stack.enter_context(tempfile.TemporaryDirectory()))
         for bus in buses(args.bus):
-            with bus_choice(bus) as choice:
-                if args.kill_trials or args.freeze_trials:
-                    ok &= run_trials(bus, choice, root / bus, args)
-                if args.fuzz:
+            if args.kill_trials or args.freeze_trials:
+                ok &= run_trials(bus, args, root / bus)
+            if args.fuzz:
+                with bus_choice(bus) as choice:
                     ok &= run_fuzz(bus, choice, root / bus, args)
     print(f"bench_failsafe: {'PASS' if ok else 'FAIL'} in {time.monotonic() - t0:.0f} s")
     return 0 if ok else 1

@@ -61,6 +61,9 @@ REAP_TIMEOUT_S = 5.0
 POLL_S = 0.005
 #: The four streams of the DBC, as the monitor decodes them.
 STREAMS = ("SensorFrame", "ControllerCommand", "ActuatorStatus", "ControllerHeartbeat")
+#: What the controller-loss trials look at: without the 1 kHz SensorFrames a monitor on a
+#: loaded machine decodes a third of the traffic and never falls behind the bus.
+TRIAL_STREAMS = ("ControllerCommand", "ActuatorStatus", "ControllerHeartbeat")
 #: Duties only forged commands carry (raw values of the 2e-5 scale, odd and off any round number).
 MARKER_DUTIES = tuple(raw * 2e-5 for raw in (12_347, 23_459, 34_561, 45_673))
 #: PlantSteps only forged SensorFrames carry.
@@ -192,12 +195,16 @@ class BusWatch:
         slows the whole bridge down, a socket that stops reading drops frames).
     clock : callable
         Monotonic clock [s].
+    streams : sequence of str
+        The DBC messages kept (others are skipped before decoding).
     """
 
-    def __init__(self, bus: can.BusABC, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, bus: can.BusABC, clock: Callable[[], float] = time.monotonic,
+                 streams: Sequence[str] = STREAMS) -> None:
         self.bus = bus
         self.clock = clock
-        self.codec = Codec(receives=STREAMS)
+        self.codec = Codec(receives=tuple(streams))
+        self._ids = frozenset(self.codec.message(n).frame_id for n in streams)
         self.frames: list[Seen] = []
         self.error_frames = 0
         self.last_counter: dict[str, int] = {}
@@ -210,6 +217,8 @@ class BusWatch:
         now = self.clock()
         if msg.is_error_frame:
             self.error_frames += 1
+            return
+        if msg.arbitration_id not in self._ids:
             return
         frame = self.codec.decode(msg)
         if frame is None:

@@ -76,7 +76,7 @@ def hil(bus_spec: BusSpec, workdir, **kwargs) -> Hil:  # noqa: F811
 
 
 def tools(h: Hil) -> tuple[fk.BusWatch, fk.LogTail]:
-    return fk.BusWatch(h.monitor), fk.LogTail(h.children["firmware"].log_path)
+    return fk.BusWatch(h.monitor, streams=fk.TRIAL_STREAMS), fk.LogTail(h.children["firmware"].log_path)
 
 
 # --- 1, 2: controller lost ---------------------------------------------------------------
