@@ -55,6 +55,8 @@ OVERRUN_TARGET = 0.001
 LATENCY_P99_TARGET_S = 1e-3
 #: Ticks dropped from the start of the trace (start-up: imports warm, first frames).
 WARMUP_S = 1.0
+#: Bound on the HIL coming up (imports from hostfs inside UML take tens of seconds) [s].
+STARTUP_S = 180.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -138,7 +140,7 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
     print(f"{bus} {rate} Hz: {args.duration_s:g} s ...", flush=True)
     frames: list[tuple[float, int, bytes]] = []
     with Hil(workdir, bus=choice, firmware_args=fw_args, controller_args=ct_args,
-             realtime_setup=not args.no_realtime_setup) as hil:
+             realtime_setup=not args.no_realtime_setup, startup_timeout_s=STARTUP_S) as hil:
         pids = {name: child.proc.pid for name, child in hil.children.items()}
         if bridge is not None and bridge.pid is not None:
             pids["bridge"] = bridge.pid
