@@ -87,7 +87,8 @@ class CampaignRunner:
     def __init__(self, campaign: Campaign, run_dir: Path, params: SuspensionParameters, *,
                  bus: BusChoice | None = None, progress: Callable[[str], None] = _say) -> None:
         self.campaign = campaign
-        self.run_dir = Path(run_dir)
+        # Absolute: the daemons run with their own working directory and get paths under it.
+        self.run_dir = Path(run_dir).resolve()
         self.params = params
         self.bus = bus or BusChoice()
         self.say = progress

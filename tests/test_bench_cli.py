@@ -78,13 +78,15 @@ def test_list_names_every_protocol(capsys):
 
 
 @pytest.mark.slow
-def test_campaign_runs_reports_resumes_and_exports(tmp_path, capsys):
+def test_campaign_runs_reports_resumes_and_exports(tmp_path, capsys, monkeypatch):
     camp = tmp_path / "small.toml"
     camp.write_text(SMALL)
     run = tmp_path / "run"
-    code, out, err = run_cli(["run", str(camp), "--out", str(run)], capsys)
+    # A relative --out, as in the README (the daemons run in their own directory).
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run_cli(["run", str(camp), "--out", "run"], capsys)
     assert code == 0, err
-    assert f"report: {run / 'report.md'}" in out
+    assert "report: run/report.md" in out
     results = json.loads((run / "results.json").read_text())
     names = {t["name"] for t in results["tests"]}
     assert names == {"random_road_E40_sbds", "random_road_E40_original", "sbds_characterisation_sbds"}
