@@ -630,8 +630,11 @@ def plant_loss(hil: Hil, watch: BusWatch, *, timeout_s: float = HANG_BOUND_S) ->
     if tracker.fault is not None:
         # A heartbeat comes every 100 ms: read on until one follows the faulted command.
         fault_rx = tracker.fault.rx_s
-        hb = watch.wait_for("ControllerHeartbeat", lambda f: f.rx_s >= fault_rx, timeout_s=timeout_s,
-                            after=fault_rx - 1e-9)
+        # The first heartbeat whose FaultBits name the sensor timeout (one sent in the same
+        # period as the faulted command may still carry the bits of the period before).
+        hb = watch.wait_for("ControllerHeartbeat", lambda f: f.rx_s >= fault_rx and bool(
+            int(f.signals["FaultBits"]) & ControllerFaultBits.SENSOR_TIMEOUT), timeout_s=timeout_s,
+            after=fault_rx - 1e-9)
     ctrl = hil.children["controller"].proc
     if ctrl.poll() is not None:
         raise HilError(f"controller exited with {ctrl.returncode} after the plant was lost")

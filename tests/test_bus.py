@@ -138,8 +138,10 @@ def test_two_remote_clients_see_each_others_frames_but_not_their_own(remote_brid
         assert a.recv(0.2) is None and b.recv(0.2) is None
 
 
-def test_receive_own_messages_reflects_only_to_the_sender_that_asked(remote_bridge):
-    with remote_bridge.open(receive_own_messages=True) as a, remote_bridge.open() as b:
+def test_receive_own_messages_reflects_only_to_the_sender_that_asked():
+    # A bridge of its own: the session bridge has served many clients by now, and this
+    # checks a per-client option from a clean start.
+    with RemoteBridge() as bridge, bridge.open(receive_own_messages=True) as a, bridge.open() as b:
         a.send(_frame(3))
         own, other = a.recv(5.0), b.recv(5.0)
         assert own.arbitration_id == other.arbitration_id == 0x203

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import time
 
 import can
@@ -68,6 +69,20 @@ LOCKSTEP_FIRMWARE = ["--clock", "lockstep", "--command-timeout-ms", "5000", "--n
 FORGED_PERIOD_S = 0.002
 
 
+def needs_cpus_for_real_time(bus_spec: BusSpec) -> None:  # noqa: F811
+    """Skip, saying why, where a real-time HIL cannot run in real time at all.
+
+    Inside user-mode Linux (the socketcan tier) the kernel has a single virtual CPU: the
+    plant, the controller and the monitor then share one core and the plant runs at about
+    a quarter of real time (scripts/bench_loop.py --bus socketcan measures it), so the
+    real-time trials would test the machine, not the fail-safe. The lockstep variants and
+    the firmware-only forged-frame test still run there.
+    """
+    if bus_spec.kind == "socketcan" and (os.cpu_count() or 1) < 2:
+        pytest.skip(f"socketcan tier on {os.cpu_count()} CPU (user-mode Linux): a real-time HIL does not fit "
+                    "in real time on one CPU; this test runs on the bridge tier")
+
+
 def hil(bus_spec: BusSpec, workdir, **kwargs) -> Hil:  # noqa: F811
     """A HIL on the bus of this parametrisation (real time unless the args say otherwise)."""
     kwargs.setdefault("firmware_args", REALTIME)
@@ -83,6 +98,7 @@ def tools(h: Hil) -> tuple[fk.BusWatch, fk.LogTail]:
 
 @pytest.mark.slow
 def test_killed_controller_leaves_the_actuator_passive(bus_spec, tmp_path):  # noqa: F811
+    needs_cpus_for_real_time(bus_spec)
     trials, spans = [], []
     with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"]) as h:
         watch, fw_log = tools(h)
@@ -106,6 +122,7 @@ def test_killed_controller_leaves_the_actuator_passive(bus_spec, tmp_path):  # n
 
 @pytest.mark.slow
 def test_frozen_controller_trips_and_unlatches_only_on_fresh_counters(bus_spec, tmp_path):  # noqa: F811
+    needs_cpus_for_real_time(bus_spec)
     trials = []
     with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"]) as h:
         watch, fw_log = tools(h)
@@ -199,6 +216,8 @@ def test_forged_commands_are_never_applied(bus_spec, tmp_path):  # noqa: F811
 @pytest.mark.slow
 @pytest.mark.parametrize("clock", ["realtime", "lockstep"])
 def test_lost_plant_faults_the_controller_within_five_periods(bus_spec, clock, tmp_path):  # noqa: F811
+    if clock == "realtime":
+        needs_cpus_for_real_time(bus_spec)
     firmware = REALTIME if clock == "realtime" else LOCKSTEP_FIRMWARE
     # Real time with the default 5-period timeout needs a loop on its deadlines: on a
     # loaded 2-core machine that takes SCHED_FIFO (where permitted; the check is by bus order).
@@ -272,6 +291,7 @@ def test_error_frame_degrades_the_next_step():
 
 @pytest.mark.slow
 def test_error_frame_over_the_bus_degrades_the_controller(bus_spec, tmp_path):  # noqa: F811
+    needs_cpus_for_real_time(bus_spec)
     # A hold longer than the heartbeat period, so the next heartbeat names the cause.
     ct_args = [*REALTIME, *TOLERANT, "--set", "bus_error_hold_periods=150"]
     with hil(bus_spec, tmp_path, controller_args=ct_args) as h, bus_spec.open() as probe:
@@ -328,6 +348,7 @@ def _fuzz_counters_reached(log_path, keys) -> dict[str, int]:
 
 @pytest.mark.slow
 def test_fuzz_applies_no_forged_frame(bus_spec, tmp_path):  # noqa: F811
+    needs_cpus_for_real_time(bus_spec)
     with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"]) as h:
         watch = fk.BusWatch(h.monitor)
         run = fk.fuzz_run(h, watch, FUZZ_FRAMES, seed=6)  # no error frames: each is 100 ms of PASSIVE
@@ -350,6 +371,7 @@ def test_fuzz_applies_no_forged_frame(bus_spec, tmp_path):  # noqa: F811
 
 @pytest.mark.slow
 def test_fuzz_keeps_memory_flat(bus_spec, tmp_path):  # noqa: F811
+    needs_cpus_for_real_time(bus_spec)
     with hil(bus_spec, tmp_path) as h:  # no npz log: it grows by design
         watch = fk.BusWatch(h.monitor)
         run = fk.fuzz_run(h, watch, FUZZ_FRAMES, seed=7, warmup=FUZZ_WARMUP_FRAMES, error_share=0.0005)
