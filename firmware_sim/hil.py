@@ -213,7 +213,6 @@ class FirmwareSim:
         kem, drop, gain, kforce, c0, rm = consts
         sys_ = plant.system(plant.regime, 0.0)
         phi, g, g1 = sys_.Phi, sys_.G, sys_.G1
-        d_row, stroke, stops = plant._d_row, plant.stroke_m, plant.end_stops
         zr = self.zr
         x = plant.x
         zr_now = plant.zr
@@ -237,14 +236,12 @@ class FirmwareSim:
             vr = dz / dt
             u = np.array((zr_now, vr, force, 1.0))
             x_new = phi @ x + g @ u + g1 * dz
-            if stops:
-                d = float(d_row @ x_new)
-                new = 1 if d > stroke else (-1 if d < -stroke else 0)
-                if new != regime:
-                    x_new, new, _ = plant.contact_step(x, u, regime, sys_.cs, x_new)
-                    regime = new
-                    sys_ = plant.system(regime, 0.0)
-                    phi, g, g1 = sys_.Phi, sys_.G, sys_.G1
+            new = plant.contact(x_new, regime)
+            if new != regime:
+                x_new, new, _ = plant.contact_step(x, u, regime, sys_.cs, x_new)
+                regime = new
+                sys_ = plant.system(regime, 0.0)
+                phi, g, g1 = sys_.Phi, sys_.G, sys_.G1
             x = x_new
             zr_now = z_next
         plant.x, plant.zr, plant.vr, plant.force_n = x, zr_now, vr, force

@@ -272,7 +272,7 @@ class Codec:
         self.e2e_config = e2e_config or E2EConfig()
         self._by_name: dict[str, Message] = {m.name: m for m in self.db.messages}
         self._by_id: dict[int, Message] = {m.frame_id: m for m in self.db.messages if not m.is_extended_frame}
-        self._limits: dict[str, list[tuple[str, float, float, float, float, Any]]] = {}
+        self._limits = {m.name: _signal_limits(m) for m in self.db.messages}
         self._data_ids = {m.name: self._read_data_id(m) for m in self.db.messages}
         self._app_signals = {m.name: tuple(s.name for s in m.signals if s.name not in HEADER_SIGNALS)
                              for m in self.db.messages}
@@ -477,11 +477,8 @@ class Codec:
             raw = message.decode(data, decode_choices=False, scaling=True)
         except Exception:  # a DBC/cantools mismatch must not escape the receive path
             return None
-        limits = self._limits.get(message.name)
-        if limits is None:
-            limits = self._limits[message.name] = _signal_limits(message)
         out: dict[str, Any] = {}
-        for name, lo_ok, hi_ok, lo, hi, enum_type in limits:
+        for name, lo_ok, hi_ok, lo, hi, enum_type in self._limits[message.name]:
             value = raw[name]
             if value < lo_ok or value > hi_ok:
                 return None

@@ -32,7 +32,7 @@ import logging
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -40,9 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.launch import BusChoice, Hil  # noqa: E402
-from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, socketcan_problem  # noqa: E402
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
-from protocols.errors import BusUnavailableError  # noqa: E402
 from tests import faultkit as fk  # noqa: E402
 
 REALTIME = ["--clock", "realtime"]
@@ -66,32 +64,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="fuzz seed")
     add_debug_argument(p)
     return p
-
-
-def buses(choice: str) -> list[str]:
-    out = ["remote"] if choice in ("all", "remote") else []
-    if choice in ("all", "socketcan"):
-        problem = socketcan_problem(DEFAULT_CHANNEL)
-        if problem is None:
-            out.append("socketcan")
-        elif choice == "socketcan":
-            raise BusUnavailableError(f"socketcan {DEFAULT_CHANNEL} not available ({problem}); "
-                                      f"run under scripts/uml-vcan.sh")
-        else:
-            print(f"socketcan: skipped ({DEFAULT_CHANNEL} not available: {problem}; run under scripts/uml-vcan.sh)")
-    return out
-
-
-@contextlib.contextmanager
-def bus_choice(kind: str) -> Iterator[BusChoice]:
-    """The bus of ``kind``; the bridge outlives the HILs run on it."""
-    if kind == "remote":
-        # Normal scheduling throughout: under SCHED_FIFO daemons this script's own monitor
-        # (which must see every status) starves; the trials measure the default setup.
-        with RemoteBridge() as bridge:
-            yield BusChoice("remote", bridge.url)
-    else:
-        yield BusChoice("socketcan", DEFAULT_CHANNEL)
 
 
 def report(kind: str, bus: str, trials: Sequence[fk.Trial], target_s: float) -> bool:
@@ -141,7 +113,7 @@ def run_trials(bus: str, args: argparse.Namespace, root: Path) -> bool:
     for kind, total in (("kill", args.kill_trials), ("freeze", args.freeze_trials)):
         for start in range(0, total, BATCH_TRIALS):
             n = min(BATCH_TRIALS, total - start)
-            with bus_choice(bus) as choice:
+            with fk.bench_bus(bus) as (choice, _bridge):
                 part, part_ok = run_batch(bus, choice, root / f"{kind}-{start}", args,
                                           n if kind == "kill" else 0, n if kind == "freeze" else 0, start)
             ok &= part_ok
@@ -234,11 +206,11 @@ def _body(args: argparse.Namespace) -> int:
     ok = True
     with contextlib.ExitStack() as stack:
         root = Path(args.workdir) if args.workdir else Path(stack.enter_context(tempfile.TemporaryDirectory()))
-        for bus in buses(args.bus):
+        for bus in fk.bench_buses(args.bus):
             if args.kill_trials or args.freeze_trials:
                 ok &= run_trials(bus, args, root / bus)
             if args.fuzz:
-                with bus_choice(bus) as choice:
+                with fk.bench_bus(bus) as (choice, _bridge):
                     ok &= run_fuzz(bus, choice, root / bus, args)
     print(f"bench_failsafe: {'PASS' if ok else 'FAIL'} in {time.monotonic() - t0:.0f} s")
     return 0 if ok else 1

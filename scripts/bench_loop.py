@@ -34,7 +34,7 @@ import os
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -43,11 +43,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.launch import BusChoice, Hil  # noqa: E402
 from protocols.realtime import BRIDGE_FIFO_PRIORITY  # noqa: E402
-from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, socketcan_problem  # noqa: E402
+from protocols.bus import RemoteBridge  # noqa: E402
 from protocols.can_codec import Codec  # noqa: E402
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
-from protocols.errors import BusUnavailableError, ConfigError  # noqa: E402
-from tests.faultkit import cpu_s  # noqa: E402
+from protocols.errors import ConfigError  # noqa: E402
+from tests import faultkit as fk  # noqa: E402
 
 #: Issue-4 targets.
 P99_TARGET_S = 200e-6
@@ -81,29 +81,6 @@ def rates(text: str) -> list[float]:
     if not out or any(not 50 <= r <= 2000 for r in out):
         raise ConfigError(f"--rates {text!r}; allowed: 50..2000 Hz each")
     return out
-
-
-def buses(choice: str) -> list[str]:
-    out = ["remote"] if choice in ("all", "remote") else []
-    if choice in ("all", "socketcan"):
-        problem = socketcan_problem(DEFAULT_CHANNEL)
-        if problem is None:
-            out.append("socketcan")
-        elif choice == "socketcan":
-            raise BusUnavailableError(f"socketcan {DEFAULT_CHANNEL} not available ({problem}); "
-                                      f"run under scripts/uml-vcan.sh")
-        else:
-            print(f"socketcan: skipped ({DEFAULT_CHANNEL} not available: {problem}; run under scripts/uml-vcan.sh)")
-    return out
-
-
-@contextlib.contextmanager
-def bus_choice(kind: str, fifo: bool = True) -> Iterator[tuple[BusChoice, RemoteBridge | None]]:
-    if kind == "remote":
-        with RemoteBridge(fifo_priority=BRIDGE_FIFO_PRIORITY if fifo else 0) as bridge:
-            yield BusChoice("remote", bridge.url), bridge
-    else:
-        yield BusChoice("socketcan", DEFAULT_CHANNEL), None
 
 
 def pct(values: np.ndarray, q: float) -> float:
@@ -145,7 +122,7 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         if bridge is not None and bridge.pid is not None:
             pids["bridge"] = bridge.pid
         pids["monitor (this)"] = os.getpid()
-        cpu0 = {name: cpu_s(pid) for name, pid in pids.items()}
+        cpu0 = {name: fk.cpu_s(pid) for name, pid in pids.items()}
         t0 = time.monotonic()
         next_progress = t0 + 10.0
         recv = hil.monitor.recv
@@ -162,7 +139,7 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
                 next_progress += 10.0
             hil.check_children()
         elapsed = time.monotonic() - t0
-        cpu = {name: (cpu_s(pid) - cpu0[name]) / elapsed for name, pid in pids.items()}
+        cpu = {name: (fk.cpu_s(pid) - cpu0[name]) / elapsed for name, pid in pids.items()}
         codes = hil.stop()
     trace = dict(np.load(trace_path))
     err, over, missed = trace["period_error_s"], trace["overrun"], trace["missed"]
@@ -229,8 +206,8 @@ def _body(args: argparse.Namespace) -> int:
     results = []
     with contextlib.ExitStack() as stack:
         root = Path(args.workdir) if args.workdir else Path(stack.enter_context(tempfile.TemporaryDirectory()))
-        for bus in buses(args.bus):
-            with bus_choice(bus, not args.no_realtime_setup) as (choice, bridge):
+        for bus in fk.bench_buses(args.bus):
+            with fk.bench_bus(bus, 0 if args.no_realtime_setup else BRIDGE_FIFO_PRIORITY) as (choice, bridge):
                 for rate_hz in wanted:
                     r = run_one(bus, choice, bridge, rate_hz, root / f"{bus}-{rate_hz:g}", args)
                     print_result(r)

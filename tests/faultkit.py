@@ -24,6 +24,7 @@ with a duty from :data:`MARKER_DUTIES`; every forged SensorFrame carries a Plant
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -31,7 +32,7 @@ import random
 import signal
 import subprocess
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +40,8 @@ import can
 import e2e.p01
 import numpy as np
 
-from bench.launch import Hil
+from bench.launch import BusChoice, Hil
+from protocols.bus import RemoteBridge
 from firmware_sim.ecu import UNLATCH_FRAMES
 from protocols.can_codec import ActuatorFaultBits, ControllerFaultBits, Codec, Mode
 from protocols.e2e import COUNTER_MODULO, crc_ok
@@ -434,6 +436,18 @@ def _passive_run(statuses: Sequence[Seen]) -> tuple[int, bool]:
     return len(run), all(latched(s) and int(s.signals["Mode"]) == Mode.PASSIVE for s in run)
 
 
+def _signal_active_controller(hil: Hil, watch: BusWatch, signum: int,
+                              what: str) -> tuple[subprocess.Popen[bytes], float]:
+    """Wait until the actuator is active, forget what was read, signal the controller;
+    return it and the CLOCK_MONOTONIC time of the signal."""
+    from bench.launch import HilError
+    if not wait_active(watch, hil=hil):
+        raise HilError(f"actuator never active before the {what}")
+    watch.clear()  # a trial looks only at what follows its signal
+    proc = hil.children["controller"].proc
+    return proc, send_signal(proc, signum)
+
+
 def kill_trial(hil: Hil, watch: BusWatch, fw_log: LogTail, *, watch_s: float = WATCH_AFTER_TRIP_S) -> Trial:
     """SIGKILL the (active) controller; see the watchdog trip and the actuator stay PASSIVE.
 
@@ -444,12 +458,7 @@ def kill_trial(hil: Hil, watch: BusWatch, fw_log: LogTail, *, watch_s: float = W
     bench.launch.HilError
         The actuator did not become active first, or the firmware died.
     """
-    from bench.launch import HilError
-    if not wait_active(watch, hil=hil):
-        raise HilError("actuator never active before the kill")
-    watch.clear()
-    proc = hil.children["controller"].proc
-    t_kill = send_signal(proc, signal.SIGKILL)
+    proc, t_kill = _signal_active_controller(hil, watch, signal.SIGKILL, "kill")
     proc.wait(REAP_TIMEOUT_S)
     watch.pump(lambda: fw_log.find("watchdog", t_kill) is not None, timeout_s=HANG_BOUND_S)
     watch.pump(timeout_s=watch_s)
@@ -475,12 +484,7 @@ def freeze_trial(hil: Hil, watch: BusWatch, fw_log: LogTail, *, hold_s: float = 
     bench.launch.HilError
         The actuator did not become active first, or a child died.
     """
-    from bench.launch import HilError
-    if not wait_active(watch, hil=hil):
-        raise HilError("actuator never active before the freeze")
-    watch.clear()
-    proc = hil.children["controller"].proc
-    t_stop = send_signal(proc, signal.SIGSTOP)
+    proc, t_stop = _signal_active_controller(hil, watch, signal.SIGSTOP, "freeze")
     try:
         watch.pump(timeout_s=hold_s)  # the freeze itself: keep reading the bus meanwhile
     finally:
@@ -1001,3 +1005,40 @@ def fuzz_run(hil: Hil, watch: BusWatch, frames: int, *, seed: int = 0, warmup: i
     unlatched = sum(not latched(s) for s in during) / len(during) if during else math.nan
     return FuzzRun(dict(fuzzer.sent), dict(fuzzer.refused), frames / max(t1 - t0, 1e-9), before, after,
                    unlatched, t0, t1)
+
+
+# --- bench scripts: which buses, and a bridge that outlives the HILs on it ------------------
+
+def bench_buses(choice: str) -> list[str]:
+    """Buses of ``--bus all|remote|socketcan``: the bridge always; vcan0 where it exists.
+
+    Raises
+    ------
+    protocols.errors.BusUnavailableError
+        ``socketcan`` asked for explicitly and vcan0 is not there.
+    """
+    from protocols.bus import DEFAULT_CHANNEL, socketcan_problem
+    from protocols.errors import BusUnavailableError
+    out = ["remote"] if choice in ("all", "remote") else []
+    if choice in ("all", "socketcan"):
+        problem = socketcan_problem(DEFAULT_CHANNEL)
+        if problem is None:
+            out.append("socketcan")
+        elif choice == "socketcan":
+            raise BusUnavailableError(f"socketcan {DEFAULT_CHANNEL} not available ({problem}); "
+                                      f"run under scripts/uml-vcan.sh")
+        else:
+            print(f"socketcan: skipped ({DEFAULT_CHANNEL} not available: {problem}; run under scripts/uml-vcan.sh)")
+    return out
+
+
+@contextlib.contextmanager
+def bench_bus(kind: str, fifo_priority: int = 0) -> Iterator[tuple[BusChoice, RemoteBridge | None]]:
+    """The bus of ``kind`` and, for ``remote``, the bridge serving it (SCHED_FIFO
+    ``fifo_priority`` where permitted, 0: normal scheduling)."""
+    from protocols.bus import DEFAULT_CHANNEL
+    if kind == "remote":
+        with RemoteBridge(fifo_priority=fifo_priority) as bridge:
+            yield BusChoice("remote", bridge.url), bridge
+    else:
+        yield BusChoice("socketcan", DEFAULT_CHANNEL), None

@@ -46,8 +46,6 @@ from tests import faultkit as fk
 from tests.buses import BusSpec, bus_spec, remote_bridge  # noqa: F401  (fixtures)
 
 REALTIME = ["--clock", "realtime"]
-#: Controller settings of the tests whose subject is not the controller's own timeouts.
-TOLERANT = fk.TOLERANT_CONTROLLER
 #: CI trial counts (the 100-trial figures are scripts/bench_failsafe.py's).
 KILL_TRIALS = 3
 FREEZE_TRIALS = 2
@@ -86,7 +84,7 @@ def needs_cpus_for_real_time(bus_spec: BusSpec) -> None:  # noqa: F811
 def hil(bus_spec: BusSpec, workdir, **kwargs) -> Hil:  # noqa: F811
     """A HIL on the bus of this parametrisation (real time unless the args say otherwise)."""
     kwargs.setdefault("firmware_args", REALTIME)
-    kwargs.setdefault("controller_args", [*REALTIME, *TOLERANT])
+    kwargs.setdefault("controller_args", [*REALTIME, *fk.TOLERANT_CONTROLLER])
     return Hil(workdir, bus=BusChoice(bus_spec.interface, bus_spec.channel), **kwargs)
 
 
@@ -293,7 +291,7 @@ def test_error_frame_degrades_the_next_step():
 def test_error_frame_over_the_bus_degrades_the_controller(bus_spec, tmp_path):  # noqa: F811
     needs_cpus_for_real_time(bus_spec)
     # A hold longer than the heartbeat period, so the next heartbeat names the cause.
-    ct_args = [*REALTIME, *TOLERANT, "--set", "bus_error_hold_periods=150"]
+    ct_args = [*REALTIME, *fk.TOLERANT_CONTROLLER, "--set", "bus_error_hold_periods=150"]
     with hil(bus_spec, tmp_path, controller_args=ct_args) as h, bus_spec.open() as probe:
         watch = fk.BusWatch(h.monitor)
         running = watch.wait_for("ControllerCommand", lambda c: not c.signals["ControllerFault"]
