@@ -582,8 +582,11 @@ class PlantLoss:
     Attributes
     ----------
     commands_after_last_sensor : int
-        ControllerCommand frames read after the last SensorFrame, up to and including
-        the first PASSIVE + ControllerFault one (-1 when none came).
+        ControllerCommand frames from the first one answering the last SensorFrame's
+        PlantStep (the controller has that last sample), up to and including the first
+        PASSIVE + ControllerFault one (-1 when none came). Commands in between that still
+        answer older steps were computed before the last sample reached the controller
+        (transport lag), not periods of its timeout.
     wall_s : float
         Bus time (:attr:`Seen.bus_s`) from the last SensorFrame to that command [s].
     heartbeat_bits : int
@@ -656,6 +659,7 @@ class _FaultAfterLastSensor:
         self.cursor = start
         self.last_sensor: Seen | None = None
         self.commands = 0
+        self.answered = False
         self.fault: Seen | None = None
 
     def update(self) -> bool:
@@ -664,11 +668,16 @@ class _FaultAfterLastSensor:
             frame = frames[self.cursor]
             self.cursor += 1
             if frame.name == "SensorFrame":
-                self.last_sensor, self.commands, self.fault = frame, 0, None
-            elif frame.name == "ControllerCommand" and self.fault is None:
-                self.commands += 1
+                self.last_sensor, self.commands, self.answered, self.fault = frame, 0, False, None
+            elif frame.name == "ControllerCommand" and self.fault is None and self.last_sensor is not None:
+                step = frame.signals.get("PlantStep")
+                if not self.answered and step is not None and step == self.last_sensor.signals.get("PlantStep"):
+                    self.answered = True
+                if self.answered:
+                    self.commands += 1
                 if faulted_passive(frame):
                     self.fault = frame
+                    self.commands = max(self.commands, 1)  # faulted before the last sample arrived
         # Done once a faulted command follows the last SensorFrame and the plant stayed
         # silent for a while (a late SensorFrame would restart the count).
         return self.fault is not None and self.watch.clock() - self.fault.rx_s > 0.05
