@@ -5,6 +5,14 @@ The ECU boots in PASSIVE (Db on Rb) and stays there until the command stream is 
 ``command_timeout_s`` (default 50 ms, RELIABILITY.md) it falls to PASSIVE and latches
 there until the stream is VALID again with fresh, incrementing counters. The watchdog
 runs on the wall clock in real-time and lockstep alike.
+
+In real time a command also has to be fresh in time, not only in its counter: the link
+passes when the SensorFrame it answers (its PlantStep) went out, and the watchdog times the
+newest sample a usable command has answered instead of the command's arrival. A command
+answering a sample older than the timeout is stale and not applied, and the latch opens only
+on commands answering samples sent after the trip. So a bus or bridge that delays frames
+(commands of a dead controller still queued) neither stretches the time to PASSIVE nor
+unlatches the ECU (RELIABILITY.md tests 1 and 2).
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ class EcuCounters:
     applied: int = 0
     rejected: int = 0
     refused: int = 0
+    stale: int = 0
     timeouts: int = 0
     latched_passive_s: float = 0.0
 
@@ -64,6 +73,7 @@ class ActuatorEcu:
         self.lockstep = False
         self.pending_since_s: float | None = None
         self.latched = True  # boot: PASSIVE until the stream is VALID
+        self.latched_since_s = clock()
         self.last_valid_s: float | None = None
         self.last_refusal: Refusal | None = None
         self.counters = EcuCounters()
@@ -75,8 +85,20 @@ class ActuatorEcu:
     def mode(self) -> Mode:
         return Mode(self.actuator.mode)
 
-    def on_command(self, frame: DecodedFrame, now_s: float | None = None) -> bool:
+    def on_command(self, frame: DecodedFrame, now_s: float | None = None, *,
+                   answered_s: float | None = None) -> bool:
         """Handle a decoded ControllerCommand; apply it only if it is usable.
+
+        Parameters
+        ----------
+        frame : DecodedFrame
+            The command, with its E2E verdict.
+        now_s : float, optional
+            Wall-clock time of arrival (default: the clock).
+        answered_s : float, optional
+            Real time: wall-clock time the SensorFrame this command answers was sent
+            (``-inf`` for a PlantStep the plant did not send lately). None (lockstep,
+            tests of the counter rules alone): freshness in time is not checked.
 
         Returns
         -------
@@ -88,12 +110,20 @@ class ActuatorEcu:
             self.counters.rejected += 1
             self._fresh = 0
             return False
+        if answered_s is not None and (now - answered_s > self.command_timeout_s
+                                       or (self.latched and answered_s <= self.latched_since_s)):
+            # Computed from a sample too old, or from before the trip: a queued command of a
+            # controller that may be gone. Counter-fresh but not time-fresh.
+            self.counters.stale += 1
+            self.counters.rejected += 1
+            self._fresh = 0
+            return False
         if self.latched:
             self._fresh += 1
             if self._fresh < self.unlatch_frames:
                 self.counters.rejected += 1
                 return False
-        self.last_valid_s = now
+        self.last_valid_s = now if answered_s is None else min(answered_s, now)
         self.pending_since_s = None
         self.latched = False
         sig = frame.signals
@@ -138,6 +168,7 @@ class ActuatorEcu:
         """Fall to PASSIVE and latch (stream invalid or command timeout; ``timeout=False``
         for an orderly shutdown, which is not counted as a timeout)."""
         self.latched = True
+        self.latched_since_s = now_s
         self._fresh = 0
         self.counters.timeouts += int(timeout)
         self.actuator.command(Mode.PASSIVE, 0.0, Fault.COMMAND_INVALID)

@@ -112,6 +112,10 @@ class FirmwareLink:
         self.last_command_step: int | None = None
         self.commands = 0
         self.load_box_duty = load_box_duty
+        #: Real time: when the SensorFrame of each 16-bit PlantStep last went out [s, wall
+        #: clock]; the ECU times a command from the sample it answers (firmware_sim.ecu).
+        self.sent_s = [-float("inf")] * 0x10000
+        self.realtime = False
 
     def start(self) -> None:
         """Start the receive streams' clocks now (start-up time is not a silent bus)."""
@@ -147,7 +151,10 @@ class FirmwareLink:
                     and int(frame.signals.get("PlantStep", -1)) != expect_step):
                 continue
             was_latched = self.sim.ecu.latched
-            if self.sim.ecu.on_command(frame):
+            answered = None
+            if self.realtime and frame.signals:
+                answered = self.sent_s[int(frame.signals["PlantStep"]) & 0xFFFF]
+            if self.sim.ecu.on_command(frame, answered_s=answered):
                 if was_latched:
                     log.info("unlatch", plant_time_s=round(self.sim.time_s, 4),
                              counter=int(msg.data[1] & 0x0F))
@@ -164,12 +171,17 @@ class FirmwareLink:
             if name == "ControllerCommand" and result.state is not E2EState.VALID:
                 self.sim.ecu.on_stream_invalid()
         if self.sim.ecu.tick():
-            log.warning("watchdog", mode="PASSIVE", latched=True, plant_time_s=round(self.sim.time_s, 4))
+            ecu = self.sim.ecu
+            silent = ecu.last_valid_s if not ecu.lockstep else ecu.pending_since_s
+            log.warning("watchdog", mode="PASSIVE", latched=True, plant_time_s=round(self.sim.time_s, 4),
+                        silent_ms=round((ecu.passive_since_s - silent) * 1e3, 2) if silent is not None else "n/a")
         return got
 
     def send_sensors(self, plant_step: int, *, request: bool = False) -> None:
         """Send the SensorFrame of ``plant_step``; ``request``: lockstep, a command is owed."""
-        self.bus.send(self.codec.encode("SensorFrame", self.sim.sensor_signals(plant_step), saturate=True))
+        msg = self.codec.encode("SensorFrame", self.sim.sensor_signals(plant_step), saturate=True)
+        self.bus.send(msg)
+        self.sent_s[plant_step & 0xFFFF] = time.monotonic()
         if request and self.load_box_duty is None:
             self.sim.ecu.request_sent()
 
@@ -224,6 +236,7 @@ def run_realtime(link: FirmwareLink, run_s: float, stop: Stop, station: RigStati
     streams the DAQ.
     """
     sim = link.sim
+    link.realtime = True
     steps = max(1, int(round(SENSOR_PERIOD_S / sim.dt_s)))
     status_every = int(round(STATUS_PERIOD_S / SENSOR_PERIOD_S))
     start = time.monotonic()
@@ -353,7 +366,7 @@ def _body(args: argparse.Namespace) -> int:
                                                                       sim.ecu.counters.timeouts]))
                 tmp.replace(path)
             log.info("stop", plant_time_s=round(sim.time_s, 4), commands=link.commands,
-                     rejected=sim.ecu.counters.rejected, timeouts=sim.ecu.counters.timeouts,
+                     rejected=sim.ecu.counters.rejected, stale=sim.ecu.counters.stale, timeouts=sim.ecu.counters.timeouts,
                      codec=dict(link.codec.counters))
     return 0
 

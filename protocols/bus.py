@@ -213,7 +213,23 @@ def open_bus(args: argparse.Namespace | None = None, *, prefix: str | None = Non
 #: stdin closes (so it also stops when the parent dies).
 _BRIDGE_CHILD = """
 import os, sys, threading
-from can_remote.server import RemoteServer
+from can_remote.server import RemoteServer, RemoteServerProtocol
+
+# python-can-remote 0.2 leaks a client killed mid-stream: its relay thread dies on the send
+# error before it shuts its virtual bus down, so that bus stays on the channel and queues
+# every later frame for nobody (the bridge grew ~10 MB per killed client and lagged more
+# with each). Shut the bus down whenever a client's session ends (idempotent).
+_run = RemoteServerProtocol.run
+
+
+def _run_then_close(self):
+    try:
+        _run(self)
+    finally:
+        self.bus.shutdown()
+
+
+RemoteServerProtocol.run = _run_then_close
 if int(sys.argv[4]) > 0:
     # Before any thread exists, so every relay thread inherits it (where permitted).
     try:

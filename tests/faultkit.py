@@ -57,6 +57,12 @@ FREEZE_HOLD_S = 0.2
 WATCH_AFTER_TRIP_S = 0.2
 #: Bound on the HIL coming back between trials (controller start-up, unlatch) [s].
 RECOVER_TIMEOUT_S = 30.0
+#: How long the actuator must stay active with no watchdog trip before a trial's signal [s]:
+#: a controller just (re)started answers old samples for up to ~1 s while the bridge works
+#: off the backlog its start-up caused (monitor view, 3 restarts: command lag up to 113 ms
+#: in the first second, 6-7 ms median after), and the trials are about a controller lost
+#: in steady state.
+SETTLE_S = 1.0
 #: Bound on the wait for a signalled child to be reaped [s].
 REAP_TIMEOUT_S = 5.0
 #: Monitor poll granularity: a recv timeout, not a sleep [s].
@@ -210,6 +216,10 @@ class BusWatch:
         self.frames: list[Seen] = []
         self.error_frames = 0
         self.last_counter: dict[str, int] = {}
+        #: PlantStep of the newest SensorFrame on the bus, read raw whatever ``streams`` is:
+        #: what a forged command answers so that a real-time ECU takes it as fresh.
+        self.last_plant_step: int | None = None
+        self._sensor_id = self.codec.db.get_message_by_name("SensorFrame").frame_id
 
     def clear(self) -> None:
         """Forget the frames seen so far (counters and E2E state stay)."""
@@ -220,6 +230,8 @@ class BusWatch:
         if msg.is_error_frame:
             self.error_frames += 1
             return
+        if msg.arbitration_id == self._sensor_id and len(msg.data) == 8:
+            self.last_plant_step = msg.data[6] | msg.data[7] << 8
         if msg.arbitration_id not in self._ids:
             return
         frame = self.codec.decode(msg)
@@ -436,13 +448,22 @@ def _passive_run(statuses: Sequence[Seen]) -> tuple[int, bool]:
     return len(run), all(latched(s) and int(s.signals["Mode"]) == Mode.PASSIVE for s in run)
 
 
-def _signal_active_controller(hil: Hil, watch: BusWatch, signum: int,
+def _signal_active_controller(hil: Hil, watch: BusWatch, fw_log: LogTail, signum: int,
                               what: str) -> tuple[subprocess.Popen[bytes], float]:
-    """Wait until the actuator is active, forget what was read, signal the controller;
-    return it and the CLOCK_MONOTONIC time of the signal."""
+    """Wait until the loop is steady (the actuator active, no watchdog trip for
+    :data:`SETTLE_S`), forget what was read, signal the controller; return it and the
+    CLOCK_MONOTONIC time of the signal."""
     from bench.launch import HilError
-    if not wait_active(watch, hil=hil):
-        raise HilError(f"actuator never active before the {what}")
+    deadline = time.monotonic() + RECOVER_TIMEOUT_S
+    while True:
+        if not wait_active(watch, max(deadline - time.monotonic(), 0.0), hil=hil):
+            raise HilError(f"actuator never active before the {what}")
+        t_settle = time.monotonic()
+        watch.pump(timeout_s=SETTLE_S)
+        if fw_log.find("watchdog", t_settle) is None and wait_active(watch, HANG_BOUND_S, after=t_settle, hil=hil):
+            break
+        if time.monotonic() > deadline:
+            raise HilError(f"loop not steady for {SETTLE_S:g} s before the {what} within {RECOVER_TIMEOUT_S:g} s")
     watch.clear()  # a trial looks only at what follows its signal
     proc = hil.children["controller"].proc
     return proc, send_signal(proc, signum)
@@ -458,7 +479,7 @@ def kill_trial(hil: Hil, watch: BusWatch, fw_log: LogTail, *, watch_s: float = W
     bench.launch.HilError
         The actuator did not become active first, or the firmware died.
     """
-    proc, t_kill = _signal_active_controller(hil, watch, signal.SIGKILL, "kill")
+    proc, t_kill = _signal_active_controller(hil, watch, fw_log, signal.SIGKILL, "kill")
     proc.wait(REAP_TIMEOUT_S)
     watch.pump(lambda: fw_log.find("watchdog", t_kill) is not None, timeout_s=HANG_BOUND_S)
     watch.pump(timeout_s=watch_s)
@@ -484,7 +505,7 @@ def freeze_trial(hil: Hil, watch: BusWatch, fw_log: LogTail, *, hold_s: float = 
     bench.launch.HilError
         The actuator did not become active first, or a child died.
     """
-    proc, t_stop = _signal_active_controller(hil, watch, signal.SIGSTOP, "freeze")
+    proc, t_stop = _signal_active_controller(hil, watch, fw_log, signal.SIGSTOP, "freeze")
     try:
         watch.pump(timeout_s=hold_s)  # the freeze itself: keep reading the bus meanwhile
     finally:

@@ -158,6 +158,62 @@ def test_bridge_serves_a_child_process(remote_bridge):
     assert got is not None and got.arbitration_id == 0x321
 
 
+def _rss_kib(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/PID/status")
+def test_bridge_forgets_a_client_killed_mid_stream():
+    # python-can-remote alone keeps the queue of a client killed while frames flow to it:
+    # every later frame then piles up there for nobody (bridge memory and lag grow).
+    frames, clients = 30_000, 4
+    # Each child connects, shrinks its receive buffer and never reads: the bridge's relay
+    # thread for it soon blocks in a send, and is there when the child is killed.
+    code = ("import can, socket, sys, time; b = can.Bus(interface='remote', channel=sys.argv[1]);"
+            "b.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024);"
+            "print('up', flush=True); time.sleep(120)")
+    with RemoteBridge() as bridge, bridge.open() as tx, bridge.open() as rx:
+        children = [subprocess.Popen([sys.executable, "-c", code, bridge.url], stdout=subprocess.PIPE, text=True)
+                    for _ in range(clients)]
+        try:
+            for child in children:
+                assert child.stdout is not None and child.stdout.readline().strip() == "up"
+            # Killed while frames stream to them: their relay threads meet the closed
+            # sockets mid-send (the case upstream does not clean up).
+            for i in range(5_000):
+                tx.send(_frame(i % 256))
+            for child in children:
+                child.kill()
+            for i in range(1_000):
+                tx.send(_frame(i % 256))
+        finally:
+            for child in children:
+                child.kill()
+                child.wait(30)
+                if child.stdout is not None:
+                    child.stdout.close()
+
+        def relay(n: int) -> None:
+            # n frames, then a marker; returns once rx has read everything up to the marker
+            # (so no queue holds frames in flight when the memory is read).
+            for i in range(n):
+                tx.send(_frame(i % 256))
+            tx.send(can.Message(arbitration_id=0x7FF, data=b"\x00", is_extended_id=False))
+            while (got := rx.recv(30.0)) is not None and got.arbitration_id != 0x7FF:
+                pass
+            assert got is not None, "marker not relayed"
+
+        relay(2_000)  # settle: every dead client's relay has met its closed socket
+        before = _rss_kib(bridge.pid)
+        relay(frames)
+        growth = _rss_kib(bridge.pid) - before
+    # A leaked queue holds every frame (~300 B each: ~9 MB per dead client here); without one the bridge
+    # stays flat within allocator noise.
+    assert growth < 3 * 1024, f"bridge grew {growth} KiB over {frames} frames after a client was killed"
+
+
 # --- the same exchange over every bus kind ----------------------------------------------
 
 def test_bus_pair_exchanges_frames_in_order(bus_pair):

@@ -69,6 +69,55 @@ def test_timeout_falls_to_passive_and_latches_until_fresh_counters(rig):
     assert applied[0] is False and applied[-1] is True and sim.ecu.mode is Mode.ENERGY
 
 
+def feed_answering(sim, rx, clock, msg, sample_age_s=None, dt=0.002, answered_s=None):
+    """Real time: ``msg`` arrives ``dt`` later and answers a sample sent ``sample_age_s``
+    before that (or at ``answered_s``)."""
+    clock.t += dt
+    frame = rx.decode(msg)
+    answered = clock.t - sample_age_s if answered_s is None else answered_s
+    applied = frame is not None and sim.ecu.on_command(frame, answered_s=answered)
+    sim.ecu.tick()
+    return applied
+
+
+def test_real_time_watchdog_times_the_answered_sample_not_the_arrival(rig):
+    sim, tx, rx, clock = rig
+    for _ in range(10):
+        feed_answering(sim, rx, clock, command(tx), sample_age_s=0.001)
+    assert sim.ecu.mode is Mode.ENERGY
+    # A command delayed 30 ms on the way (computed from a 30 ms old sample) is applied, but
+    # the watchdog counts from its sample: 21 ms later with nothing newer, PASSIVE.
+    assert feed_answering(sim, rx, clock, command(tx), sample_age_s=0.030) is True
+    clock.t += 0.019
+    assert sim.ecu.tick() is False
+    clock.t += 0.002
+    assert sim.ecu.tick() is True and sim.ecu.latched and sim.ecu.mode is Mode.PASSIVE
+
+
+def test_stale_commands_are_not_applied_and_do_not_unlatch(rig):
+    sim, tx, rx, clock = rig
+    for _ in range(10):
+        feed_answering(sim, rx, clock, command(tx), sample_age_s=0.001)
+    assert sim.ecu.mode is Mode.ENERGY
+    # Older than the timeout: counter-fresh, time-stale; never applied.
+    assert feed_answering(sim, rx, clock, command(tx, duty=0.9), sample_age_s=0.051) is False
+    assert sim.actuator.duty == pytest.approx(0.5, abs=1e-4) and sim.ecu.counters.stale == 1
+    clock.t += 0.06
+    assert sim.ecu.tick() is True
+    trip = clock.t
+    # A burst of queued commands of a controller that died before the trip, arriving just
+    # after it: counters consecutive and samples under 50 ms old, but from before the trip.
+    burst = [feed_answering(sim, rx, clock, command(tx), answered_s=trip - 0.002 + 0.0002 * i, dt=0.0005)
+             for i in range(6)]
+    assert not any(burst) and sim.ecu.latched
+    # Unknown PlantStep (the plant never sent it lately): -inf.
+    frame = rx.decode(command(tx))
+    assert sim.ecu.on_command(frame, answered_s=-float("inf")) is False
+    # Commands answering samples sent after the trip unlatch, after UNLATCH_FRAMES of them.
+    applied = [feed_answering(sim, rx, clock, command(tx), sample_age_s=0.001) for _ in range(5)]
+    assert applied[0] is False and applied[-1] is True and not sim.ecu.latched
+
+
 @pytest.mark.parametrize("damage", ["stuck", "crc", "data_id"])
 def test_bad_frames_are_never_applied(rig, damage):
     sim, tx, rx, clock = rig

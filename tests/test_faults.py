@@ -67,24 +67,26 @@ LOCKSTEP_FIRMWARE = ["--clock", "lockstep", "--command-timeout-ms", "5000", "--n
 FORGED_PERIOD_S = 0.002
 
 
-def needs_cpus_for_real_time(bus_spec: BusSpec) -> None:  # noqa: F811
-    """Skip, saying why, where a real-time HIL cannot run in real time at all.
+def trial_clock(bus_spec: BusSpec) -> list[str]:  # noqa: F811
+    """The clock flags of a controller-loss, error-frame or fuzz trial on this bus.
 
-    Inside user-mode Linux (the socketcan tier) the kernel has a single virtual CPU: the
-    plant, the controller and the monitor then share one core and the plant runs at about
-    a quarter of real time (scripts/bench_loop.py --bus socketcan measures it), so the
-    real-time trials would test the machine, not the fail-safe. The lockstep variants and
-    the firmware-only forged-frame test still run there.
+    Real time, except inside user-mode Linux (the socketcan tier): its kernel has a single
+    virtual CPU, the plant, the controller and the monitor share one core and a real-time
+    plant runs at about a quarter of real time (scripts/bench_loop.py --bus socketcan
+    measures it), so a real-time trial would test the machine. There the trials run in
+    lockstep: the ECU watchdog still runs on the wall clock (it times the oldest unanswered
+    SensorFrame), so a killed or frozen controller trips it just the same.
     """
     if bus_spec.kind == "socketcan" and (os.cpu_count() or 1) < 2:
-        pytest.skip(f"socketcan tier on {os.cpu_count()} CPU (user-mode Linux): a real-time HIL does not fit "
-                    "in real time on one CPU; this test runs on the bridge tier")
+        print(f"{bus_spec.kind}: {os.cpu_count()} CPU (user-mode Linux): trial in lockstep")
+        return ["--clock", "lockstep"]
+    return REALTIME
 
 
 def hil(bus_spec: BusSpec, workdir, **kwargs) -> Hil:  # noqa: F811
-    """A HIL on the bus of this parametrisation (real time unless the args say otherwise)."""
-    kwargs.setdefault("firmware_args", REALTIME)
-    kwargs.setdefault("controller_args", [*REALTIME, *fk.TOLERANT_CONTROLLER])
+    """A HIL on the bus of this parametrisation (:func:`trial_clock` unless the args say otherwise)."""
+    kwargs.setdefault("firmware_args", trial_clock(bus_spec))
+    kwargs.setdefault("controller_args", [*trial_clock(bus_spec), *fk.TOLERANT_CONTROLLER])
     return Hil(workdir, bus=BusChoice(bus_spec.interface, bus_spec.channel), **kwargs)
 
 
@@ -96,9 +98,8 @@ def tools(h: Hil) -> tuple[fk.BusWatch, fk.LogTail]:
 
 @pytest.mark.slow
 def test_killed_controller_leaves_the_actuator_passive(bus_spec, tmp_path):  # noqa: F811
-    needs_cpus_for_real_time(bus_spec)
     trials, spans = [], []
-    with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"]) as h:
+    with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec), "--log-npz", "fw.npz"]) as h:
         watch, fw_log = tools(h)
         for i in range(KILL_TRIALS):
             trial = fk.kill_trial(h, watch, fw_log)
@@ -120,9 +121,8 @@ def test_killed_controller_leaves_the_actuator_passive(bus_spec, tmp_path):  # n
 
 @pytest.mark.slow
 def test_frozen_controller_trips_and_unlatches_only_on_fresh_counters(bus_spec, tmp_path):  # noqa: F811
-    needs_cpus_for_real_time(bus_spec)
     trials = []
-    with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"]) as h:
+    with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec), "--log-npz", "fw.npz"]) as h:
         watch, fw_log = tools(h)
         for i in range(FREEZE_TRIALS):
             trial = fk.freeze_trial(h, watch, fw_log)
@@ -165,7 +165,7 @@ def forged_phases(forger: fk.Forger, n: int = 45) -> dict[str, list[can.Message]
 def test_forged_commands_are_never_applied(bus_spec, tmp_path):  # noqa: F811
     forger = fk.Forger(seed=3)
     phases = forged_phases(forger)
-    control = [forger.genuine("ControllerCommand", ENERGY_HALF) for _ in range(60)]
+    control = 60
     bits_after: dict[str, int] = {}
     with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"], controller=False) as h:
         watch, fw_log = tools(h)
@@ -179,9 +179,12 @@ def test_forged_commands_are_never_applied(bus_spec, tmp_path):  # noqa: F811
             watch.pump(lambda: bool(watch.statuses(t_end)), timeout_s=fk.HANG_BOUND_S)
             bits_after[phase] = int(watch.statuses(t_end)[0].signals["FaultBits"])
             h.check_children()
+        assert watch.last_plant_step is not None, "no SensorFrame seen"
         t_control = time.monotonic()
-        for msg in control:
-            h.monitor.send(msg)
+        for _ in range(control):
+            # Genuine commands answering the plant's newest sample (a real-time ECU applies
+            # only commands computed from a sample it sent within the timeout).
+            h.monitor.send(forger.genuine("ControllerCommand", {**ENERGY_HALF, "PlantStep": watch.last_plant_step}))
             watch.pump(timeout_s=FORGED_PERIOD_S)
         watch.pump(lambda: fw_log.find("unlatch", t_control) is not None, timeout_s=fk.HANG_BOUND_S)
         codes = h.stop()
@@ -202,7 +205,7 @@ def test_forged_commands_are_never_applied(bus_spec, tmp_path):  # noqa: F811
     unlatch = fw_log.find("unlatch", t_control)
     assert unlatch is not None, "genuine stream not applied: did the forged frames reach the ECU at all?"
     applied = int(stop["commands"])
-    assert 0 < applied <= len(control) - UNLATCH_FRAMES + 1
+    assert 0 < applied <= control - UNLATCH_FRAMES + 1
     log = dict(np.load(tmp_path / "fw.npz"))
     steps, not_passive = fk.passive_between(log, -1.0, float(unlatch["plant_time_s"]))
     assert steps > 0 and not_passive == 0
@@ -214,8 +217,9 @@ def test_forged_commands_are_never_applied(bus_spec, tmp_path):  # noqa: F811
 @pytest.mark.slow
 @pytest.mark.parametrize("clock", ["realtime", "lockstep"])
 def test_lost_plant_faults_the_controller_within_five_periods(bus_spec, clock, tmp_path):  # noqa: F811
-    if clock == "realtime":
-        needs_cpus_for_real_time(bus_spec)
+    if clock == "realtime" and trial_clock(bus_spec) != REALTIME:
+        pytest.skip(f"{bus_spec.kind} on {os.cpu_count()} CPU: the real-time plant does not keep real time "
+                    "there (see trial_clock); the lockstep variant runs")
     firmware = REALTIME if clock == "realtime" else LOCKSTEP_FIRMWARE
     # Real time with the default 5-period timeout needs a loop on its deadlines: on a
     # loaded 2-core machine that takes SCHED_FIFO (where permitted; the check is by bus order).
@@ -289,9 +293,8 @@ def test_error_frame_degrades_the_next_step():
 
 @pytest.mark.slow
 def test_error_frame_over_the_bus_degrades_the_controller(bus_spec, tmp_path):  # noqa: F811
-    needs_cpus_for_real_time(bus_spec)
     # A hold longer than the heartbeat period, so the next heartbeat names the cause.
-    ct_args = [*REALTIME, *fk.TOLERANT_CONTROLLER, "--set", "bus_error_hold_periods=150"]
+    ct_args = [*trial_clock(bus_spec), *fk.TOLERANT_CONTROLLER, "--set", "bus_error_hold_periods=150"]
     with hil(bus_spec, tmp_path, controller_args=ct_args) as h, bus_spec.open() as probe:
         watch = fk.BusWatch(h.monitor)
         running = watch.wait_for("ControllerCommand", lambda c: not c.signals["ControllerFault"]
@@ -346,8 +349,7 @@ def _fuzz_counters_reached(log_path, keys) -> dict[str, int]:
 
 @pytest.mark.slow
 def test_fuzz_applies_no_forged_frame(bus_spec, tmp_path):  # noqa: F811
-    needs_cpus_for_real_time(bus_spec)
-    with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"]) as h:
+    with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec), "--log-npz", "fw.npz"]) as h:
         watch = fk.BusWatch(h.monitor)
         run = fk.fuzz_run(h, watch, FUZZ_FRAMES, seed=6)  # no error frames: each is 100 ms of PASSIVE
         codes = h.stop()
@@ -369,7 +371,6 @@ def test_fuzz_applies_no_forged_frame(bus_spec, tmp_path):  # noqa: F811
 
 @pytest.mark.slow
 def test_fuzz_keeps_memory_flat(bus_spec, tmp_path):  # noqa: F811
-    needs_cpus_for_real_time(bus_spec)
     with hil(bus_spec, tmp_path) as h:  # no npz log: it grows by design
         watch = fk.BusWatch(h.monitor)
         run = fk.fuzz_run(h, watch, FUZZ_FRAMES, seed=7, warmup=FUZZ_WARMUP_FRAMES, error_share=0.0005)
