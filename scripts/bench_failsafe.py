@@ -2,8 +2,9 @@
 """Controller-loss trials against the 60 ms target (RELIABILITY.md tests 1, 2; 6 with --fuzz).
 
 On each bus (the loopback bridge always; SocketCAN vcan0 where it exists, e.g. inside
-``scripts/uml-vcan.sh``) one real-time HIL runs; the firmware keeps running through all
-trials and only the controller is replaced:
+``scripts/uml-vcan.sh``) one HIL runs (real time; lockstep for socketcan on a single CPU,
+see ``--clock``); the firmware keeps running through all trials and only the controller
+is replaced:
 
 - kill trials: SIGKILL the active controller; time to PASSIVE = mono(firmware
   ``event=watchdog``) - mono(kill); the actuator must stay PASSIVE (every ActuatorStatus
@@ -43,7 +44,6 @@ from bench.launch import BusChoice, Hil  # noqa: E402
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 from tests import faultkit as fk  # noqa: E402
 
-REALTIME = ["--clock", "realtime"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--freeze-trials", type=int, help="freeze trials (default --trials)")
     p.add_argument("--bus", choices=("all", "remote", "socketcan"), default="all",
                    help="all: the bridge, and vcan0 where it exists (default)")
+    p.add_argument("--clock", choices=("auto", "realtime", "lockstep"), default="auto",
+                   help="daemons' clock; auto: real time, lockstep for socketcan on one CPU (user-mode Linux)")
     p.add_argument("--hold-s", type=float, default=fk.FREEZE_HOLD_S, help="SIGSTOP hold [s] (default 0.2)")
     p.add_argument("--target-ms", type=float, default=fk.PASSIVE_TARGET_S * 1e3,
                    help="time-to-PASSIVE target [ms] (default 60)")
@@ -127,13 +129,15 @@ def run_trials(bus: str, args: argparse.Namespace, root: Path) -> bool:
 
 def run_batch(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespace, kills: int, freezes: int,
               offset: int) -> tuple[dict[str, list[fk.Trial]], bool]:
-    fw_args = [*REALTIME, *(["--log-npz", "fw.npz"] if args.npz else [])]
+    clock = fk.trial_clock(bus, args.clock)
+    fw_args = [*clock, *(["--log-npz", "fw.npz"] if args.npz else [])]
     spans: list[tuple[float, float]] = []
     results: dict[str, list[fk.Trial]] = {"kill": [], "freeze": []}
     t_start = time.monotonic()
     with Hil(workdir, bus=choice, firmware_args=fw_args,
-             controller_args=[*REALTIME, *fk.TOLERANT_CONTROLLER]) as hil:
-        print(f"{bus}: HIL up in {time.monotonic() - t_start:.1f} s ({' '.join(hil.bus_args)}); logs in {workdir}")
+             controller_args=[*clock, *fk.TOLERANT_CONTROLLER]) as hil:
+        print(f"{bus}: HIL up in {time.monotonic() - t_start:.1f} s ({' '.join(hil.bus_args)}, {' '.join(clock)}); "
+              f"logs in {workdir}")
         hil.filter_monitor(fk.TRIAL_STREAMS)
         watch = fk.BusWatch(hil.monitor, streams=fk.TRIAL_STREAMS)
         fw_log = fk.LogTail(hil.children["firmware"].log_path)
@@ -169,9 +173,10 @@ def run_fuzz(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespac
     def progress(n: int) -> None:
         if n % step == 0:
             print(f"   {n}/{args.fuzz} frames", flush=True)
-    print(f"{bus} fuzz: {args.fuzz} frames, firmware npz log on (verdict)", flush=True)
-    with Hil(workdir / "fuzz", bus=choice, firmware_args=[*REALTIME, "--log-npz", "fw.npz"],
-             controller_args=[*REALTIME, *fk.TOLERANT_CONTROLLER]) as hil:
+    clock = fk.trial_clock(bus, args.clock)
+    print(f"{bus} fuzz: {args.fuzz} frames, firmware npz log on (verdict), {' '.join(clock)}", flush=True)
+    with Hil(workdir / "fuzz", bus=choice, firmware_args=[*clock, "--log-npz", "fw.npz"],
+             controller_args=[*clock, *fk.TOLERANT_CONTROLLER]) as hil:
         watch = fk.BusWatch(hil.monitor)
         run = fk.fuzz_run(hil, watch, args.fuzz, seed=args.seed, progress=progress)
         codes = hil.stop()
@@ -185,8 +190,8 @@ def run_fuzz(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespac
     ok &= verdict.passed and survived
     print(f"{bus} fuzz: {args.fuzz} frames, no npz log (RSS), 1 in 2000 an error frame", flush=True)
     warmup = min(4000, max(1, args.fuzz // 5))
-    with Hil(workdir / "fuzz-rss", bus=choice, firmware_args=REALTIME,
-             controller_args=[*REALTIME, *fk.TOLERANT_CONTROLLER]) as hil:
+    with Hil(workdir / "fuzz-rss", bus=choice, firmware_args=clock,
+             controller_args=[*clock, *fk.TOLERANT_CONTROLLER]) as hil:
         watch = fk.BusWatch(hil.monitor)
         run = fk.fuzz_run(hil, watch, args.fuzz, seed=args.seed + 1, warmup=warmup, error_share=0.0005,
                           progress=progress)

@@ -86,6 +86,21 @@ TOLERANT_CONTROLLER = ("--set", "sensor_timeout_periods=100", "--set", "actuator
 MAX_STD_ID, MAX_EXT_ID = 0x7FF, 0x1FFFFFFF
 
 
+def trial_clock(bus_kind: str, choice: str = "auto") -> list[str]:
+    """Clock flags (``--clock ...``) of a fault trial on a bus of ``bus_kind``.
+
+    ``auto`` is real time, except for socketcan on a single CPU (user-mode Linux, the
+    socketcan tier): the plant, the controller and the monitor then share one core and a
+    real-time plant runs at about a quarter of real time (scripts/bench_loop.py --bus
+    socketcan measures it), so a real-time trial would test the machine. There the trials
+    run in lockstep: the ECU watchdog still runs on the wall clock (it times the oldest
+    unanswered SensorFrame), so a killed or frozen controller trips it just the same.
+    """
+    if choice == "auto":
+        choice = "lockstep" if bus_kind == "socketcan" and (os.cpu_count() or 1) < 2 else "realtime"
+    return ["--clock", choice]
+
+
 # --- logs ------------------------------------------------------------------------------
 
 def mono(event: dict[str, str]) -> float:

@@ -68,19 +68,11 @@ FORGED_PERIOD_S = 0.002
 
 
 def trial_clock(bus_spec: BusSpec) -> list[str]:  # noqa: F811
-    """The clock flags of a controller-loss, error-frame or fuzz trial on this bus.
-
-    Real time, except inside user-mode Linux (the socketcan tier): its kernel has a single
-    virtual CPU, the plant, the controller and the monitor share one core and a real-time
-    plant runs at about a quarter of real time (scripts/bench_loop.py --bus socketcan
-    measures it), so a real-time trial would test the machine. There the trials run in
-    lockstep: the ECU watchdog still runs on the wall clock (it times the oldest unanswered
-    SensorFrame), so a killed or frozen controller trips it just the same.
-    """
-    if bus_spec.kind == "socketcan" and (os.cpu_count() or 1) < 2:
+    """The clock flags of a controller-loss, error-frame or fuzz trial (:func:`faultkit.trial_clock`)."""
+    flags = fk.trial_clock(bus_spec.kind)
+    if flags != REALTIME:
         print(f"{bus_spec.kind}: {os.cpu_count()} CPU (user-mode Linux): trial in lockstep")
-        return ["--clock", "lockstep"]
-    return REALTIME
+    return flags
 
 
 def hil(bus_spec: BusSpec, workdir, **kwargs) -> Hil:  # noqa: F811
