@@ -157,7 +157,7 @@ class FirmwareLink:
             if self.sim.ecu.on_command(frame, answered_s=answered):
                 if was_latched:
                     log.info("unlatch", plant_time_s=round(self.sim.time_s, 4),
-                             counter=int(msg.data[1] & 0x0F))
+                             counter=int(msg.data[1] & 0x0F), plant_step=int(frame.signals["PlantStep"]))
                 self.commands += 1
                 self.last_command_step = int(frame.signals["PlantStep"])
                 got = True

@@ -543,15 +543,18 @@ def freeze_trial(hil: Hil, watch: BusWatch, fw_log: LogTail, *, hold_s: float = 
     elif mono(unlatch) < t_cont:
         details.append("unlatched while frozen")
     else:
-        counters = [c.counter for c in watch.of("ControllerCommand", t_cont) if c.signals]
-        target = int(unlatch["counter"])
-        if target in counters:
-            fresh = counters.index(target) + 1
-            tail = counters[fresh - UNLATCH_FRAMES:fresh] if fresh >= UNLATCH_FRAMES else []
+        # The unlatching command by counter and PlantStep: the 4-bit counter alone repeats
+        # within a backlog of answers (lockstep answers every queued SensorFrame).
+        seen = [(c.counter, int(c.signals["PlantStep"])) for c in watch.of("ControllerCommand", t_cont)
+                if c.signals]
+        target = (int(unlatch["counter"]), int(unlatch["plant_step"]))
+        if target in seen:
+            fresh = seen.index(target) + 1
+            tail = [c for c, _ in seen[fresh - UNLATCH_FRAMES:fresh]] if fresh >= UNLATCH_FRAMES else []
             fresh_ok = len(tail) == UNLATCH_FRAMES and all(
                 (b - a) % COUNTER_MODULO == 1 for a, b in zip(tail, tail[1:]))
         else:
-            details.append(f"unlatch counter {target} not among the commands after SIGCONT")
+            details.append(f"unlatch command (counter, PlantStep) {target} not among the commands after SIGCONT")
     after_stop = watch.statuses(t_stop)
     first_latched = next((i for i, s in enumerate(after_stop) if latched(s)), None)
     if first_latched is not None:
