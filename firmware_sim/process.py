@@ -25,7 +25,9 @@ it can; the same plant and actuator code as with a controller.
 from __future__ import annotations
 
 import argparse
+import array
 import contextlib
+import math
 import signal
 import sys
 import time
@@ -114,7 +116,7 @@ class FirmwareLink:
         self.load_box_duty = load_box_duty
         #: Real time: when the SensorFrame of each 16-bit PlantStep last went out [s, wall
         #: clock]; the ECU times a command from the sample it answers (firmware_sim.ecu).
-        self.sent_s = [-float("inf")] * 0x10000
+        self.sent_s = array.array("d", [-math.inf]) * 0x10000  # preallocated: no growth
         self.realtime = False
 
     def start(self) -> None:
