@@ -181,9 +181,9 @@ class FirmwareLink:
 
     def send_sensors(self, plant_step: int, *, request: bool = False) -> None:
         """Send the SensorFrame of ``plant_step``; ``request``: lockstep, a command is owed."""
-        msg = self.codec.encode("SensorFrame", self.sim.sensor_signals(plant_step), saturate=True)
-        self.bus.send(msg)
-        self.sent_s[plant_step & 0xFFFF] = time.monotonic()
+        self.bus.send(self.codec.encode("SensorFrame", self.sim.sensor_signals(plant_step), saturate=True))
+        if self.realtime:  # lockstep times the pending request instead (a clock read saved)
+            self.sent_s[plant_step & 0xFFFF] = time.monotonic()
         if request and self.load_box_duty is None:
             self.sim.ecu.request_sent()
 
@@ -368,8 +368,8 @@ def _body(args: argparse.Namespace) -> int:
                                                                       sim.ecu.counters.timeouts]))
                 tmp.replace(path)
             log.info("stop", plant_time_s=round(sim.time_s, 4), commands=link.commands,
-                     rejected=sim.ecu.counters.rejected, stale=sim.ecu.counters.stale, timeouts=sim.ecu.counters.timeouts,
-                     codec=dict(link.codec.counters))
+                     rejected=sim.ecu.counters.rejected, stale=sim.ecu.counters.stale,
+                     timeouts=sim.ecu.counters.timeouts, codec=dict(link.codec.counters))
     return 0
 
 

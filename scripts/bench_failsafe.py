@@ -101,10 +101,9 @@ def npz_check(path: Path, spans: Sequence[tuple[float, float]]) -> bool:
     return not bad
 
 
-#: Trials per HIL (and per bridge): python-can-remote's server queues without bound for a
-#: client that reads slower than the bus, and over long sessions on a saturated 2-core
-#: machine the monitor's queue grows until it lags the bus; a fresh HIL per batch keeps
-#: every trial in the same conditions.
+#: Trials per HIL (and per bridge): a fresh HIL per batch keeps every trial in the same
+#: conditions. (The lag that once grew over long sessions was the bridge keeping the queue
+#: of each killed controller, fixed in protocols/bus.py; the batches stay as a bound.)
 BATCH_TRIALS = 20
 
 

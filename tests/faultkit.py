@@ -234,7 +234,10 @@ class BusWatch:
         #: PlantStep of the newest SensorFrame on the bus, read raw whatever ``streams`` is:
         #: what a forged command answers so that a real-time ECU takes it as fresh.
         self.last_plant_step: int | None = None
-        self._sensor_id = self.codec.db.get_message_by_name("SensorFrame").frame_id
+        sensor = self.codec.message("SensorFrame")
+        step = sensor.get_signal_by_name("PlantStep")
+        assert step.length == 16 and step.byte_order == "little_endian" and step.start % 8 == 0
+        self._sensor_id, self._step_byte = sensor.frame_id, step.start // 8
 
     def clear(self) -> None:
         """Forget the frames seen so far (counters and E2E state stay)."""
@@ -246,7 +249,7 @@ class BusWatch:
             self.error_frames += 1
             return
         if msg.arbitration_id == self._sensor_id and len(msg.data) == 8:
-            self.last_plant_step = msg.data[6] | msg.data[7] << 8
+            self.last_plant_step = int.from_bytes(msg.data[self._step_byte:self._step_byte + 2], "little")
         if msg.arbitration_id not in self._ids:
             return
         frame = self.codec.decode(msg)

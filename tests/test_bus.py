@@ -169,14 +169,15 @@ def test_bridge_forgets_a_client_killed_mid_stream():
     # python-can-remote alone keeps the queue of a client killed while frames flow to it:
     # every later frame then piles up there for nobody (bridge memory and lag grow).
     frames, clients = 30_000, 4
-    # Each child connects, shrinks its receive buffer and never reads: the bridge's relay
-    # thread for it soon blocks in a send, and is there when the child is killed.
-    code = ("import can, socket, sys, time; b = can.Bus(interface='remote', channel=sys.argv[1]);"
+    # Each child connects, shrinks its receive buffer and never reads the bus (it blocks on
+    # its stdin until killed): the bridge's relay thread for it soon blocks in a send, and
+    # is there when the child is killed.
+    code = ("import can, socket, sys; b = can.Bus(interface='remote', channel=sys.argv[1]);"
             "b.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024);"
-            "print('up', flush=True); time.sleep(120)")
+            "print('up', flush=True); sys.stdin.read()")
     with RemoteBridge() as bridge, bridge.open() as tx, bridge.open() as rx:
-        children = [subprocess.Popen([sys.executable, "-c", code, bridge.url], stdout=subprocess.PIPE, text=True)
-                    for _ in range(clients)]
+        children = [subprocess.Popen([sys.executable, "-c", code, bridge.url], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True) for _ in range(clients)]
         try:
             for child in children:
                 assert child.stdout is not None and child.stdout.readline().strip() == "up"
@@ -192,8 +193,9 @@ def test_bridge_forgets_a_client_killed_mid_stream():
             for child in children:
                 child.kill()
                 child.wait(30)
-                if child.stdout is not None:
-                    child.stdout.close()
+                for pipe in (child.stdin, child.stdout):
+                    if pipe is not None:
+                        pipe.close()
 
         def relay(n: int) -> None:
             # n frames, then a marker; returns once rx has read everything up to the marker

@@ -77,8 +77,9 @@ def trial_clock(bus_spec: BusSpec) -> list[str]:  # noqa: F811
 
 def hil(bus_spec: BusSpec, workdir, **kwargs) -> Hil:  # noqa: F811
     """A HIL on the bus of this parametrisation (:func:`trial_clock` unless the args say otherwise)."""
-    kwargs.setdefault("firmware_args", trial_clock(bus_spec))
-    kwargs.setdefault("controller_args", [*trial_clock(bus_spec), *fk.TOLERANT_CONTROLLER])
+    clock = trial_clock(bus_spec)
+    kwargs.setdefault("firmware_args", clock)
+    kwargs.setdefault("controller_args", [*clock, *fk.TOLERANT_CONTROLLER])
     return Hil(workdir, bus=BusChoice(bus_spec.interface, bus_spec.channel), **kwargs)
 
 
