@@ -30,7 +30,7 @@ from controller.core import CommandOut, ControlCore, StepInputs
 from controller.estimator import SensorSample
 from controller.laws import LAW_NAMES
 from controller.modes import ActuatorStatus
-from controller.scheduler import LoopScheduler, Tick
+from controller.scheduler import LoopScheduler, PhaseLock, Tick
 from protocols.realtime import realtime_setup
 from protocols.bus import add_bus_arguments, open_bus
 from protocols.can_codec import Codec
@@ -50,6 +50,10 @@ NO_PLANT_STEP = 0xFFFF
 #: so a vanished plant faults within this grace + ``sensor_timeout_periods`` periods [s]
 #: (assumed; equals the E2E no-data timeout).
 LOCKSTEP_GRACE_S = 0.05
+#: A bus stamp older than this, or ahead of the clock by more than ARRIVAL_AHEAD_S, is
+#: not taken as a frame's arrival time (not on this machine's wall clock) [s] (assumed).
+ARRIVAL_PLAUSIBLE_S = 1.0
+ARRIVAL_AHEAD_S = 0.01
 
 
 class Stop:
@@ -82,6 +86,12 @@ class ControllerLink:
         self.sample: SensorSample | None = None
         self.sample_s = -math.inf
         self.sample_new = False
+        #: When the newest usable SensorFrame arrived, on :attr:`clock` [s]: its bus stamp
+        #: (kernel receive time on SocketCAN, the bridge's relay time over the bridge),
+        #: NaN when the stamp is not on this machine's wall clock (a replay, another host).
+        self.sample_arrival_s = math.nan
+        #: Wall clock minus :attr:`clock`, to put bus stamps on the loop's clock [s].
+        self.epoch_offset_s = time.time() - clock()
         self.status: ActuatorStatus | None = None
         self.status_s = -math.inf
         self.bus_error = False
@@ -106,6 +116,17 @@ class ControllerLink:
         now = self.clock()
         for name in ("SensorFrame", "ActuatorStatus"):
             self.codec.receiver(name).reset(now)
+        self.sync_clocks()
+
+    def sync_clocks(self) -> None:
+        """Re-read the wall-clock offset (NTP may slew the wall clock; call now and then)."""
+        self.epoch_offset_s = time.time() - self.clock()
+
+    def _arrival(self, msg: can.Message) -> float:
+        stamp = msg.timestamp - self.epoch_offset_s
+        now = self.clock()
+        # A stamp off this machine's wall clock (replayed log, remote host) is not an arrival.
+        return stamp if now - ARRIVAL_PLAUSIBLE_S <= stamp <= now + ARRIVAL_AHEAD_S else math.nan
 
     def _handle(self, msg: can.Message) -> bool:
         """Decode one frame; True when a SensorFrame with an intact CRC arrived.
@@ -141,6 +162,8 @@ class ControllerLink:
                                            bool(s["SensorFault"]), step)
                 self.sample_s = self._stamp()
                 self.sample_new = True
+                if self.plant_period_s is None:
+                    self.sample_arrival_s = self._arrival(msg)
             return True
         if frame.name == "ActuatorStatus" and frame.usable:
             s = frame.signals
@@ -210,7 +233,8 @@ class TimingTrace:
 
     Columns: ``period_error_s`` (release minus the first due deadline, as the heartbeat's
     statistics), ``missed`` (periods skipped), ``overrun`` (flag), ``compute_s`` (release
-    to command sent).
+    to command sent), ``fresh`` (a new sample was used), ``phase_error_s`` (phase lock's
+    error this tick, NaN without one).
     """
 
     def __init__(self) -> None:
@@ -218,37 +242,57 @@ class TimingTrace:
         self.missed = array.array("q")
         self.overrun = array.array("b")
         self.compute = array.array("d")
+        self.fresh = array.array("b")
+        self.phase = array.array("d")
 
-    def add(self, tick: Tick, sent_s: float, period_s: float) -> None:
+    def add(self, tick: Tick, sent_s: float, period_s: float, *, fresh: bool = False,
+            phase_error_s: float = math.nan) -> None:
         self.error.append(tick.late_s + tick.missed * period_s)
         self.missed.append(tick.missed)
         self.overrun.append(tick.overrun)
         self.compute.append(sent_s - tick.now)
+        self.fresh.append(fresh)
+        self.phase.append(phase_error_s)
 
     def save(self, path: str | Path) -> None:
         np.savez(path, period_error_s=np.frombuffer(self.error, dtype=float),
                  missed=np.frombuffer(self.missed, dtype=np.int64),
                  overrun=np.frombuffer(self.overrun, dtype=np.int8).astype(bool),
-                 compute_s=np.frombuffer(self.compute, dtype=float))
+                 compute_s=np.frombuffer(self.compute, dtype=float),
+                 fresh=np.frombuffer(self.fresh, dtype=np.int8).astype(bool),
+                 phase_error_s=np.frombuffer(self.phase, dtype=float))
 
 
 def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: Stop,
                  run_s: float = math.inf, trace: TimingTrace | None = None) -> LoopScheduler:
-    """Fixed-rate loop on absolute deadlines: drain, step, send; heartbeat every 100 ms."""
+    """Fixed-rate loop on absolute deadlines: drain, step, send; heartbeat every 100 ms.
+
+    With ``config.phase_lock`` (and a loop period that is a whole multiple of the
+    SensorFrame cycle time in the DBC) the deadlines are slewed to come
+    ``config.phase_lead_s`` after the sensor frames' arrivals (:class:`PhaseLock`).
+    """
     sched = LoopScheduler(config.period_s, overrun_limit=config.overrun_limit,
                           overrun_recovery_ticks=config.overrun_recovery_periods, stats_window=config.stats_window)
+    frame_period = link.codec.cycle_time_s("SensorFrame")
+    lock = (PhaseLock(frame_period, config.phase_lead_s)
+            if config.phase_lock and frame_period > 0 and PhaseLock.applies(config.period_s, frame_period) else None)
     sched.start()
     start = link.clock()
     next_hb = start
     while not stop.requested and link.clock() - start < run_s:
         tick = sched.wait_next()
         link.drain(0.0)
-        cmd = core.step(link.inputs(tick.now, overrun=sched.overrun_tripped), tick.now)
+        inputs = link.inputs(tick.now, overrun=sched.overrun_tripped)
+        cmd = core.step(inputs, tick.now)
         link.send_command(cmd)
+        if lock is not None and inputs.sensor_new:
+            sched.shift(lock.correction(link.sample_arrival_s, tick.deadline))
         if trace is not None:
-            trace.add(tick, link.clock(), config.period_s)
+            trace.add(tick, link.clock(), config.period_s, fresh=inputs.sensor_new,
+                      phase_error_s=lock.error_s if lock is not None and inputs.sensor_new else math.nan)
         if tick.now >= next_hb:
             link.send_heartbeat(core, sched)
+            link.sync_clocks()
             next_hb = tick.now + config.heartbeat_period_s
     return sched
 

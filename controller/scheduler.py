@@ -211,6 +211,27 @@ class LoopScheduler:
         self.t0 = self.clock() if t0 is None else float(t0)
         self._next_index = 0
 
+    def shift(self, delta_s: float) -> None:
+        """Move every deadline not yet served by ``delta_s`` [s] (phase alignment).
+
+        The deadlines stay absolute (``t0 + k * period_s``, with ``t0`` moved), so a
+        shift neither accumulates rounding nor changes the period; a caller that shifts
+        by a small fraction of the period each tick slews the phase without a jump.
+
+        Raises
+        ------
+        RuntimeError
+            The scheduler was not started.
+        ValueError
+            ``delta_s`` not finite or not below half a period in magnitude.
+        """
+        if self.t0 is None:
+            raise RuntimeError("scheduler not started")
+        if not (math.isfinite(delta_s) and abs(delta_s) < 0.5 * self.period_s):
+            raise ValueError(f"shift {delta_s!r} s: allowed a finite value below half the period "
+                             f"({0.5 * self.period_s:g} s) in magnitude")
+        self.t0 += delta_s
+
     def deadline_of(self, index: int) -> float:
         """Absolute deadline of period ``index`` [s].
 
@@ -273,3 +294,87 @@ class LoopScheduler:
         if (self.overrun_tripped and self.overrun_recovery_ticks
                 and self._on_time_run >= self.overrun_recovery_ticks):
             self.overrun_tripped = False
+
+
+class PhaseLock:
+    """Keep a fixed-rate loop's ticks a set lead after the arrivals of a periodic frame.
+
+    The TTCAN idea (ISO 11898-4: nodes align their cycle to the time master's reference
+    message): the sensor frames come every ``frame_period_s`` on the plant's clock; a
+    loop on its own deadlines that ignores their phase waits anywhere between 0 and a
+    period for a fresh sample, so sensor-to-command latency is a period plus compute at
+    worst. Each tick, :meth:`correction` compares the arrival of the newest sample with
+    the tick's deadline and returns a small shift for :meth:`LoopScheduler.shift`, so the
+    deadlines settle ``lead_s`` after the arrivals (modulo the frame period) and follow
+    slow drift of the plant's clock. The loop stays fixed-rate on absolute deadlines;
+    only their phase moves, by at most ``max_step_s`` per tick.
+
+    Parameters
+    ----------
+    frame_period_s : float
+        Period of the frame followed [s] (the DBC cycle time of SensorFrame). The loop
+        period must be a whole multiple of it (1 kHz frames: 1 kHz, 500 Hz ... loops).
+    lead_s : float
+        Wanted time from a frame's arrival stamp to the next deadline [s]; covers the
+        delivery from the stamp to the loop's receive queue and its jitter.
+    gain : float
+        Share of the phase error corrected per tick (0, 1].
+    max_step_s : float
+        Largest shift per tick [s] (slew limit; the period of a tick changes by at most
+        this much).
+
+    Raises
+    ------
+    ValueError
+        Bad period, lead, gain or step.
+    """
+
+    def __init__(self, frame_period_s: float, lead_s: float, *, gain: float = 0.1,
+                 max_step_s: float | None = None) -> None:
+        if not (math.isfinite(frame_period_s) and frame_period_s > 0.0):
+            raise ValueError(f"frame period {frame_period_s!r} s must be positive and finite")
+        if not (math.isfinite(lead_s) and 0.0 <= lead_s < frame_period_s):
+            raise ValueError(f"lead {lead_s!r} s: allowed 0 <= lead < frame period {frame_period_s:g} s")
+        if not 0.0 < gain <= 1.0:
+            raise ValueError(f"gain {gain!r}: allowed (0, 1]")
+        step = 0.02 * frame_period_s if max_step_s is None else max_step_s
+        if not (math.isfinite(step) and 0.0 < step < 0.5 * frame_period_s):
+            raise ValueError(f"max step {step!r} s: allowed (0, {0.5 * frame_period_s:g}) s")
+        self.frame_period_s = float(frame_period_s)
+        self.lead_s = float(lead_s)
+        self.gain = float(gain)
+        self.max_step_s = float(step)
+        #: Last phase error (deadline minus wanted deadline, wrapped into +-half a frame
+        #: period) [s]; NaN before the first arrival.
+        self.error_s = math.nan
+
+    @staticmethod
+    def applies(loop_period_s: float, frame_period_s: float) -> bool:
+        """Whether the loop period is a whole multiple of the frame period (1e-6 slack)."""
+        ratio = loop_period_s / frame_period_s
+        return ratio >= 1.0 - 1e-6 and abs(ratio - round(ratio)) <= 1e-6 * ratio
+
+    def correction(self, arrival_s: float, deadline_s: float) -> float:
+        """Shift [s] for the deadlines after this tick, from the newest sample's arrival.
+
+        Parameters
+        ----------
+        arrival_s : float
+            When the newest sample consumed this tick arrived, on the loop's clock [s].
+        deadline_s : float
+            This tick's deadline [s].
+
+        Returns
+        -------
+        float
+            ``gain`` times the phase error, clamped to ``+-max_step_s``; 0.0 for a
+            non-finite arrival.
+        """
+        if not math.isfinite(arrival_s):
+            return 0.0
+        half = 0.5 * self.frame_period_s
+        # Wanted deadline = arrival + lead, modulo the frame period: an older sample (the
+        # fresh one came late) has the same phase one period earlier.
+        err = (deadline_s - arrival_s - self.lead_s + half) % self.frame_period_s - half
+        self.error_s = err
+        return -min(max(self.gain * err, -self.max_step_s), self.max_step_s)

@@ -234,6 +234,11 @@ def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: Stop,
 def run_realtime(link: FirmwareLink, run_s: float, stop: Stop, station: RigStation | None = None) -> None:
     """Plant at wall-clock speed on absolute deadlines; sensors every 1 ms.
 
+    At each deadline the sensors sample and their frame goes out at once, then the plant
+    advances one period in the slack before the next deadline: a sensor frame leaves
+    when its sample is due, not whenever the plant's compute happens to finish (the
+    controller aligns its ticks to these arrivals, so their jitter is its latency).
+
     With a ``station`` (rig mode) each period plays the exciter's drive (when running) and
     streams the DAQ.
     """
@@ -244,16 +249,16 @@ def run_realtime(link: FirmwareLink, run_s: float, stop: Stop, station: RigStati
     start = time.monotonic()
     k = 0
     while not stop.requested and _more(sim, run_s, station):
-        deadline = start + (k + 1) * SENSOR_PERIOD_S
+        link.send_sensors(k)
+        if k % status_every == 0:
+            link.send_status()
         link.drain(0.0)
         if station is None:
             sim.advance(steps)
         else:
             station.period(steps)
-        link.send_sensors(k)
-        if k % status_every == 0:
-            link.send_status()
         k += 1
+        deadline = start + k * SENSOR_PERIOD_S
         now = time.monotonic()
         if now < deadline:
             link.drain(deadline - now)

@@ -13,7 +13,8 @@ Each key is resolved on its own (as :func:`can.util.load_config` does), so
 ``-c vcan1`` with ``CAN_INTERFACE=socketcan`` in the environment opens socketcan vcan1.
 
 Without SocketCAN (these build machines) use the loopback bridge: :class:`RemoteBridge`
-starts the python-can-remote server on 127.0.0.1 with a ``virtual`` bus in a child process;
+starts a python-can-remote protocol server on 127.0.0.1 in a child process (the one-thread
+relay of :mod:`protocols.relay`, or python-can-remote's own server with a ``virtual`` bus);
 every process connects with ``-i remote -c ws://127.0.0.1:PORT/``.
 
 ``receive_own_messages`` (both buses, python-can semantics): a bus never receives the
@@ -251,12 +252,27 @@ server.server_close()
 """
 
 
+#: Servers of the loopback bridge: the project's one-thread relay of python-can-remote's
+#: protocol (protocols/relay.py, default: a fraction of the CPU per frame) or
+#: python-can-remote's own server with a ``virtual`` bus.
+BRIDGE_SERVERS = ("relay", "can-remote")
+_RELAY_CHILD = f"""
+import sys
+sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
+from protocols.relay import main
+sys.exit(main())
+"""
+
+
 class RemoteBridge:
-    """python-can-remote server with a ``virtual`` bus, bound to 127.0.0.1, in a child process.
+    """The loopback bridge: a python-can-remote protocol server on 127.0.0.1 in a child process.
 
     Every client connects with ``can.Bus(interface="remote", channel=bridge.url)`` (or
     ``-i remote -c URL``) and sees every other client's frames (see the module docstring
-    for ``receive_own_messages``). Shut clients down before the bridge.
+    for ``receive_own_messages``). Shut clients down before the bridge. The server is
+    :mod:`protocols.relay` (one thread, frames written straight to the recipients) or,
+    with ``server="can-remote"``, python-can-remote's own (two threads per client and a
+    ``virtual`` bus); clients cannot tell them apart.
 
     Parameters
     ----------
@@ -273,12 +289,19 @@ class RemoteBridge:
     fifo_priority : int
         SCHED_FIFO priority of the server and all its relay threads, where permitted
         (0: the normal scheduler).
+    server : str
+        One of :data:`BRIDGE_SERVERS` (default ``"relay"``; env ``SBDS_BRIDGE_SERVER``).
     """
 
     def __init__(self, *, host: str = "127.0.0.1", port: int = 0, channel: str = "sbds",
-                 start_timeout_s: float = 20.0, stop_timeout_s: float = 5.0, fifo_priority: int = 0) -> None:
+                 start_timeout_s: float = 20.0, stop_timeout_s: float = 5.0, fifo_priority: int = 0,
+                 server: str | None = None) -> None:
         if not 0 <= port <= 65535:
             raise ConfigError(f"port {port} out of range; allowed: 0..65535 (0 = any free port)")
+        server = server or os.environ.get("SBDS_BRIDGE_SERVER") or BRIDGE_SERVERS[0]
+        if server not in BRIDGE_SERVERS:
+            raise ConfigError(f"bridge server {server!r}; allowed: {', '.join(BRIDGE_SERVERS)}")
+        self.server = server
         self.host = host
         self.port = port
         self.channel = channel
@@ -337,8 +360,9 @@ class RemoteBridge:
         if self._proc is not None:
             return self.url
         self._stderr = tempfile.TemporaryFile()
+        child = _RELAY_CHILD if self.server == "relay" else _BRIDGE_CHILD
         self._proc = subprocess.Popen(
-            [sys.executable, "-c", _BRIDGE_CHILD, self.host, str(self.port), self.channel, str(self.fifo_priority)],
+            [sys.executable, "-c", child, self.host, str(self.port), self.channel, str(self.fifo_priority)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr)
         try:
             port = self._read_port(time.monotonic() + self.start_timeout_s)

@@ -43,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.launch import BusChoice, Hil  # noqa: E402
 from protocols.realtime import BRIDGE_FIFO_PRIORITY  # noqa: E402
-from protocols.bus import RemoteBridge  # noqa: E402
+from protocols.bus import BRIDGE_SERVERS, RemoteBridge  # noqa: E402
 from protocols.can_codec import Codec  # noqa: E402
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
@@ -53,7 +53,7 @@ from tests import faultkit as fk  # noqa: E402
 P99_TARGET_S = 200e-6
 OVERRUN_TARGET = 0.001
 LATENCY_P99_TARGET_S = 1e-3
-#: Ticks dropped from the start of the trace (start-up: imports warm, first frames).
+#: Time dropped after the first tick with a sample (start-up: imports warm, phase lock).
 WARMUP_S = 1.0
 #: Bound on the HIL coming up (imports from hostfs inside UML take tens of seconds) [s].
 STARTUP_S = 180.0
@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="all: the bridge, and vcan0 where it exists (default)")
     p.add_argument("--no-realtime-setup", action="store_true",
                    help="daemons without SCHED_FIFO/mlockall/gc.freeze (the launcher's default is with them)")
+    p.add_argument("--bridge-server", choices=BRIDGE_SERVERS, default=BRIDGE_SERVERS[0],
+                   help="server of the loopback bridge (default relay; can-remote: python-can-remote's own)")
     p.add_argument("--json", metavar="FILE", help="also write the figures here")
     p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
     add_debug_argument(p)
@@ -143,8 +145,13 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         codes = hil.stop()
     trace = dict(np.load(trace_path))
     err, over, missed = trace["period_error_s"], trace["overrun"], trace["missed"]
-    skip = int(WARMUP_S * rate_hz)
+    # Steady state only: from WARMUP_S after the first tick that had a sample (the trace
+    # starts with the controller, before the plant's stream is VALID).
+    first = int(np.argmax(trace["fresh"])) if trace["fresh"].any() else 0
+    skip = first + int(WARMUP_S * rate_hz)
     err, over, missed = err[skip:], over[skip:], missed[skip:]
+    fresh, phase = trace["fresh"][skip:], trace["phase_error_s"][skip:]
+    phase = phase[np.isfinite(phase)]
     codec = Codec()
     lat = latencies(frames, codec)
     names = {codec.message(n).frame_id: n for n in ("SensorFrame", "ControllerCommand", "ActuatorStatus",
@@ -157,6 +164,9 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         "bus": bus, "rate_hz": rate_hz, "realtime_setup": _setup_lines(workdir), "duration_s": elapsed, "exit_codes": codes, "ticks": int(err.size),
         "period_error_us": {"p50": pct(err, 50) * 1e6, "p99": pct(err, 99) * 1e6, "max": float(err.max()) * 1e6},
         "overruns": int(over.sum()), "overrun_share": float(over.mean()), "missed_periods": int(missed.sum()),
+        "fresh_share": float(fresh.mean()) if fresh.size else float("nan"),
+        "phase_error_us": {"n": int(phase.size), "p1": pct(phase, 1) * 1e6, "p50": pct(phase, 50) * 1e6,
+                           "p99": pct(phase, 99) * 1e6},
         "compute_us": {"p50": pct(trace["compute_s"][skip:], 50) * 1e6, "p99": pct(trace["compute_s"][skip:], 99) * 1e6},
         "latency_us": {"n": int(lat.size), "p50": pct(lat, 50) * 1e6, "p99": pct(lat, 99) * 1e6},
         "frames_per_s": {k: v / elapsed for k, v in sorted(counts.items())},
@@ -172,6 +182,19 @@ def _setup_lines(workdir: Path) -> dict[str, list[str]]:
         lines = path.read_text(errors="replace").splitlines() if path.exists() else []
         out[name] = [ln.split("detail=", 1)[1].strip('"') for ln in lines if "event=realtime_setup" in ln]
     return out
+
+
+def _rt_throttle() -> str:
+    """The kernel's real-time throttling, which stalls SCHED_FIFO tasks when they hog a CPU."""
+    try:
+        runtime = int(Path("/proc/sys/kernel/sched_rt_runtime_us").read_text())
+        period = int(Path("/proc/sys/kernel/sched_rt_period_us").read_text())
+    except (OSError, ValueError):
+        return "real-time throttling unknown"
+    if runtime < 0:
+        return "real-time throttling off"
+    return (f"real-time throttling {runtime} of every {period} us (SCHED_FIFO tasks that take a CPU beyond it "
+            f"stall up to {(period - runtime) / 1e3:g} ms)")
 
 
 def verdict(ok: bool) -> str:
@@ -192,6 +215,10 @@ def print_result(r: dict) -> None:
           f"commands [target p99 <= 1000: {verdict(lat['p99'] <= LATENCY_P99_TARGET_S * 1e6)}]")
     print(f"{head}: frames/s " + ", ".join(f"{k} {v:.0f}" for k, v in r["frames_per_s"].items())
           + f" (total {sum(r['frames_per_s'].values()):.0f})")
+    ph = r["phase_error_us"]
+    lock = (f"phase lock error p1 {ph['p1']:.0f} / p50 {ph['p50']:.0f} / p99 {ph['p99']:.0f} us over {ph['n']} ticks"
+            if ph["n"] else "phase lock off")
+    print(f"{head}: ticks with a fresh sample {r['fresh_share'] * 100:.1f} %; {lock}")
     for name, lines in r["realtime_setup"].items():
         print(f"{head}: {name} real-time setup: {'; '.join(lines) if lines else 'none'}")
     print(f"{head}: CPU % of one core " + ", ".join(f"{k} {v:.0f}" for k, v in r["cpu_pct"].items()))
@@ -202,7 +229,9 @@ def _body(args: argparse.Namespace) -> int:
     if not 1 <= args.duration_s <= 3600:
         raise ConfigError(f"--duration-s {args.duration_s}; allowed: 1..3600 s")
     logging.basicConfig(level=logging.ERROR)
-    print(f"bench_loop: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start")
+    os.environ["SBDS_BRIDGE_SERVER"] = args.bridge_server
+    print(f"bench_loop: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start; "
+          f"bridge server {args.bridge_server}; {_rt_throttle()}")
     results = []
     with contextlib.ExitStack() as stack:
         root = Path(args.workdir) if args.workdir else Path(stack.enter_context(tempfile.TemporaryDirectory()))

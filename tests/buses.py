@@ -2,8 +2,8 @@
 
 The same test runs on two buses:
 
-- ``remote``: a :class:`protocols.bus.RemoteBridge` (python-can-remote server with a
-  virtual bus on 127.0.0.1, one per test session) -- runs everywhere;
+- ``remote``: a :class:`protocols.bus.RemoteBridge` (python-can-remote protocol on
+  127.0.0.1, default server, one per test session) -- runs everywhere;
 - ``socketcan``: the kernel's vcan0 -- runs where it exists (inside
   ``scripts/uml-vcan.sh``), skipped elsewhere with the reason.
 

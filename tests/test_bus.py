@@ -9,10 +9,10 @@ import sys
 import can
 import pytest
 
-from protocols.bus import (RemoteBridge, add_bus_arguments, open_bus, resolve_bus_config, socketcan_available,
+from protocols.bus import (BRIDGE_SERVERS, RemoteBridge, add_bus_arguments, open_bus, resolve_bus_config, socketcan_available,
                            socketcan_problem)
 from protocols.can_codec import Codec, Mode
-from protocols.errors import BusUnavailableError
+from protocols.errors import BusUnavailableError, ConfigError
 from tests.buses import bus_pair, bus_spec, remote_bridge  # noqa: F401  (fixtures)
 
 ENV_KEYS = ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG")
@@ -109,6 +109,18 @@ def _frame(i: int) -> can.Message:
     return can.Message(arbitration_id=0x200 + i, data=bytes([i] * 4), is_extended_id=False)
 
 
+@pytest.fixture(scope="module", params=BRIDGE_SERVERS)
+def any_bridge(request: pytest.FixtureRequest):
+    """A bridge per server (the relay and python-can-remote's own): clients can't tell them apart."""
+    with RemoteBridge(server=request.param) as bridge:
+        yield bridge
+
+
+def test_bridge_server_is_checked():
+    with pytest.raises(ConfigError, match="bridge server 'nginx'; allowed: relay, can-remote"):
+        RemoteBridge(server="nginx")
+
+
 def test_bridge_binds_localhost_and_stops_without_leaks():
     bridge = RemoteBridge()
     url = bridge.start()
@@ -127,8 +139,8 @@ def test_bridge_reports_a_port_in_use():
             RemoteBridge(port=port).start()
 
 
-def test_two_remote_clients_see_each_others_frames_but_not_their_own(remote_bridge):
-    with remote_bridge.open() as a, remote_bridge.open() as b:
+def test_two_remote_clients_see_each_others_frames_but_not_their_own(any_bridge):
+    with any_bridge.open() as a, any_bridge.open() as b:
         a.send(_frame(1))
         got = b.recv(5.0)
         assert got is not None and got.arbitration_id == 0x201 and bytes(got.data) == bytes([1] * 4)
@@ -138,10 +150,11 @@ def test_two_remote_clients_see_each_others_frames_but_not_their_own(remote_brid
         assert a.recv(0.2) is None and b.recv(0.2) is None
 
 
-def test_receive_own_messages_reflects_only_to_the_sender_that_asked():
+@pytest.mark.parametrize("server", BRIDGE_SERVERS)
+def test_receive_own_messages_reflects_only_to_the_sender_that_asked(server):
     # A bridge of its own: the session bridge has served many clients by now, and this
     # checks a per-client option from a clean start.
-    with RemoteBridge() as bridge, bridge.open(receive_own_messages=True) as a, bridge.open() as b:
+    with RemoteBridge(server=server) as bridge, bridge.open(receive_own_messages=True) as a, bridge.open() as b:
         a.send(_frame(3))
         own, other = a.recv(5.0), b.recv(5.0)
         assert own.arbitration_id == other.arbitration_id == 0x203
@@ -149,11 +162,11 @@ def test_receive_own_messages_reflects_only_to_the_sender_that_asked():
         assert a.recv(5.0).arbitration_id == 0x204 and b.recv(0.2) is None
 
 
-def test_bridge_serves_a_child_process(remote_bridge):
+def test_bridge_serves_a_child_process(any_bridge):
     code = ("import can, sys; b = can.Bus(interface='remote', channel=sys.argv[1]);"
             "b.send(can.Message(arbitration_id=0x321, data=b'\\x01', is_extended_id=False)); b.shutdown()")
-    with remote_bridge.open() as bus:
-        subprocess.run([sys.executable, "-c", code, remote_bridge.url], check=True, timeout=60)
+    with any_bridge.open() as bus:
+        subprocess.run([sys.executable, "-c", code, any_bridge.url], check=True, timeout=60)
         got = bus.recv(10.0)
     assert got is not None and got.arbitration_id == 0x321
 
@@ -163,9 +176,48 @@ def _rss_kib(pid: int) -> int:
         return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
 
 
+def test_bridge_filters_per_client_and_passes_error_frames_by_the_same_rule(any_bridge):
+    only_201 = [{"can_id": 0x201, "can_mask": 0x7FF, "extended": False}]
+    with any_bridge.open() as tx, any_bridge.open(can_filters=only_201) as rx, any_bridge.open() as everything:
+        for i in (0, 1, 2, 1):
+            tx.send(_frame(i))
+        tx.send(can.Message(arbitration_id=0x201, is_extended_id=True, data=b"\x09"))  # extended: filtered
+        got = [rx.recv(5.0) for _ in range(2)]
+        assert [m.arbitration_id for m in got] == [0x201, 0x201] and rx.recv(0.3) is None
+        assert [everything.recv(5.0).arbitration_id for _ in range(5)] == [0x200, 0x201, 0x202, 0x201, 0x201]
+
+
+def test_a_client_that_stops_reading_does_not_hold_up_the_others(any_bridge):
+    # A frozen node (SIGSTOP, a hung process) must not stall the bus for everybody else.
+    code = ("import can, socket, sys; b = can.Bus(interface='remote', channel=sys.argv[1]);"
+            "b.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024);"
+            "print('up', flush=True); sys.stdin.read()")
+    child = subprocess.Popen([sys.executable, "-c", code, any_bridge.url], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout is not None and child.stdout.readline().strip() == "up"
+        with any_bridge.open() as tx, any_bridge.open() as rx:
+            n = 20_000  # ~600 kB: far beyond the stalled client's socket buffers
+            got = 0
+            for i in range(n):
+                tx.send(_frame(i % 256))
+                while rx.recv(0.0) is not None:
+                    got += 1
+            while got < n and rx.recv(10.0) is not None:
+                got += 1
+            assert got == n
+    finally:
+        child.kill()
+        child.wait(30)
+        for pipe in (child.stdin, child.stdout):
+            if pipe is not None:
+                pipe.close()
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/PID/status")
-def test_bridge_forgets_a_client_killed_mid_stream():
+@pytest.mark.parametrize("server", BRIDGE_SERVERS)
+def test_bridge_forgets_a_client_killed_mid_stream(server):
     # python-can-remote alone keeps the queue of a client killed while frames flow to it:
     # every later frame then piles up there for nobody (bridge memory and lag grow).
     frames, clients = 30_000, 4
@@ -175,7 +227,7 @@ def test_bridge_forgets_a_client_killed_mid_stream():
     code = ("import can, socket, sys; b = can.Bus(interface='remote', channel=sys.argv[1]);"
             "b.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024);"
             "print('up', flush=True); sys.stdin.read()")
-    with RemoteBridge() as bridge, bridge.open() as tx, bridge.open() as rx:
+    with RemoteBridge(server=server) as bridge, bridge.open() as tx, bridge.open() as rx:
         children = [subprocess.Popen([sys.executable, "-c", code, bridge.url], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, text=True) for _ in range(clients)]
         try:

@@ -78,3 +78,32 @@ def test_set_flags_are_typed():
         "rate_hz": 1000, "modes.allow_regen": False, "law": "add"}
     with pytest.raises(ConfigError):
         parse_set_flags(["=3"])
+
+
+def test_link_takes_a_sensor_frames_bus_stamp_as_arrival_only_when_on_this_wall_clock():
+    import math
+    import time
+
+    import can
+
+    from controller.daemon import ControllerLink
+    from protocols.can_codec import Codec
+
+    tx = Codec()
+    signals = {name: 0 for name in tx.signal_names("SensorFrame")}
+    with can.Bus(interface="virtual", channel="arrival-stamps") as bus:
+        link = ControllerLink(bus)
+        link.start()
+        stamps = []
+        for step in range(6):  # enough frames for a VALID stream: only usable samples count
+            msg = tx.encode("SensorFrame", {**signals, "PlantStep": step}, saturate=True)
+            msg.timestamp = time.time() - 0.002
+            link._handle(msg)
+            stamps.append(link.sample_arrival_s)
+        assert link.sample is not None
+        assert abs((time.monotonic() - link.sample_arrival_s) - 0.002) < 0.05
+        replayed = tx.encode("SensorFrame", {**signals, "PlantStep": 6}, saturate=True)
+        replayed.timestamp = 12345.0  # a log from another day: no arrival time on our clock
+        link._handle(replayed)
+        assert link.sample is not None and link.sample.plant_step == 6
+        assert math.isnan(link.sample_arrival_s)

@@ -11,7 +11,7 @@ import random
 import numpy as np
 import pytest
 
-from controller.scheduler import LoopScheduler, PeriodStats, Tick
+from controller.scheduler import LoopScheduler, PeriodStats, PhaseLock, Tick
 from protocols.realtime import realtime_setup
 
 PERIOD_S = 0.002
@@ -196,6 +196,71 @@ def test_bad_overrun_settings_rejected() -> None:
         LoopScheduler(PERIOD_S, overrun_limit=0)
     with pytest.raises(ValueError, match="overrun_recovery_ticks"):
         LoopScheduler(PERIOD_S, overrun_recovery_ticks=-1)
+
+
+def test_shift_moves_future_deadlines_only_and_is_bounded() -> None:
+    clock = FakeClock()
+    sched = LoopScheduler(PERIOD_S, clock, clock.sleep)
+    first = sched.wait_next()
+    sched.shift(3e-4)
+    second = sched.wait_next()
+    assert second.deadline == pytest.approx(first.deadline + PERIOD_S + 3e-4, abs=1e-12)
+    assert second.now == pytest.approx(second.deadline, abs=1e-12) and not second.overrun
+    for bad in (0.5 * PERIOD_S, -PERIOD_S, float("nan")):
+        with pytest.raises(ValueError, match="allowed a finite value below half the period"):
+            sched.shift(bad)
+    with pytest.raises(RuntimeError, match="not started"):
+        LoopScheduler(PERIOD_S, clock, clock.sleep).shift(1e-4)
+
+
+def _locked_loop(loop_period_s: float, frame_period_s: float, frame_phase_s: float, lead_s: float,
+                 ticks: int, jitter_s: float = 0.0, seed: int = 1) -> tuple[list[float], LoopScheduler]:
+    """A scheduler on a fake clock following frames that arrive at phase + k * frame period."""
+    rng = random.Random(seed)
+    clock = FakeClock(t0_s=0.0)
+    sched = LoopScheduler(loop_period_s, clock, clock.sleep)
+    lock = PhaseLock(frame_period_s, lead_s)
+    waits = []
+    for _ in range(ticks):
+        tick = sched.wait_next()
+        # Newest frame that arrived by now (arrivals jitter around their nominal times).
+        k = int((tick.now - frame_phase_s) // frame_period_s)
+        arrival = frame_phase_s + k * frame_period_s + rng.uniform(-jitter_s, jitter_s)
+        waits.append(tick.now - arrival)
+        sched.shift(lock.correction(arrival, tick.deadline))
+        clock.work(1e-4)
+    return waits, sched
+
+
+@pytest.mark.parametrize("loop_period_s", [1e-3, 2e-3])
+def test_phase_lock_settles_the_ticks_lead_after_the_frames(loop_period_s: float) -> None:
+    # Frames every 1 ms at phase 0.37 ms; the loop starts at 0 and must end 0.3 ms after them.
+    waits, sched = _locked_loop(loop_period_s, 1e-3, 0.37e-3, 0.3e-3, ticks=400)
+    assert waits[0] == pytest.approx(0.63e-3, abs=1e-9)  # before locking: most of a period
+    assert np.allclose(waits[-50:], 0.3e-3, atol=1e-6)
+    assert sched.stats.overruns == 0  # slewing never makes a tick late
+
+
+def test_phase_lock_slews_at_most_max_step_per_tick_and_tolerates_jitter() -> None:
+    lock = PhaseLock(1e-3, 3e-4, gain=1.0, max_step_s=2e-5)
+    assert lock.correction(0.0, 0.0) == pytest.approx(2e-5)       # wanted 0.3 ms later: +step
+    assert lock.correction(0.0, 0.0007) == pytest.approx(-2e-5)   # 0.4 ms late: -step
+    assert lock.correction(0.0, 0.0003) == pytest.approx(0.0)     # on target
+    assert lock.correction(-1e-3, 0.0003) == pytest.approx(0.0)   # an older frame: same phase
+    assert lock.correction(float("nan"), 0.0) == 0.0              # no arrival stamp: no change
+    waits, _ = _locked_loop(1e-3, 1e-3, 0.2e-3, 0.3e-3, ticks=3000, jitter_s=5e-5)
+    assert abs(float(np.mean(waits[-1000:])) - 0.3e-3) < 2e-5
+
+
+def test_phase_lock_applies_only_to_whole_multiples_and_checks_its_arguments() -> None:
+    assert PhaseLock.applies(1e-3, 1e-3) and PhaseLock.applies(2e-3, 1e-3)
+    assert not PhaseLock.applies(0.5e-3, 1e-3) and not PhaseLock.applies(1.5e-3, 1e-3)
+    for kwargs, match in (({"frame_period_s": 0.0, "lead_s": 0.0}, "frame period"),
+                          ({"frame_period_s": 1e-3, "lead_s": 1e-3}, "lead"),
+                          ({"frame_period_s": 1e-3, "lead_s": 0.0, "gain": 0.0}, "gain"),
+                          ({"frame_period_s": 1e-3, "lead_s": 0.0, "max_step_s": 6e-4}, "max step")):
+        with pytest.raises(ValueError, match=match):
+            PhaseLock(**kwargs)
 
 
 def test_realtime_setup_reports_refusals_and_never_raises() -> None:
