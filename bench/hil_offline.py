@@ -26,6 +26,7 @@ from controller.daemon import ControllerLink
 from firmware_sim.hil import FirmwareSim
 from firmware_sim.physics.parameters import SuspensionParameters
 from firmware_sim.process import STATUS_PERIOD_S, FirmwareLink
+from firmware_sim.process import log as firmware_log
 from firmware_sim.sensors import Sensors
 
 _channel_ids = itertools.count()
@@ -91,7 +92,8 @@ def run_offline_hil(zr_m: np.ndarray, *, configuration: str = "sbds", law: str =
     status_every = max(1, int(round(STATUS_PERIOD_S / period)))
     n_periods = (len(zr_m) - 1) // steps
     commands = []
-    with can.Bus(interface="virtual", channel=channel) as fw_bus, \
+    # The firmware's info lines (unlatch at start-up) are the daemon's log, not this tool's output.
+    with firmware_log.at_least("warning"), can.Bus(interface="virtual", channel=channel) as fw_bus, \
             can.Bus(interface="virtual", channel=channel) as ct_bus:
         from protocols.can_codec import Codec
 

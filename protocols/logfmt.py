@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 import time
+from collections.abc import Iterator
 from typing import Any, TextIO
 
 
@@ -13,14 +15,36 @@ def _fmt(value: Any) -> str:
     return f'"{text}"' if (" " in text or "=" in text or not text) else text
 
 
-class StructuredLogger:
-    """A tiny logfmt logger: one line per event, machine- and human-readable."""
+#: Levels in order; a logger writes its :attr:`StructuredLogger.min_level` and above.
+LEVELS = ("info", "warning", "error")
 
-    def __init__(self, proc: str, stream: TextIO | None = None) -> None:
+
+class StructuredLogger:
+    """A tiny logfmt logger: one line per event, machine- and human-readable.
+
+    ``min_level`` (one of :data:`LEVELS`, default ``"info"``) drops lines below it, e.g.
+    for a daemon's code run inside another tool (``bench/hil_offline.py``).
+    """
+
+    def __init__(self, proc: str, stream: TextIO | None = None, min_level: str = "info") -> None:
         self.proc = proc
         self.stream = stream
+        self.min_level = min_level
+
+    @contextlib.contextmanager
+    def at_least(self, level: str) -> Iterator[None]:
+        """Within the block, write only ``level`` and above (restored afterwards)."""
+        if level not in LEVELS:
+            raise ValueError(f"log level {level!r}; allowed: {', '.join(LEVELS)}")
+        old, self.min_level = self.min_level, level
+        try:
+            yield
+        finally:
+            self.min_level = old
 
     def _emit(self, level: str, event: str, fields: dict[str, Any]) -> None:
+        if LEVELS.index(level) < LEVELS.index(self.min_level):
+            return
         # mono: CLOCK_MONOTONIC, comparable between processes on one machine (fault timing).
         parts = [f"ts={time.time():.6f}", f"mono={time.monotonic():.6f}", f"proc={self.proc}",
                  f"level={level}", f"event={event}"]

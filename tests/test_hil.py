@@ -52,3 +52,17 @@ def test_lockstep_closed_loop_matches_one_process_run(bus_spec, tmp_path):  # no
         assert worst <= bound, name
     # The law really acted: the actuator left PASSIVE and the duty varied.
     assert np.mean(on["mode"] != 0) > 0.5 and np.std(on["duty"]) > 0.01
+
+
+def test_offline_hil_keeps_the_firmwares_info_lines_to_itself(capsys):
+    road = generate_road(RoadSpec(road_class="E", speed_kmh=40.0, duration_s=0.3, rate_hz=10_000.0, seed=3))
+    result = run_offline_hil(road.zr_m, law="skyhook")
+    assert len(result.commands) > 100
+    err = capsys.readouterr().err
+    assert "event=unlatch" not in err and "level=info" not in err
+    # ... and the logger is back to writing info lines afterwards.
+    from firmware_sim.process import log
+    assert log.min_level == "info"
+    with pytest.raises(ValueError, match="log level 'loud'; allowed: info, warning, error"):
+        with log.at_least("loud"):
+            pass
