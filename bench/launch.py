@@ -212,6 +212,12 @@ class Hil:
             if code is not None:
                 raise HilError(f"{child.name} exited with {code}: {child.tail()}")
 
+    def close_monitor(self) -> None:
+        """Shut :attr:`monitor` down (a benchmark that wants only the daemons on the bus)."""
+        if self.monitor is not None:
+            self.monitor.shutdown()
+            self.monitor = None
+
     def filter_monitor(self, names: Sequence[str]) -> None:
         """Reopen :attr:`monitor` receiving only the DBC messages ``names`` (and error frames).
 

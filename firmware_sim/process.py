@@ -118,6 +118,14 @@ class FirmwareLink:
         #: clock]; the ECU times a command from the sample it answers (firmware_sim.ecu).
         self.sent_s = array.array("d", [-math.inf]) * 0x10000  # preallocated: no growth
         self.realtime = False
+        #: Benchmarks (``--latency-npz``): for the first command answering each SensorFrame,
+        #: pairs of (its bus stamp, bus stamp minus the frame's send time) on the wall clock
+        #: [s]: the sensor-to-command latency; None: not recorded.
+        self.latency: array.array | None = None
+        self.sensors_sent = 0
+        self.status_sent = 0
+        self._latency_step = -1
+        self._epoch_offset_s = time.time() - time.monotonic()
 
     def start(self) -> None:
         """Start the receive streams' clocks now (start-up time is not a silent bus)."""
@@ -155,7 +163,12 @@ class FirmwareLink:
             was_latched = self.sim.ecu.latched
             answered = None
             if self.realtime and frame.signals:
-                answered = self.sent_s[int(frame.signals["PlantStep"]) & 0xFFFF]
+                step = int(frame.signals["PlantStep"]) & 0xFFFF
+                answered = self.sent_s[step]
+                if self.latency is not None and step != self._latency_step and math.isfinite(answered):
+                    self._latency_step = step
+                    self.latency.append(msg.timestamp)
+                    self.latency.append(msg.timestamp - (answered + self._epoch_offset_s))
             if self.sim.ecu.on_command(frame, answered_s=answered):
                 if was_latched:
                     log.info("unlatch", plant_time_s=round(self.sim.time_s, 4),
@@ -182,6 +195,7 @@ class FirmwareLink:
     def send_sensors(self, plant_step: int, *, request: bool = False) -> None:
         """Send the SensorFrame of ``plant_step``; ``request``: lockstep, a command is owed."""
         self.bus.send(self.codec.encode("SensorFrame", self.sim.sensor_signals(plant_step), saturate=True))
+        self.sensors_sent += 1
         if self.realtime:  # lockstep times the pending request instead (a clock read saved)
             self.sent_s[plant_step & 0xFFFF] = time.monotonic()
         if request and self.load_box_duty is None:
@@ -190,6 +204,7 @@ class FirmwareLink:
     def send_status(self) -> None:
         self.bus.send(self.codec.encode("ActuatorStatus", self.sim.status_signals(self.codec.counters),
                                         saturate=True))
+        self.status_sent += 1
 
 
 def _more(sim: FirmwareSim, run_s: float, station: RigStation | None) -> bool:
@@ -293,6 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-npz", metavar="FILE", help="write the per-step channels here at exit")
     p.add_argument("--realtime-setup", action="store_true",
                    help="real time: try SCHED_FIFO (below the controller's priority) and gc.freeze")
+    p.add_argument("--latency-npz", metavar="FILE",
+                   help="real time: write each command's sensor-to-command latency and the frame counts here at exit")
     rig = p.add_argument_group("rig mode", "the exciter and the DAQ as TCP instruments (SYSTEM.md)")
     rig.add_argument("--rig-port", type=int, metavar="N", help="exciter SCPI server port (0: a free port)")
     rig.add_argument("--daq-port", type=int, metavar="N", help="DAQ block server port (0: a free port)")
@@ -351,12 +368,15 @@ def _body(args: argparse.Namespace) -> int:
         codec = Codec(receives=("ControllerCommand", "ControllerHeartbeat"),
                       e2e_config=E2EConfig(no_data_timeout_s=args.no_data_timeout_s))
         link = FirmwareLink(sim, bus, codec, load_box_duty=args.load_box)
+        if args.latency_npz:
+            link.latency = array.array("d")
         link.start()
         if station is not None:
             print(station.ports_line(), flush=True)
         log.info("start", clock=args.clock, suspension=args.suspension, rate_hz=args.rate_hz,
                  bus=f"{bus.channel_info}", rig=station.ports_line() if station else "off",
                  load_box=args.load_box if args.load_box is not None else "off")
+        run_start = time.monotonic()
         try:
             if args.clock == "lockstep":
                 run_lockstep(link, 1.0 / args.rate_hz, args.run_s, stop, station)
@@ -372,6 +392,11 @@ def _body(args: argparse.Namespace) -> int:
                                                                       sim.ecu.counters.rejected,
                                                                       sim.ecu.counters.timeouts]))
                 tmp.replace(path)
+            if args.latency_npz and link.latency is not None:
+                pairs = np.frombuffer(link.latency, dtype=float).reshape(-1, 2)
+                np.savez(args.latency_npz, stamp_s=pairs[:, 0], latency_s=pairs[:, 1],
+                         sensors_sent=link.sensors_sent, status_sent=link.status_sent, commands=link.commands,
+                         run_wall_s=time.monotonic() - run_start)
             log.info("stop", plant_time_s=round(sim.time_s, 4), commands=link.commands,
                      rejected=sim.ecu.counters.rejected, stale=sim.ecu.counters.stale,
                      timeouts=sim.ecu.counters.timeouts, codec=dict(link.codec.counters))

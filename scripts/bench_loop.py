@@ -8,12 +8,14 @@ the wall clock. Figures:
 
 - period error (release minus due deadline, cyclictest style) p50/p99/max and overruns,
   from the controller's own per-tick trace (``sbds-controller --timing-npz``);
-- sensor-to-command latency p50/p99: for every ControllerCommand, the time from the
-  SensorFrame whose PlantStep it answers to the command, both as stamped on the bus
-  (bridge server time / kernel receive time at the monitor's socket); it includes the
-  wait of a fresh sample for the controller's next tick;
-- frames per second by message, from a monitor that only stores raw frames (decoding is
-  done after the run, so the monitor costs as little CPU as possible);
+- sensor-to-command latency p50/p99, measured where it matters, at the actuator ECU
+  (``sbds-firmware --latency-npz``): for the first command answering each SensorFrame
+  (by PlantStep), the command's bus stamp (the bridge's relay time / the kernel's
+  receive time at the ECU's socket) minus the frame's send time; it includes the
+  frame's way to the controller, the wait for its next tick, the step and the way back;
+- frames per second sent by the daemons (their own counts). With ``--monitor`` a third
+  client also stores every raw frame, and the latency is also given as both frames'
+  bus stamps seen there (the earlier method; the monitor costs CPU and bridge fan-out);
 - CPU per process (user + system over the run, % of one core).
 
     python scripts/bench_loop.py [--duration-s 60] [--rates 500,1000] [--bus all|remote|socketcan]
@@ -69,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="daemons without SCHED_FIFO/mlockall/gc.freeze (the launcher's default is with them)")
     p.add_argument("--bridge-server", choices=BRIDGE_SERVERS, default=BRIDGE_SERVERS[0],
                    help="server of the loopback bridge (default relay; can-remote: python-can-remote's own)")
+    p.add_argument("--monitor", action="store_true",
+                   help="also record every frame in a monitor client (latency from its bus stamps, frames/s seen)")
     p.add_argument("--json", metavar="FILE", help="also write the figures here")
     p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
     add_debug_argument(p)
@@ -113,8 +117,9 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
             args: argparse.Namespace) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
     trace_path = workdir / "timing.npz"
+    latency_path = workdir / "latency.npz"
     rate = f"{rate_hz:g}"
-    fw_args = ["--clock", "realtime", "--rate-hz", rate]
+    fw_args = ["--clock", "realtime", "--rate-hz", rate, "--latency-npz", str(latency_path)]
     ct_args = ["--clock", "realtime", "--rate-hz", rate, "--timing-npz", str(trace_path)]
     print(f"{bus} {rate} Hz: {args.duration_s:g} s ...", flush=True)
     frames: list[tuple[float, int, bytes]] = []
@@ -123,11 +128,14 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         pids = {name: child.proc.pid for name, child in hil.children.items()}
         if bridge is not None and bridge.pid is not None:
             pids["bridge"] = bridge.pid
-        pids["monitor (this)"] = os.getpid()
+        if args.monitor:
+            pids["monitor (this)"] = os.getpid()
+        else:
+            hil.close_monitor()  # it was needed to see the streams VALID; now only the daemons run
         cpu0 = {name: fk.cpu_s(pid) for name, pid in pids.items()}
-        t0 = time.monotonic()
+        t0, t0_wall = time.monotonic(), time.time()
         next_progress = t0 + 10.0
-        recv = hil.monitor.recv
+        recv = hil.monitor.recv if args.monitor else (lambda timeout: time.sleep(timeout))
         while (now := time.monotonic()) - t0 < args.duration_s:
             msg = recv(timeout=0.05)
             for _ in range(10_000):  # bounded: the duration check must come round
@@ -152,14 +160,23 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
     err, over, missed = err[skip:], over[skip:], missed[skip:]
     fresh, phase = trace["fresh"][skip:], trace["phase_error_s"][skip:]
     phase = phase[np.isfinite(phase)]
-    codec = Codec()
-    lat = latencies(frames, codec)
-    names = {codec.message(n).frame_id: n for n in ("SensorFrame", "ControllerCommand", "ActuatorStatus",
-                                                      "ControllerHeartbeat")}
-    counts: dict[str, int] = {}
-    for _, arb_id, _ in frames:
-        key = names.get(arb_id, hex(arb_id))
-        counts[key] = counts.get(key, 0) + 1
+    ecu = dict(np.load(latency_path))
+    window = ecu["stamp_s"] >= t0_wall + WARMUP_S  # the measured window, after its warm-up
+    lat = ecu["latency_s"][window]
+    run_s = float(ecu["run_wall_s"])
+    periods = trace["overrun"].size + int(trace["missed"].sum())
+    sent = {"SensorFrame": int(ecu["sensors_sent"]) / run_s, "ActuatorStatus": int(ecu["status_sent"]) / run_s,
+            "ControllerCommand": trace["overrun"].size / (periods / rate_hz)}
+    seen: dict[str, float] = {}
+    lat_monitor = np.asarray([])
+    if args.monitor:
+        codec = Codec()
+        lat_monitor = latencies(frames, codec)
+        names = {codec.message(n).frame_id: n for n in ("SensorFrame", "ControllerCommand", "ActuatorStatus",
+                                                          "ControllerHeartbeat")}
+        for _, arb_id, _ in frames:
+            key = names.get(arb_id, hex(arb_id))
+            seen[key] = seen.get(key, 0) + 1 / elapsed
     return {
         "bus": bus, "rate_hz": rate_hz, "realtime_setup": _setup_lines(workdir), "duration_s": elapsed, "exit_codes": codes, "ticks": int(err.size),
         "period_error_us": {"p50": pct(err, 50) * 1e6, "p99": pct(err, 99) * 1e6, "max": float(err.max()) * 1e6},
@@ -168,8 +185,11 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         "phase_error_us": {"n": int(phase.size), "p1": pct(phase, 1) * 1e6, "p50": pct(phase, 50) * 1e6,
                            "p99": pct(phase, 99) * 1e6},
         "compute_us": {"p50": pct(trace["compute_s"][skip:], 50) * 1e6, "p99": pct(trace["compute_s"][skip:], 99) * 1e6},
-        "latency_us": {"n": int(lat.size), "p50": pct(lat, 50) * 1e6, "p99": pct(lat, 99) * 1e6},
-        "frames_per_s": {k: v / elapsed for k, v in sorted(counts.items())},
+        "latency_us": {"n": int(lat.size), "p50": pct(lat, 50) * 1e6, "p99": pct(lat, 99) * 1e6,
+                       "max": float(lat.max()) * 1e6 if lat.size else float("nan")},
+        "monitor_latency_us": {"n": int(lat_monitor.size), "p50": pct(lat_monitor, 50) * 1e6,
+                               "p99": pct(lat_monitor, 99) * 1e6},
+        "frames_per_s": sent, "frames_per_s_seen": dict(sorted(seen.items())),
         "cpu_pct": {k: 100.0 * v for k, v in cpu.items()},
     }
 
@@ -211,10 +231,18 @@ def print_result(r: dict) -> None:
     print(f"{head}: period error p50 {pe['p50']:.1f} us, p99 {pe['p99']:.1f} us{p99_note}, max {pe['max']:.1f} us")
     print(f"{head}: overruns {r['overruns']} ({r['overrun_share'] * 100:.3f} %){ov_note}, missed periods "
           f"{r['missed_periods']}; step compute p50 {r['compute_us']['p50']:.0f} us p99 {r['compute_us']['p99']:.0f} us")
-    print(f"{head}: sensor-to-command latency p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us over {lat['n']} "
-          f"commands [target p99 <= 1000: {verdict(lat['p99'] <= LATENCY_P99_TARGET_S * 1e6)}]")
-    print(f"{head}: frames/s " + ", ".join(f"{k} {v:.0f}" for k, v in r["frames_per_s"].items())
-          + f" (total {sum(r['frames_per_s'].values()):.0f})")
+    print(f"{head}: sensor-to-command latency at the ECU p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us, "
+          f"max {lat['max']:.0f} us over {lat['n']} samples answered "
+          f"[target p99 <= 1000: {verdict(lat['p99'] <= LATENCY_P99_TARGET_S * 1e6)}]")
+    mon = r["monitor_latency_us"]
+    if mon["n"]:
+        print(f"{head}: ... from the monitor's bus stamps p50 {mon['p50']:.0f} us, p99 {mon['p99']:.0f} us "
+              f"over {mon['n']} commands")
+    print(f"{head}: frames/s sent " + ", ".join(f"{k} {v:.0f}" for k, v in r["frames_per_s"].items()))
+    if r["frames_per_s_seen"]:
+        print(f"{head}: frames/s seen by the monitor " + ", ".join(
+            f"{k} {v:.0f}" for k, v in r["frames_per_s_seen"].items())
+              + f" (total {sum(r['frames_per_s_seen'].values()):.0f})")
     ph = r["phase_error_us"]
     lock = (f"phase lock error p1 {ph['p1']:.0f} / p50 {ph['p50']:.0f} / p99 {ph['p99']:.0f} us over {ph['n']} ticks"
             if ph["n"] else "phase lock off")

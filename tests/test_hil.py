@@ -5,6 +5,8 @@ Runs on every bus of ``tests.buses`` (the loopback bridge on the host, vcan0 ins
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -66,3 +68,43 @@ def test_offline_hil_keeps_the_firmwares_info_lines_to_itself(capsys):
     with pytest.raises(ValueError, match="log level 'loud'; allowed: info, warning, error"):
         with log.at_least("loud"):
             pass
+
+
+def test_realtime_traces_record_latency_at_the_ecu_and_the_phase_lock(remote_bridge, tmp_path):  # noqa: F811
+    # Function of the benchmark's instruments (the figures are scripts/bench_loop.py's).
+    fw_args = ["--clock", "realtime", "--latency-npz", "lat.npz"]
+    ct_args = ["--clock", "realtime", "--rate-hz", "500", "--timing-npz", "timing.npz"]
+    with Hil(tmp_path, bus=BusChoice("remote", remote_bridge.url), firmware_args=fw_args,
+             controller_args=ct_args) as hil:
+        hil.close_monitor()
+        assert hil.monitor is None
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            hil.check_children()
+            time.sleep(0.05)  # the HIL runs in its children; this only waits for them
+        codes = hil.stop()
+    assert codes == {"controller": 0, "firmware": 0}
+    lat = np.load(tmp_path / "lat.npz")
+    assert lat["latency_s"].size > 100 and lat["latency_s"].size == lat["stamp_s"].size
+    assert np.all(np.isfinite(lat["latency_s"])) and np.all(lat["latency_s"] > 0)
+    assert np.all(np.diff(lat["stamp_s"]) >= 0)  # one entry per answered frame, in bus order
+    assert int(lat["sensors_sent"]) >= lat["latency_s"].size and float(lat["run_wall_s"]) > 1.0
+    trace = np.load(tmp_path / "timing.npz")
+    fresh, phase = trace["fresh"], trace["phase_error_s"]
+    assert fresh.size == trace["period_error_s"].size and fresh.any()
+    # The phase lock ran on every tick with a fresh sample, and only on those.
+    assert np.array_equal(np.isfinite(phase), fresh)
+    assert np.all(np.abs(phase[fresh]) <= 0.5e-3 + 1e-9)  # wrapped into half a frame period
+
+
+def test_phase_lock_off_leaves_the_deadlines_alone(remote_bridge, tmp_path):  # noqa: F811
+    ct_args = ["--clock", "realtime", "--set", "phase_lock=false", "--timing-npz", "timing.npz"]
+    with Hil(tmp_path, bus=BusChoice("remote", remote_bridge.url), firmware_args=["--clock", "realtime"],
+             controller_args=ct_args) as hil:
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            hil.check_children()
+            time.sleep(0.05)
+        assert hil.stop() == {"controller": 0, "firmware": 0}
+    trace = np.load(tmp_path / "timing.npz")
+    assert trace["fresh"].any() and not np.isfinite(trace["phase_error_s"]).any()
