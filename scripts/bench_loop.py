@@ -204,6 +204,35 @@ def _setup_lines(workdir: Path) -> dict[str, list[str]]:
     return out
 
 
+def reference_step_us(n: int = 2000) -> float:
+    """This machine's speed now: one in-process decode + control step + encode, hot [us, median].
+
+    The same work the controller does per tick, on a virtual bus with no waiting: a
+    figure to read the loop's compute times against (a busy host shows up here too).
+    """
+    import can
+
+    from controller.config import load_config
+    from controller.core import ControlCore
+    from controller.daemon import ControllerLink
+
+    tx = Codec()
+    signals = {name: 0 for name in tx.signal_names("SensorFrame")}
+    frames = [tx.encode("SensorFrame", {**signals, "PlantStep": k & 0xFFFF}, saturate=True) for k in range(n)]
+    core = ControlCore.from_config(load_config(None, environ={}, flags={"rate_hz": 1000.0}))
+    times = []
+    with can.Bus(interface="virtual", channel="bench-loop-reference") as bus:
+        link = ControllerLink(bus)
+        link.start()
+        for msg in frames:
+            t = time.perf_counter()
+            link._handle(msg)
+            now = time.monotonic()
+            link.send_command(core.step(link.inputs(now), now))
+            times.append(time.perf_counter() - t)
+    return float(np.median(times)) * 1e6
+
+
 def _rt_throttle() -> str:
     """The kernel's real-time throttling, which stalls SCHED_FIFO tasks when they hog a CPU."""
     try:
@@ -260,6 +289,8 @@ def _body(args: argparse.Namespace) -> int:
     os.environ["SBDS_BRIDGE_SERVER"] = args.bridge_server
     print(f"bench_loop: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start; "
           f"bridge server {args.bridge_server}; {_rt_throttle()}")
+    print(f"bench_loop: reference (this machine now): decode + control step + encode in one process, hot, "
+          f"{reference_step_us():.0f} us median")
     results = []
     with contextlib.ExitStack() as stack:
         root = Path(args.workdir) if args.workdir else Path(stack.enter_context(tempfile.TemporaryDirectory()))
