@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The whole test suite, as on a fresh machine: install the project, then run
-#   1. the host tier (unit tests + multi-process HIL over the python-can-remote bridge);
+#   1. the host tier (unit tests + multi-process HIL over the loopback bridge);
 #   2. the socketcan tier inside Debian's user-mode-linux kernel on a real vcan0
 #      (installs user-mode-linux, kmod and can-utils with apt where it runs as root;
 #      elsewhere that tier says it was skipped and why).

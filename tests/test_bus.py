@@ -116,6 +116,24 @@ def any_bridge(request: pytest.FixtureRequest):
         yield bridge
 
 
+def _until_both_hear(tx: can.BusABC, *rx: can.BusABC) -> None:
+    """Send a 0x201 sync frame until every ``rx`` has one, then drain them (bounded).
+
+    python-can-remote's own server may drop the first frames a just-connected client should
+    get (4 of 40 fresh trios of clients lost one here, with or without protocols.remote_client);
+    the relay lost none of 40, but both servers get the same tests.
+    """
+    heard = [False] * len(rx)
+    for _ in range(50):
+        tx.send(_frame(1))
+        for i, bus in enumerate(rx):
+            while (got := bus.recv(0.1)) is not None:
+                heard[i] = True
+        if all(heard):
+            return
+    raise AssertionError("the bridge never relayed the sync frame to every client")
+
+
 def test_bridge_server_is_checked():
     with pytest.raises(ConfigError, match="bridge server 'nginx'; allowed: relay, can-remote"):
         RemoteBridge(server="nginx")
@@ -141,6 +159,8 @@ def test_bridge_reports_a_port_in_use():
 
 def test_two_remote_clients_see_each_others_frames_but_not_their_own(any_bridge):
     with any_bridge.open() as a, any_bridge.open() as b:
+        _until_both_hear(a, b)
+        _until_both_hear(b, a)
         a.send(_frame(1))
         got = b.recv(5.0)
         assert got is not None and got.arbitration_id == 0x201 and bytes(got.data) == bytes([1] * 4)
@@ -155,6 +175,7 @@ def test_receive_own_messages_reflects_only_to_the_sender_that_asked(server):
     # A bridge of its own: the session bridge has served many clients by now, and this
     # checks a per-client option from a clean start.
     with RemoteBridge(server=server) as bridge, bridge.open(receive_own_messages=True) as a, bridge.open() as b:
+        _until_both_hear(a, a, b)
         a.send(_frame(3))
         own, other = a.recv(5.0), b.recv(5.0)
         assert own.arbitration_id == other.arbitration_id == 0x203
@@ -179,6 +200,7 @@ def _rss_kib(pid: int) -> int:
 def test_bridge_filters_per_client_and_passes_error_frames_by_the_same_rule(any_bridge):
     only_201 = [{"can_id": 0x201, "can_mask": 0x7FF, "extended": False}]
     with any_bridge.open() as tx, any_bridge.open(can_filters=only_201) as rx, any_bridge.open() as everything:
+        _until_both_hear(tx, rx, everything)
         for i in (0, 1, 2, 1):
             tx.send(_frame(i))
         tx.send(can.Message(arbitration_id=0x201, is_extended_id=True, data=b"\x09"))  # extended: filtered

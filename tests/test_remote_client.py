@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import threading
 
 import pytest
 from can_remote.websocket import WebSocket, WebsocketClosed
@@ -62,12 +63,17 @@ def test_patched_reader_reads_the_librarys_frames_however_they_are_cut(frames, m
         while chunk := sink_b.recv(65536):
             wire += chunk
         sink_b.close()
-        for i in range(0, len(wire), cut):
-            socks[0].sendall(wire[i:i + cut])
+        # Pieces from another thread: a socket buffer holds only so many tiny sends.
+        feeder = threading.Thread(target=lambda: [socks[0].sendall(wire[i:i + cut])
+                                                  for i in range(0, len(wire), cut)])
+        feeder.start()
         got = []
-        for _ in frames:
-            assert rx.wait(5.0)
-            got.append(rx.read_frame())
+        try:
+            for _ in frames:
+                assert rx.wait(5.0)
+                got.append(rx.read_frame())
+        finally:
+            feeder.join(10.0)
         assert got == [(0x2, bytearray(d)) for d in frames]
         assert not rx.wait(0.0)  # nothing left over
     finally:
