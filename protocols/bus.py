@@ -42,11 +42,7 @@ import can
 import can.cli
 import can.util
 
-from protocols import remote_client
 from protocols.errors import BusUnavailableError, ConfigError
-
-# Every remote bus of this process frames through the buffered, XOR-masked methods.
-remote_client.install()
 
 DEFAULT_INTERFACE = "socketcan"
 DEFAULT_CHANNEL = "vcan0"

@@ -120,7 +120,7 @@ def _until_both_hear(tx: can.BusABC, *rx: can.BusABC) -> None:
     """Send a 0x201 sync frame until every ``rx`` has one, then drain them (bounded).
 
     python-can-remote's own server may drop the first frames a just-connected client should
-    get (4 of 40 fresh trios of clients lost one here, with or without protocols.remote_client);
+    get (4 of 40 fresh trios of clients lost one here);
     the relay lost none of 40, but both servers get the same tests.
     """
     heard = [False] * len(rx)
