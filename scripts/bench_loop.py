@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="server of the loopback bridge (default relay; can-remote: python-can-remote's own)")
     p.add_argument("--monitor", action="store_true",
                    help="also record every frame in a monitor client (latency from its bus stamps, frames/s seen)")
+    p.add_argument("--no-rt-throttle", action="store_true",
+                   help="root: turn the kernel's real-time throttling off for the run (sched_rt_runtime_us -1, "
+                        "as on a dedicated rig), restored afterwards")
     p.add_argument("--json", metavar="FILE", help="also write the figures here")
     p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
     add_debug_argument(p)
@@ -233,6 +236,27 @@ def reference_step_us(n: int = 2000) -> float:
     return float(np.median(times)) * 1e6
 
 
+_RT_RUNTIME = Path("/proc/sys/kernel/sched_rt_runtime_us")
+
+
+@contextlib.contextmanager
+def rt_throttle_off(wanted: bool):
+    """Within the block, no real-time throttling (when ``wanted``); the old value is restored."""
+    if not wanted:
+        yield
+        return
+    try:
+        old = _RT_RUNTIME.read_text().strip()
+        _RT_RUNTIME.write_text("-1")
+    except OSError as exc:
+        raise ConfigError(f"--no-rt-throttle: cannot write {_RT_RUNTIME} ({exc.strerror}); "
+                          f"allowed: as root on Linux") from None
+    try:
+        yield
+    finally:
+        _RT_RUNTIME.write_text(old)
+
+
 def _rt_throttle() -> str:
     """The kernel's real-time throttling, which stalls SCHED_FIFO tasks when they hog a CPU."""
     try:
@@ -293,6 +317,9 @@ def _body(args: argparse.Namespace) -> int:
           f"{reference_step_us():.0f} us median")
     results = []
     with contextlib.ExitStack() as stack:
+        stack.enter_context(rt_throttle_off(args.no_rt_throttle))
+        if args.no_rt_throttle:
+            print(f"bench_loop: for this run {_rt_throttle()} (restored at the end)")
         root = Path(args.workdir) if args.workdir else Path(stack.enter_context(tempfile.TemporaryDirectory()))
         for bus in fk.bench_buses(args.bus):
             with fk.bench_bus(bus, 0 if args.no_realtime_setup else BRIDGE_FIFO_PRIORITY) as (choice, bridge):
