@@ -260,8 +260,8 @@ def rt_throttle_off(wanted: bool):
 def _rt_throttle() -> str:
     """The kernel's real-time throttling, which stalls SCHED_FIFO tasks when they hog a CPU."""
     try:
-        runtime = int(Path("/proc/sys/kernel/sched_rt_runtime_us").read_text())
-        period = int(Path("/proc/sys/kernel/sched_rt_period_us").read_text())
+        runtime = int(_RT_RUNTIME.read_text())
+        period = int(_RT_RUNTIME.with_name("sched_rt_period_us").read_text())
     except (OSError, ValueError):
         return "real-time throttling unknown"
     if runtime < 0:

@@ -13,7 +13,7 @@ import pytest
 from bench.hil_offline import run_offline_hil
 from bench.launch import BusChoice, Hil
 from firmware_sim.physics.roads import RoadSpec, generate_road
-from protocols.can_codec import signal_resolutions
+from protocols.can_codec import Codec, signal_resolutions
 from tests.buses import bus_spec, remote_bridge  # noqa: F401  (fixtures)
 
 pytestmark = pytest.mark.slow
@@ -70,18 +70,27 @@ def test_offline_hil_keeps_the_firmwares_info_lines_to_itself(capsys):
             pass
 
 
+def _until_commands(hil: Hil, n: int, timeout_s: float = 120.0) -> None:
+    """Read the monitor until ``n`` ControllerCommands went by (an event, not a sleep; bounded)."""
+    command_id = Codec().frame_id("ControllerCommand")
+    seen = 0
+    deadline = time.monotonic() + timeout_s
+    while seen < n:
+        assert time.monotonic() < deadline, f"only {seen} of {n} commands in {timeout_s:g} s"
+        hil.check_children()
+        msg = hil.monitor.recv(timeout=0.05)
+        seen += msg is not None and msg.arbitration_id == command_id
+
+
 def test_realtime_traces_record_latency_at_the_ecu_and_the_phase_lock(remote_bridge, tmp_path):  # noqa: F811
     # Function of the benchmark's instruments (the figures are scripts/bench_loop.py's).
     fw_args = ["--clock", "realtime", "--latency-npz", "lat.npz"]
     ct_args = ["--clock", "realtime", "--rate-hz", "500", "--timing-npz", "timing.npz"]
     with Hil(tmp_path, bus=BusChoice("remote", remote_bridge.url), firmware_args=fw_args,
              controller_args=ct_args) as hil:
+        _until_commands(hil, 500)
         hil.close_monitor()
         assert hil.monitor is None
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline:
-            hil.check_children()
-            time.sleep(0.05)  # the HIL runs in its children; this only waits for them
         codes = hil.stop()
     assert codes == {"controller": 0, "firmware": 0}
     lat = np.load(tmp_path / "lat.npz")
@@ -101,10 +110,7 @@ def test_phase_lock_off_leaves_the_deadlines_alone(remote_bridge, tmp_path):  # 
     ct_args = ["--clock", "realtime", "--set", "phase_lock=false", "--timing-npz", "timing.npz"]
     with Hil(tmp_path, bus=BusChoice("remote", remote_bridge.url), firmware_args=["--clock", "realtime"],
              controller_args=ct_args) as hil:
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            hil.check_children()
-            time.sleep(0.05)
+        _until_commands(hil, 250)
         assert hil.stop() == {"controller": 0, "firmware": 0}
     trace = np.load(tmp_path / "timing.npz")
     assert trace["fresh"].any() and not np.isfinite(trace["phase_error_s"]).any()

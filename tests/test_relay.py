@@ -7,8 +7,10 @@ relay writes itself are checked against python-can-remote's and python-can's own
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
+from collections.abc import Iterator
 
 import can
 import pytest
@@ -74,51 +76,44 @@ def test_plain_http_gets_a_404_naming_what_the_bridge_serves(relay):
     assert reply.startswith(b"HTTP/1.1 404") and b"CAN over WebSocket only" in reply
 
 
-def _client(bridge: RemoteBridge, protocols: list[str]) -> WebSocket:
+@contextlib.contextmanager
+def _client(bridge: RemoteBridge, protocols: list[str]) -> Iterator[WebSocket]:
+    """A raw python-can-remote WebSocket client that has joined the bus; closed afterwards."""
     ws = WebSocket(bridge.url, protocols)
-    ws.socket.settimeout(5.0)
-    ws.send(json.dumps({"type": "bus_request", "payload": {"config": {}}}))
-    assert json.loads(ws.read())["type"] == "bus_response"
-    return ws
+    try:
+        ws.socket.settimeout(5.0)
+        ws.send(json.dumps({"type": "bus_request", "payload": {"config": {}}}))
+        assert json.loads(ws.read())["type"] == "bus_response"
+        yield ws
+    finally:
+        ws.close()
+        ws.socket.close()
 
 
 def test_a_json_protocol_client_gets_frames_as_json_events(relay):
-    ws = _client(relay, ["can.json.v1"])
-    try:
+    with _client(relay, ["can.json.v1"]) as ws:
         assert ws.protocol == "can.json.v1"
         with relay.open() as tx:
             tx.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
             event = json.loads(ws.read())
-        assert event["type"] == "message"
-        payload = event["payload"]
-        assert payload["arbitration_id"] == 0x123 and payload["data"] == [1, 2] and not payload["is_extended_id"]
-    finally:
-        ws.close()
-        ws.socket.close()
+    assert event["type"] == "message"
+    payload = event["payload"]
+    assert payload["arbitration_id"] == 0x123 and payload["data"] == [1, 2] and not payload["is_extended_id"]
 
 
 def test_a_json_frame_from_a_client_reaches_binary_clients(relay):
-    ws = _client(relay, ["can.json.v1"])
-    try:
-        with relay.open() as rx:
-            ws.send(json.dumps({"type": "message", "payload": {
-                "arbitration_id": 0x77, "data": [9], "dlc": 1, "is_extended_id": False}}))
-            got = rx.recv(5.0)
-        assert got is not None and got.arbitration_id == 0x77 and bytes(got.data) == b"\x09"
-    finally:
-        ws.close()
-        ws.socket.close()
+    with _client(relay, ["can.json.v1"]) as ws, relay.open() as rx:
+        ws.send(json.dumps({"type": "message", "payload": {
+            "arbitration_id": 0x77, "data": [9], "dlc": 1, "is_extended_id": False}}))
+        got = rx.recv(5.0)
+    assert got is not None and got.arbitration_id == 0x77 and bytes(got.data) == b"\x09"
 
 
 def test_periodic_tasks_and_unknown_events_are_refused_with_a_reason(relay):
-    ws = _client(relay, ["can.binary+json.v1"])
-    try:
+    with _client(relay, ["can.binary+json.v1"]) as ws:
         ws.send(json.dumps({"type": "periodic_start", "payload": {}}))
         assert "periodic tasks are not run by this bridge" in json.loads(ws.read())["payload"]
         ws.send(json.dumps({"type": "launch_missiles"}))
         assert "unknown event type 'launch_missiles'" in json.loads(ws.read())["payload"]
         ws.send("not json")
         assert "expected a JSON object" in json.loads(ws.read())["payload"]
-    finally:
-        ws.close()
-        ws.socket.close()
