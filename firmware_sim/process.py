@@ -194,10 +194,13 @@ class FirmwareLink:
 
     def send_sensors(self, plant_step: int, *, request: bool = False) -> None:
         """Send the SensorFrame of ``plant_step``; ``request``: lockstep, a command is owed."""
-        self.bus.send(self.codec.encode("SensorFrame", self.sim.sensor_signals(plant_step), saturate=True))
-        self.sensors_sent += 1
+        msg = self.codec.encode("SensorFrame", self.sim.sensor_signals(plant_step), saturate=True)
         if self.realtime:  # lockstep times the pending request instead (a clock read saved)
+            # Stamped before the send: stamped after, a firmware preempted between the two
+            # could stamp its sample later than the controller's answer reached the bus.
             self.sent_s[plant_step & 0xFFFF] = time.monotonic()
+        self.bus.send(msg)
+        self.sensors_sent += 1
         if request and self.load_box_duty is None:
             self.sim.ecu.request_sent()
 
