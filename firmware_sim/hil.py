@@ -13,6 +13,7 @@ rotor inertia stays in the plant as the inerter mr.
 from __future__ import annotations
 
 import dataclasses
+import operator
 from collections.abc import Mapping
 
 import numpy as np
@@ -142,6 +143,15 @@ class FirmwareSim:
         self.plant.reset(self.zr[0])
         self.log = StepLog() if self._keep_log else None
         self._upper, self._lower = self.plant.net.absorber
+        nodes = self.plant.net.nodes
+        # Velocity rows of the absorber's ends (a clamped end, the rig frame, reads zero).
+        self._sel = np.zeros(2 * len(nodes))
+        for node, sign in ((self._upper, 1.0), (self._lower, -1.0)):
+            if node in nodes:
+                self._sel[len(nodes) + nodes.index(node)] = sign
+        #: Blocks :meth:`advance` stepped as one :class:`FeedbackBlock`, and those a contact
+        #: change inside sent back to stepping one by one.
+        self.blocks_fused = self.blocks_stepped = 0
         self._out_names = self.plant.outputs
         self.last_current_a = 0.0
         self.last_dc_voltage_v = 0.0
@@ -160,13 +170,8 @@ class FirmwareSim:
     def advance(self, n_steps: int) -> None:
         """Advance the plant and actuator ``n_steps`` steps (the road wraps if ``repeat``)."""
         plant, act, dt = self.plant, self.actuator, self.dt_s
-        n = len(plant.net.nodes)
-        # Velocity rows of the absorber's ends (a clamped end, the rig frame, reads zero).
-        sel = np.zeros(2 * n)
-        for node, sign in ((self._upper, 1.0), (self._lower, -1.0)):
-            if node in plant.net.nodes:
-                sel[n + plant.net.nodes.index(node)] = sign
-        if self.log is None and self._hot_loop(n_steps, sel):
+        sel = self._sel
+        if self.log is None and (self._block_loop(n_steps, sel) or self._hot_loop(n_steps, sel)):
             return
         for _ in range(n_steps):
             nxt = self._road_index + 1
@@ -196,6 +201,78 @@ class FirmwareSim:
                                  y["inertial_acc"], y["inertial_force"], out.force_n + y["inertial_force"],
                                  y.get("sbds_deformation", 0.0), v_rel, float(out.mode), out.duty,
                                  out.current_a, out.soc))
+
+    def _block_loop(self, n_steps: int, sel: np.ndarray) -> bool:
+        """:meth:`_hot_loop` as one :class:`~firmware_sim.physics.timedomain.FeedbackBlock`.
+
+        The plant part of ``n_steps`` steps is linear maps built once per regime; what is
+        left per step is the circuit's scalar algebra (the same as in :meth:`_hot_loop`)
+        and the forces' effect on the velocities still to come. False (nothing done)
+        where :meth:`_hot_loop` would decline, and when the contact regime changes
+        inside the block (then :meth:`_hot_loop` redoes it step by step, locating the
+        contact).
+        """
+        plant, act = self.plant, self.actuator
+        consts = act.hot_loop_constants()
+        start = self._road_index
+        end = start + n_steps
+        if consts is None or end >= len(self.zr):
+            return False
+        kem, drop, gain, kforce, c0, rm = consts
+        regime = plant.regime
+        block = plant.feedback_block(regime, n_steps, sel)
+        q = np.empty(block.out.shape[1])
+        ns = len(plant.x)
+        q[:ns] = plant.x
+        q[ns] = plant.zr
+        q[ns + 1:ns + 1 + n_steps] = self.zr[start + 1:end + 1]
+        fcols = block.force_columns
+        q[fcols] = 0.0
+        q[-1] = 1.0
+        v_free = (block.free_v @ q).tolist()
+        forces: list[float] = []
+        # Sums over the block for the circuit's energy ledger, with |drive| factored out
+        # (i = |drive| gain, link = |drive| (1 - Rm gain)): the terms of _hot_loop.
+        s_emf = s_fric = s_sq = s_abs = 0.0
+        drive = v = 0.0
+        for k in range(n_steps):
+            v = v_free[k] + sum(map(operator.mul, block.taps[k], forces))
+            e = kem * v
+            drive = e - 0.5 * (abs(e + drop) - abs(e - drop))
+            ad = abs(drive)
+            s_emf += abs(v) * ad
+            s_fric += v * v
+            s_sq += ad * ad
+            s_abs += ad
+            forces.append(kforce * drive + c0 * v)
+        q[fcols] = forces
+        out = block.out @ q
+        if plant.end_stops:
+            d = out[ns:].tolist()
+            stroke = plant.stroke_m
+            if regime == 0:
+                inside = -stroke <= min(d) and max(d) <= stroke
+            else:
+                inside = min(d) > stroke if regime > 0 else max(d) < -stroke
+            if not inside:
+                self.blocks_stepped += 1
+                return False
+        i = abs(drive) * gain
+        link = abs(drive) - rm * i
+        act.book_hot_loop(emf_vas=kem * gain * s_emf, friction_w=c0 * s_fric, copper_w=rm * gain * gain * s_sq,
+                          diodes_w=drop * gain * s_abs, load_w=(1.0 - rm * gain) * gain * s_sq, dt_s=self.dt_s,
+                          current_a=i, link_v=link)
+        zr_now = float(q[ns + n_steps])
+        plant.x, plant.zr = out[:ns].copy(), zr_now
+        plant.vr = (zr_now - float(q[ns + n_steps - 1])) / self.dt_s
+        plant.force_n = forces[-1]
+        plant.cs = 0.0
+        plant.steps += n_steps
+        self._road_index = end
+        self.step_index += n_steps
+        self.last_current_a, self.last_dc_voltage_v = i, link
+        self.blocks_fused += 1
+        return True
 
     def _hot_loop(self, n_steps: int, sel: np.ndarray) -> bool:
         """:meth:`advance` without a log, fused: the same arithmetic as ``Actuator.step`` +

@@ -173,6 +173,9 @@ def test_fused_hot_loop_equals_the_step_by_step_path(mode, duty):
         for _ in range(1_000):
             sim.advance(10)
     assert fast.step_index == slow.step_index == 10_000
+    # Both fused paths ran: whole blocks as linear maps, and blocks with a contact change
+    # inside stepped one by one.
+    assert fast.blocks_fused > 100 and fast.blocks_stepped > 10
     assert slow.log is not None
     deformation = slow.log.arrays()["sbds_deformation"]
     assert np.max(np.abs(deformation)) > slow.plant.stroke_m  # the end stops did engage

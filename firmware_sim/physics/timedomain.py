@@ -258,6 +258,7 @@ class Plant:
         self.outputs = tuple(net.outputs)
         self.cs_nominal = net.element_value("cs")
         self._cache: dict[tuple[int, float], DiscreteSystem] = {}
+        self._blocks: dict[tuple[int, int, bytes], FeedbackBlock] = {}
         n = len(net.nodes)
         self._n = n
         if net.sbds is not None:
@@ -293,6 +294,17 @@ class Plant:
                 self._cache.clear()
             self._cache[key] = sys
         return sys
+
+    def feedback_block(self, regime: int, n: int, sel: np.ndarray) -> FeedbackBlock:
+        """:func:`feedback_block` of ``n`` steps in ``regime`` with no damper of its own (cached)."""
+        key = (regime, n, sel.tobytes())
+        block = self._blocks.get(key)
+        if block is None:
+            if len(self._blocks) > 64:  # bounded: a few regimes x block lengths in practice
+                self._blocks.clear()
+            block = self._blocks[key] = feedback_block(self.system(regime, 0.0), n, self.dt_s, sel,
+                                                       self._d_row if self.end_stops else None)
+        return block
 
     def contact(self, x: np.ndarray, current: int = 0) -> int:
         """Contact regime for state ``x``: 1 past +Mh, -1 past -Mh, else 0."""
@@ -412,6 +424,72 @@ class Plant:
         """Displacement (0) or velocity (1) of a node at the present state."""
         i = self.net.nodes.index(name)
         return float(self.x[i + derivative * self._n])
+
+
+@dataclasses.dataclass(frozen=True)
+class FeedbackBlock:
+    """``n`` steps of one regime as linear maps, for a force fed back from one velocity.
+
+    Step ``k`` is ``x[k+1] = Phi x[k] + G u[k] + G1 (z[k+1] - z[k])`` with ``u[k] =
+    [z[k], (z[k+1] - z[k]) / dt, f[k], 1]``: linear in the stacked vector ``q = [x[0],
+    z[0..n], f[0..n-1], 1]``. The force ``f[k]`` may be any function of the velocity
+    ``v[k] = sel . x[k]``, because ``v[k]`` depends only on the forces before it:
+    ``v[k] = free_v[k] . q + sum_j taps[k][j] f[j]`` over ``j < k`` (``free_v`` has zero
+    force columns). Once the forces are known, ``out @ q`` gives ``x[n]`` (the first
+    rows) and the SBDS deformation after every step (the last ``n`` rows, zero without an
+    SBDS).
+    """
+
+    n: int
+    free_v: np.ndarray
+    taps: tuple[tuple[float, ...], ...]
+    out: np.ndarray
+
+    @property
+    def force_columns(self) -> slice:
+        """Where ``f[0..n-1]`` sit in ``q``."""
+        start = self.out.shape[1] - 1 - self.n
+        return slice(start, start + self.n)
+
+
+def feedback_block(sys: DiscreteSystem, n: int, dt_s: float, sel: np.ndarray,
+                   d_row: np.ndarray | None) -> FeedbackBlock:
+    """The :class:`FeedbackBlock` of ``n`` steps of ``sys`` (state powers built once).
+
+    Parameters
+    ----------
+    sys : DiscreteSystem
+        One regime at one damping.
+    n : int
+        Steps per block (>= 1).
+    dt_s : float
+        The step the system was discretised with [s].
+    sel : ndarray
+        Row giving the fed-back velocity from the state.
+    d_row : ndarray or None
+        Row giving the SBDS deformation from the state (None: no SBDS).
+    """
+    ns = sys.Phi.shape[0]
+    zc, fc = ns, ns + n + 1  # column offsets of z[0..n] and f[0..n-1] in q
+    width = fc + n + 1
+    e1 = sys.G[:, 1] / dt_s + sys.G1  # on z[k+1]: the ramp and the road velocity
+    e0 = sys.G[:, 0] - e1  # on z[k]
+    lin = np.zeros((ns, width))
+    lin[:, :ns] = np.eye(ns)
+    v_rows, d_rows = [], []
+    for k in range(n):
+        v_rows.append(sel @ lin)
+        lin = sys.Phi @ lin
+        lin[:, zc + k] += e0
+        lin[:, zc + k + 1] += e1
+        lin[:, fc + k] += sys.G[:, 2]
+        lin[:, -1] += sys.G[:, 3]
+        d_rows.append(d_row @ lin if d_row is not None else np.zeros(width))
+    v = np.array(v_rows)
+    taps = tuple(tuple(float(t) for t in v[k, fc:fc + k]) for k in range(n))  # strictly lower triangle
+    free = v.copy()
+    free[:, fc:fc + n] = 0.0
+    return FeedbackBlock(n, free, taps, np.vstack([lin, np.array(d_rows)]))
 
 
 def _propagate_block(sys: DiscreteSystem, x0: np.ndarray, u: np.ndarray, dz: np.ndarray) -> np.ndarray:
