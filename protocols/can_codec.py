@@ -241,6 +241,72 @@ def _signal_limits(message: Message) -> list[tuple[str, float, float, float, flo
     return out
 
 
+class BitLayout:
+    """One message's signals packed with integer bit operations, for the hot paths.
+
+    cantools stays the DBC's parser and each signal's scaling (its ``conversion``): only
+    the bit placement is done here, as one 64-bit little-endian integer, instead of
+    through cantools' general per-call machinery (a third of a frame's encode or decode
+    cost, in every frame of the 1 kHz loop). It covers what this DBC uses, little-endian
+    integer signals without multiplexing; :meth:`supports` says whether a message fits,
+    and the codec falls back on cantools for one that does not. Tests check that it is
+    bit-exact with cantools' encode and decode.
+
+    Parameters
+    ----------
+    message : cantools Message
+        A message :meth:`supports` accepts.
+    """
+
+    def __init__(self, message: Message) -> None:
+        if not self.supports(message):
+            raise ValueError(f"{message.name}: not little-endian integer signals without multiplexing")
+        self.length = int(message.length)
+        #: Per signal: name, start bit, mask, sign bit (0: unsigned), raw range, scaling.
+        self.fields = []
+        for sig in message.signals:
+            sign = 1 << (sig.length - 1) if sig.is_signed else 0
+            lo = -sign if sig.is_signed else 0
+            hi = (sign - 1) if sig.is_signed else (1 << sig.length) - 1
+            self.fields.append((sig.name, int(sig.start), (1 << sig.length) - 1, sign, lo, hi,
+                                sig.conversion.numeric_scaled_to_raw, sig.conversion.raw_to_scaled))
+
+    @staticmethod
+    def supports(message: Message) -> bool:
+        """True when every signal is little-endian, integer, and not multiplexed (<= 8 bytes)."""
+        return (message.length <= 8 and not message.is_multiplexed()
+                and all(s.byte_order == "little_endian" and not s.is_float and not s.multiplexer_ids
+                        for s in message.signals))
+
+    def pack(self, values: Mapping[str, Any]) -> bytearray:
+        """Scaled values (every signal, DBC units) -> payload; cantools' rounding.
+
+        Raises
+        ------
+        FrameError
+            A raw value does not fit its signal's bits.
+        """
+        word = 0
+        for name, start, mask, _sign, lo, hi, to_raw, _ in self.fields:
+            raw = to_raw(values[name])
+            if raw < lo or raw > hi:
+                raise FrameError(f"{name}: raw value {raw} does not fit; allowed: [{lo}, {hi}]")
+            word |= (raw & mask) << start
+        return bytearray(word.to_bytes(self.length, "little"))
+
+    def unpack(self, data: bytes | bytearray) -> dict[str, Any]:
+        """Payload -> scaled values of every signal, as cantools' ``decode(scaling=True,
+        decode_choices=False)``."""
+        word = int.from_bytes(data, "little")
+        out = {}
+        for name, start, mask, sign, _lo, _hi, _, to_scaled in self.fields:
+            raw = (word >> start) & mask
+            if raw & sign:
+                raw -= sign << 1
+            out[name] = to_scaled(raw, False)
+        return out
+
+
 class Codec:
     """Encode and decode every DBC message with E2E protection; drop bad frames.
 
@@ -276,6 +342,10 @@ class Codec:
         self._data_ids = {m.name: self._read_data_id(m) for m in self.db.messages}
         self._app_signals = {m.name: tuple(s.name for s in m.signals if s.name not in HEADER_SIGNALS)
                              for m in self.db.messages}
+        self._app_set = {name: frozenset(sigs) for name, sigs in self._app_signals.items()}
+        self._app_defs = {m.name: tuple(s for s in m.signals if s.name not in HEADER_SIGNALS)
+                          for m in self.db.messages}
+        self._layouts = {m.name: BitLayout(m) for m in self.db.messages if BitLayout.supports(m)}
         wanted = set(self._by_name) if receives is None else set(receives)
         unknown = wanted - set(self._by_name)
         if unknown:
@@ -381,22 +451,24 @@ class Codec:
             Unknown message, missing or unknown signal, non-finite or out-of-range value.
         """
         message = self.message(name)
-        wanted = self._app_signals[name]
-        extra = set(signals) - set(wanted)
-        if extra:
-            raise FrameError(f"{name}: unknown signal {sorted(extra)[0]!r}; allowed: {', '.join(wanted)}")
-        missing = [s for s in wanted if s not in signals]
-        if missing:
+        if signals.keys() != self._app_set[name]:
+            wanted = self._app_signals[name]
+            extra = set(signals) - set(wanted)
+            if extra:
+                raise FrameError(f"{name}: unknown signal {sorted(extra)[0]!r}; allowed: {', '.join(wanted)}")
+            missing = [s for s in wanted if s not in signals]
             raise FrameError(f"{name}: missing signal(s) {', '.join(missing)}")
         values: dict[str, Any] = {"E2E_CRC": 0, "AliveCounter": 0}
-        for sig in message.signals:
-            if sig.name in HEADER_SIGNALS:
-                continue
-            values[sig.name] = self._checked(name, sig, signals[sig.name], saturate)
+        checked = self._checked
+        for sig in self._app_defs[name]:
+            values[sig.name] = checked(name, sig, signals[sig.name], saturate)
+        layout = self._layouts.get(name)
         try:
             # _checked() above already held every value to its DBC range; cantools'
             # own strict re-check costs a third of the encode on the plant's hot path.
-            data = bytearray(message.encode(values, strict=False))
+            data = layout.pack(values) if layout is not None else bytearray(message.encode(values, strict=False))
+        except FrameError:
+            raise
         except Exception as exc:  # cantools EncodeError and friends: a contract bug
             raise FrameError(f"{name}: cannot encode: {exc}") from exc
         self.sender(name).protect(data)
@@ -473,8 +545,10 @@ class Codec:
         return DecodedFrame(name, signals, result.status, result.state)
 
     def _decode_signals(self, message: Message, data: bytes) -> dict[str, Any] | None:
+        layout = self._layouts.get(message.name)
         try:
-            raw = message.decode(data, decode_choices=False, scaling=True)
+            raw = layout.unpack(data) if layout is not None else message.decode(data, decode_choices=False,
+                                                                                scaling=True)
         except Exception:  # a DBC/cantools mismatch must not escape the receive path
             return None
         out: dict[str, Any] = {}
