@@ -126,8 +126,11 @@ class ControllerConfig:
     stats_window: int = bounded(10_000, lo=1, hi=10_000_000, doc="ticks kept for period error statistics")
     phase_lock: bool = bounded(True, doc="realtime: slew the deadlines to come phase_lead_s after the "
                                          "SensorFrame arrivals (when the period is a multiple of its cycle time)")
-    phase_lead_s: float = bounded(3e-4, lo=0.0, hi=0.5e-3, unit="s",
+    phase_lead_s: float = bounded(1e-4, lo=0.0, hi=0.5e-3, unit="s",
                                   doc="wanted time from a SensorFrame's bus stamp to the next deadline")
+    sample_wait_s: float = bounded(3e-4, lo=0.0, hi=0.5e-3, unit="s",
+                                   doc="phase lock: how long past its deadline a tick waits for a late "
+                                       "SensorFrame, at most half a period (0: act on the previous one)")
 
     def __post_init__(self) -> None:
         nyquist_hz = 0.5 * self.rate_hz

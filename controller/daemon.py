@@ -234,7 +234,8 @@ class TimingTrace:
     Columns: ``period_error_s`` (release minus the first due deadline, as the heartbeat's
     statistics), ``missed`` (periods skipped), ``overrun`` (flag), ``compute_s`` (release
     to command sent), ``fresh`` (a new sample was used), ``phase_error_s`` (phase lock's
-    error this tick, NaN without one).
+    error this tick, NaN without one), ``waited_s`` (time spent waiting for a late sample,
+    ``sample_wait_s``; 0 when it did not wait).
     """
 
     def __init__(self) -> None:
@@ -244,15 +245,17 @@ class TimingTrace:
         self.compute = array.array("d")
         self.fresh = array.array("b")
         self.phase = array.array("d")
+        self.waited = array.array("d")
 
     def add(self, tick: Tick, sent_s: float, period_s: float, *, fresh: bool = False,
-            phase_error_s: float = math.nan) -> None:
+            phase_error_s: float = math.nan, waited_s: float = 0.0) -> None:
         self.error.append(tick.late_s + tick.missed * period_s)
         self.missed.append(tick.missed)
         self.overrun.append(tick.overrun)
         self.compute.append(sent_s - tick.now)
         self.fresh.append(fresh)
         self.phase.append(phase_error_s)
+        self.waited.append(waited_s)
 
     def save(self, path: str | Path) -> None:
         np.savez(path, period_error_s=np.frombuffer(self.error, dtype=float),
@@ -260,7 +263,16 @@ class TimingTrace:
                  overrun=np.frombuffer(self.overrun, dtype=np.int8).astype(bool),
                  compute_s=np.frombuffer(self.compute, dtype=float),
                  fresh=np.frombuffer(self.fresh, dtype=np.int8).astype(bool),
-                 phase_error_s=np.frombuffer(self.phase, dtype=float))
+                 phase_error_s=np.frombuffer(self.phase, dtype=float),
+                 waited_s=np.frombuffer(self.waited, dtype=float))
+
+
+def _sample_late(link: ControllerLink, expected_s: float, frame_period_s: float) -> bool:
+    """True when the SensorFrame due at ``expected_s`` has not come in a VALID stream (the
+    newest arrival is nearer the frame before it); False when arrivals are not on this
+    machine's clock (nothing to judge lateness by)."""
+    return (link.codec.state("SensorFrame") is E2EState.VALID
+            and link.sample_arrival_s < expected_s - 0.5 * frame_period_s)
 
 
 def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: Stop,
@@ -269,19 +281,31 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
 
     With ``config.phase_lock`` (and a loop period that is a whole multiple of the
     SensorFrame cycle time in the DBC) the deadlines are slewed to come
-    ``config.phase_lead_s`` after the sensor frames' arrivals (:class:`PhaseLock`).
+    ``config.phase_lead_s`` after the sensor frames' arrivals (:class:`PhaseLock`); a
+    tick whose frame is late then waits for it up to ``config.sample_wait_s`` (at most
+    half a period) past its deadline.
     """
     sched = LoopScheduler(config.period_s, overrun_limit=config.overrun_limit,
                           overrun_recovery_ticks=config.overrun_recovery_periods, stats_window=config.stats_window)
     frame_period = link.codec.cycle_time_s("SensorFrame")
     lock = (PhaseLock(frame_period, config.phase_lead_s)
             if config.phase_lock and frame_period > 0 and PhaseLock.applies(config.period_s, frame_period) else None)
+    # Never more than half a period: the rest is the step's (an overrun otherwise).
+    wait_s = min(config.sample_wait_s, 0.5 * config.period_s) if lock is not None else 0.0
+    lead_s = lock.lead_s if lock is not None else 0.0
     sched.start()
     start = link.clock()
     next_hb = start
     while not stop.requested and link.clock() - start < run_s:
         tick = sched.wait_next()
         link.drain(0.0)
+        waited = 0.0
+        if wait_s > 0 and _sample_late(link, tick.deadline - lead_s, frame_period):
+            # This tick's frame is late: wait for it, a bounded time, rather than answer
+            # the previous one (a period of extra latency for that frame).
+            began = link.clock()
+            link.drain(tick.deadline + wait_s - began, until_sample=True)
+            waited = link.clock() - began
         inputs = link.inputs(tick.now, overrun=sched.overrun_tripped)
         cmd = core.step(inputs, tick.now)
         link.send_command(cmd)
@@ -289,7 +313,8 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
             sched.shift(lock.correction(link.sample_arrival_s, tick.deadline))
         if trace is not None:
             trace.add(tick, link.clock(), config.period_s, fresh=inputs.sensor_new,
-                      phase_error_s=lock.error_s if lock is not None and inputs.sensor_new else math.nan)
+                      phase_error_s=lock.error_s if lock is not None and inputs.sensor_new else math.nan,
+                      waited_s=waited)
         if tick.now >= next_hb:
             link.send_heartbeat(core, sched)
             link.sync_clocks()

@@ -268,9 +268,9 @@ def run_realtime(link: FirmwareLink, run_s: float, stop: Stop, station: RigStati
     k = 0
     while not stop.requested and _more(sim, run_s, station):
         link.send_sensors(k)
-        if k % status_every == 0:
-            link.send_status()
         link.drain(0.0)
+        if k % status_every == 0:
+            link.send_status()  # after the drain: the mode of the latest command
         if station is None:
             sim.advance(steps)
         else:
@@ -279,9 +279,11 @@ def run_realtime(link: FirmwareLink, run_s: float, stop: Stop, station: RigStati
         deadline = start + k * SENSOR_PERIOD_S
         now = time.monotonic()
         if now < deadline:
-            link.drain(deadline - now)
-            while time.monotonic() < deadline:
-                link.drain(deadline - time.monotonic())
+            # One wake-up per period: a command that comes meanwhile waits in the socket
+            # and is read right after the deadline's SensorFrame, before the advance that
+            # is the first to use it. Waking for each command too doubled the wake-ups,
+            # and on a VM every wake-up from idle starts on cold caches.
+            time.sleep(deadline - now)
         else:
             # Missed periods are skipped, not caught up: the plant keeps real time.
             k = max(k, int((now - start) / SENSOR_PERIOD_S))

@@ -107,3 +107,78 @@ def test_link_takes_a_sensor_frames_bus_stamp_as_arrival_only_when_on_this_wall_
         link._handle(replayed)
         assert link.sample is not None and link.sample.plant_step == 6
         assert math.isnan(link.sample_arrival_s)
+
+
+class _LateFrameBus:
+    """A bus stub for run_realtime: after ``on_time`` SensorFrames delivered at once, each
+    tick's frame is late, delivered only to a receive that waits (timeout > 0)."""
+
+    def __init__(self, on_time: int, ticks: int, stop) -> None:
+        from protocols.can_codec import Codec
+
+        self.tx = Codec()
+        self.rx = Codec(receives=("ControllerCommand",))
+        self.signals = {name: 0 for name in self.tx.signal_names("SensorFrame")}
+        self.on_time, self.ticks, self.stop = on_time, ticks, stop
+        self.step = 0
+        self.ready = self._frame()
+        self.late = None
+        self.waits = 0
+        self.answered: list[int] = []
+
+    def _frame(self):
+        msg = self.tx.encode("SensorFrame", {**self.signals, "PlantStep": self.step}, saturate=True)
+        self.step += 1
+        return msg
+
+    def recv(self, timeout=None):
+        import time
+
+        msg = None
+        if self.ready is not None:
+            msg, self.ready = self.ready, None
+        elif timeout and self.late is not None:
+            self.waits += 1
+            msg, self.late = self.late, None
+        if msg is not None:
+            msg.timestamp = time.time()  # it arrives now
+        return msg
+
+    def send(self, msg):
+        frame = self.rx.decode(msg)
+        if frame is None or frame.name != "ControllerCommand":
+            return
+        self.answered.append(int(frame.signals["PlantStep"]))
+        if len(self.answered) >= self.ticks:
+            self.stop.requested = True
+        elif self.step < self.on_time:
+            self.ready = self._frame()
+        else:
+            self.late = self._frame()
+
+
+@pytest.mark.parametrize("wait_s", [3e-4, 0.0])
+def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s):
+    from controller.config import load_config
+    from controller.core import ControlCore
+    from controller.daemon import ControllerLink, Stop, TimingTrace, run_realtime
+
+    config = load_config(None, environ={}, flags={"rate_hz": 1000.0, "phase_lead_s": 1e-4,
+                                                  "sample_wait_s": wait_s})
+    stop = Stop()
+    bus = _LateFrameBus(on_time=20, ticks=60, stop=stop)
+    link = ControllerLink(bus)
+    link.start()
+    trace = TimingTrace()
+    run_realtime(ControlCore.from_config(config), link, config, stop, run_s=30.0, trace=trace)
+    fresh = list(trace.fresh)
+    assert len(bus.answered) == 60 and all(fresh[5:20])  # VALID after the first few (E2E INIT)
+    if wait_s:
+        # Every late frame was waited for and answered in its own tick: fresh, and the
+        # command carries its PlantStep (not the one before).
+        assert bus.waits == 40 and all(fresh[20:]) and bus.answered[20:] == list(range(20, 60))
+        assert all(w > 0 for w in list(trace.waited)[20:]) and not any(list(trace.waited)[:20])
+    else:
+        # Never waited: the late frames stay unread, the ticks act on the last sample.
+        assert bus.waits == 0 and not any(fresh[21:]) and set(bus.answered[20:]) == {19}
+        assert not any(trace.waited)
