@@ -41,6 +41,10 @@ ACCELEROMETER = Channel(noise_rms=0.02, full_scale=200.0)
 TRAVEL = Channel(noise_rms=20e-6, full_scale=0.5)
 
 
+#: Noise samples drawn per generator call.
+NOISE_BLOCK = 4096
+
+
 @dataclasses.dataclass
 class Reading:
     """One sample of the sensors: values, clip flags and the plant step it was taken at."""
@@ -74,10 +78,22 @@ class Sensors:
         self.acc = accelerometer
         self.travel = travel
         self._rng = np.random.default_rng(seed)
+        self._z: list[float] = []
+        self._next = 0
+
+    def _standard_normal(self) -> float:
+        # Drawn in blocks (one generator call per 4096 samples, not per sample): the
+        # same sequence as scalar draws, since normal(0, s) is s times the next one.
+        if self._next >= len(self._z):
+            self._z = self._rng.standard_normal(NOISE_BLOCK).tolist()
+            self._next = 0
+        z = self._z[self._next]
+        self._next += 1
+        return z
 
     def _convert(self, value: float, ch: Channel) -> tuple[float, bool]:
         if self.noise and ch.noise_rms > 0:
-            value += float(self._rng.normal(0.0, ch.noise_rms))
+            value += ch.noise_rms * self._standard_normal()
         clipped = abs(value) >= ch.full_scale
         value = min(max(value, -ch.full_scale), ch.full_scale - ch.lsb)
         return round(value / ch.lsb) * ch.lsb, clipped
