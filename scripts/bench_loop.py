@@ -207,11 +207,13 @@ def _setup_lines(workdir: Path) -> dict[str, list[str]]:
     return out
 
 
-def reference_step_us(n: int = 2000) -> float:
-    """This machine's speed now: one in-process decode + control step + encode, hot [us, median].
+def reference_step_us(n: int = 2000, sleep_s: float = 0.0) -> float:
+    """This machine's speed now: one in-process decode + control step + encode [us, median].
 
-    The same work the controller does per tick, on a virtual bus with no waiting: a
-    figure to read the loop's compute times against (a busy host shows up here too).
+    The same work the controller does per tick, on a virtual bus: back to back (hot), or
+    each after sleeping ``sleep_s`` as a loop's tick does. A figure to read the loop's
+    compute times against (a busy host shows up here too); the ratio of the two is what
+    a wake-up from idle costs on this machine (on a VM it can double the work's time).
     """
     import can
 
@@ -228,6 +230,8 @@ def reference_step_us(n: int = 2000) -> float:
         link = ControllerLink(bus)
         link.start()
         for msg in frames:
+            if sleep_s:
+                time.sleep(sleep_s)
             t = time.perf_counter()
             link._handle(msg)
             now = time.monotonic()
@@ -314,7 +318,7 @@ def _body(args: argparse.Namespace) -> int:
     print(f"bench_loop: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start; "
           f"bridge server {args.bridge_server}; {_rt_throttle()}")
     print(f"bench_loop: reference (this machine now): decode + control step + encode in one process, hot, "
-          f"{reference_step_us():.0f} us median")
+          f"{reference_step_us():.0f} us median; after sleeping 1 ms each, {reference_step_us(1000, 1e-3):.0f} us")
     results = []
     with contextlib.ExitStack() as stack:
         stack.enter_context(rt_throttle_off(args.no_rt_throttle))
