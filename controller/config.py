@@ -130,7 +130,7 @@ class ControllerConfig:
                                   doc="wanted time from a SensorFrame's bus stamp to the next deadline")
     sample_wait_s: float = bounded(3e-4, lo=0.0, hi=0.5e-3, unit="s",
                                    doc="phase lock: how long past its deadline a tick waits for a late "
-                                       "SensorFrame, at most half a period (0: act on the previous one)")
+                                       "SensorFrame, at most half a period; off on one CPU (0: act on the previous one)")
 
     def __post_init__(self) -> None:
         nyquist_hz = 0.5 * self.rate_hz

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import array
 import math
+import os
 import signal
 import sys
 import time
@@ -292,6 +293,11 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
             if config.phase_lock and frame_period > 0 and PhaseLock.applies(config.period_s, frame_period) else None)
     # Never more than half a period: the rest is the step's (an overrun otherwise).
     wait_s = min(config.sample_wait_s, 0.5 * config.period_s) if lock is not None else 0.0
+    if wait_s > 0 and len(os.sched_getaffinity(0)) < 2:
+        # The frame waited for needs a CPU of its own to arrive meanwhile: on one CPU a
+        # wait only delays the firmware that sends it (user-mode Linux: 12 -> 36 % overruns).
+        wait_s = 0.0
+        log.info("sample_wait", detail="off: this process has one CPU")
     lead_s = lock.lead_s if lock is not None else 0.0
     sched.start()
     start = link.clock()
@@ -302,9 +308,13 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
         waited = 0.0
         if wait_s > 0 and _sample_late(link, tick.deadline - lead_s, frame_period):
             # This tick's frame is late: wait for it, a bounded time, rather than answer
-            # the previous one (a period of extra latency for that frame).
+            # the previous one (a period of extra latency for that frame). Polled, not
+            # slept: a kernel with coarse timers (user-mode Linux: a jiffy) would turn a
+            # 0.3 ms sleep into several ms, and a sleep's wake-up starts on cold caches.
             began = link.clock()
-            link.drain(tick.deadline + wait_s - began, until_sample=True)
+            end = tick.deadline + wait_s
+            while not link.drain(0.0, until_sample=True) and link.clock() < end:
+                pass
             waited = link.clock() - began
         inputs = link.inputs(tick.now, overrun=sched.overrun_tripped)
         cmd = core.step(inputs, tick.now)

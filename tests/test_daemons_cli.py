@@ -111,7 +111,9 @@ def test_link_takes_a_sensor_frames_bus_stamp_as_arrival_only_when_on_this_wall_
 
 class _LateFrameBus:
     """A bus stub for run_realtime: after ``on_time`` SensorFrames delivered at once, each
-    tick's frame is late, delivered only to a receive that waits (timeout > 0)."""
+    tick's frame is late: it comes at the third receive call after the tick's command
+    (the tick's first look finds nothing), and is gone, replaced by the next one, when the
+    tick ends without it."""
 
     def __init__(self, on_time: int, ticks: int, stop) -> None:
         from protocols.can_codec import Codec
@@ -123,6 +125,7 @@ class _LateFrameBus:
         self.step = 0
         self.ready = self._frame()
         self.late = None
+        self.polls = 0
         self.waits = 0
         self.answered: list[int] = []
 
@@ -137,9 +140,11 @@ class _LateFrameBus:
         msg = None
         if self.ready is not None:
             msg, self.ready = self.ready, None
-        elif timeout and self.late is not None:
-            self.waits += 1
-            msg, self.late = self.late, None
+        elif self.late is not None:
+            self.polls += 1
+            if self.polls >= 3:
+                self.waits += 1
+                msg, self.late = self.late, None
         if msg is not None:
             msg.timestamp = time.time()  # it arrives now
         return msg
@@ -154,17 +159,20 @@ class _LateFrameBus:
         elif self.step < self.on_time:
             self.ready = self._frame()
         else:
-            self.late = self._frame()
+            self.late, self.polls = self._frame(), 0
 
 
-@pytest.mark.parametrize("wait_s", [3e-4, 0.0])
-def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s):
+@pytest.mark.parametrize(("wait_s", "cpus"), [(3e-4, 2), (0.0, 2), (3e-4, 1)])
+def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s, cpus, monkeypatch):
+    import os
+
     from controller.config import load_config
     from controller.core import ControlCore
     from controller.daemon import ControllerLink, Stop, TimingTrace, run_realtime
 
     config = load_config(None, environ={}, flags={"rate_hz": 1000.0, "phase_lead_s": 1e-4,
                                                   "sample_wait_s": wait_s})
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cpus)))
     stop = Stop()
     bus = _LateFrameBus(on_time=20, ticks=60, stop=stop)
     link = ControllerLink(bus)
@@ -173,12 +181,13 @@ def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s):
     run_realtime(ControlCore.from_config(config), link, config, stop, run_s=30.0, trace=trace)
     fresh = list(trace.fresh)
     assert len(bus.answered) == 60 and all(fresh[5:20])  # VALID after the first few (E2E INIT)
-    if wait_s:
+    if wait_s and cpus > 1:
         # Every late frame was waited for and answered in its own tick: fresh, and the
         # command carries its PlantStep (not the one before).
         assert bus.waits == 40 and all(fresh[20:]) and bus.answered[20:] == list(range(20, 60))
         assert all(w > 0 for w in list(trace.waited)[20:]) and not any(list(trace.waited)[:20])
     else:
-        # Never waited: the late frames stay unread, the ticks act on the last sample.
+        # Never waited (not asked, or one CPU: the frame could not come meanwhile): the
+        # late frames stay unread, the ticks act on the last sample.
         assert bus.waits == 0 and not any(fresh[21:]) and set(bus.answered[20:]) == {19}
         assert not any(trace.waited)
