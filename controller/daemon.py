@@ -19,7 +19,7 @@ import signal
 import sys
 import time
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -268,6 +268,12 @@ class TimingTrace:
                  waited_s=np.frombuffer(self.waited, dtype=float))
 
 
+def _usable_cpus() -> int:
+    """CPUs this process may run on (its affinity where the OS tells it)."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
+
+
 def _sample_late(link: ControllerLink, expected_s: float, frame_period_s: float) -> bool:
     """True when the SensorFrame due at ``expected_s`` has not come in a VALID stream (the
     newest arrival is nearer the frame before it); False when arrivals are not on this
@@ -277,23 +283,24 @@ def _sample_late(link: ControllerLink, expected_s: float, frame_period_s: float)
 
 
 def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: Stop,
-                 run_s: float = math.inf, trace: TimingTrace | None = None) -> LoopScheduler:
+                 run_s: float = math.inf, trace: TimingTrace | None = None,
+                 sleep: Callable[[float], object] = time.sleep) -> LoopScheduler:
     """Fixed-rate loop on absolute deadlines: drain, step, send; heartbeat every 100 ms.
 
     With ``config.phase_lock`` (and a loop period that is a whole multiple of the
     SensorFrame cycle time in the DBC) the deadlines are slewed to come
     ``config.phase_lead_s`` after the sensor frames' arrivals (:class:`PhaseLock`); a
     tick whose frame is late then waits for it up to ``config.sample_wait_s`` (at most
-    half a period) past its deadline.
+    half a period) past its deadline. The loop runs on ``link.clock`` and ``sleep``.
     """
-    sched = LoopScheduler(config.period_s, overrun_limit=config.overrun_limit,
+    sched = LoopScheduler(config.period_s, link.clock, sleep, overrun_limit=config.overrun_limit,
                           overrun_recovery_ticks=config.overrun_recovery_periods, stats_window=config.stats_window)
     frame_period = link.codec.cycle_time_s("SensorFrame")
     lock = (PhaseLock(frame_period, config.phase_lead_s)
             if config.phase_lock and frame_period > 0 and PhaseLock.applies(config.period_s, frame_period) else None)
     # Never more than half a period: the rest is the step's (an overrun otherwise).
     wait_s = min(config.sample_wait_s, 0.5 * config.period_s) if lock is not None else 0.0
-    if wait_s > 0 and len(os.sched_getaffinity(0)) < 2:
+    if wait_s > 0 and _usable_cpus() < 2:
         # The frame waited for needs a CPU of its own to arrive meanwhile: on one CPU a
         # wait only delays the firmware that sends it (user-mode Linux: 12 -> 36 % overruns).
         wait_s = 0.0

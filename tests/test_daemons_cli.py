@@ -111,9 +111,11 @@ def test_link_takes_a_sensor_frames_bus_stamp_as_arrival_only_when_on_this_wall_
 
 class _LateFrameBus:
     """A bus stub for run_realtime: after ``on_time`` SensorFrames delivered at once, each
-    tick's frame is late: it comes at the third receive call after the tick's command
+    tick's frame is late: it comes at the second receive call after the tick's command
     (the tick's first look finds nothing), and is gone, replaced by the next one, when the
     tick ends without it."""
+
+    wall = staticmethod(lambda: 0.0)  # the bus stamps' clock, set by the test
 
     def __init__(self, on_time: int, ticks: int, stop) -> None:
         from protocols.can_codec import Codec
@@ -135,18 +137,16 @@ class _LateFrameBus:
         return msg
 
     def recv(self, timeout=None):
-        import time
-
         msg = None
         if self.ready is not None:
             msg, self.ready = self.ready, None
         elif self.late is not None:
             self.polls += 1
-            if self.polls >= 3:
+            if self.polls >= 2:
                 self.waits += 1
                 msg, self.late = self.late, None
         if msg is not None:
-            msg.timestamp = time.time()  # it arrives now
+            msg.timestamp = self.wall()  # it arrives now
         return msg
 
     def send(self, msg):
@@ -162,6 +162,20 @@ class _LateFrameBus:
             self.late, self.polls = self._frame(), 0
 
 
+class _FakeClock:
+    """Monotonic time that moves only by sleeps, and 1 us per read (a poll loop ends)."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        self.now += 1e-6
+        return self.now
+
+    def sleep(self, dt: float) -> None:
+        self.now += max(dt, 0.0)
+
+
 @pytest.mark.parametrize(("wait_s", "cpus"), [(3e-4, 2), (0.0, 2), (3e-4, 1)])
 def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s, cpus, monkeypatch):
     import os
@@ -173,12 +187,14 @@ def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s, cpus, mo
     config = load_config(None, environ={}, flags={"rate_hz": 1000.0, "phase_lead_s": 1e-4,
                                                   "sample_wait_s": wait_s})
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cpus)))
+    clock = _FakeClock()
     stop = Stop()
     bus = _LateFrameBus(on_time=20, ticks=60, stop=stop)
-    link = ControllerLink(bus)
+    link = ControllerLink(bus, clock=clock)
+    bus.wall = lambda: clock.now + link.epoch_offset_s
     link.start()
     trace = TimingTrace()
-    run_realtime(ControlCore.from_config(config), link, config, stop, run_s=30.0, trace=trace)
+    run_realtime(ControlCore.from_config(config), link, config, stop, run_s=30.0, trace=trace, sleep=clock.sleep)
     fresh = list(trace.fresh)
     assert len(bus.answered) == 60 and all(fresh[5:20])  # VALID after the first few (E2E INIT)
     if wait_s and cpus > 1:
