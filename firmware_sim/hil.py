@@ -135,7 +135,7 @@ class FirmwareSim:
                                            torsion_bar=torsion_bar)
         self.configuration, self.sprung_fixed, self.torsion_bar = configuration, sprung_fixed, torsion_bar
         self.dt_s = self.plant.dt_s
-        self.zr = zr
+        self.zr = zr.copy()  # ours: a wrap shifts it in place
         if repeat is not None:
             self.repeat = repeat
         self.step_index = 0
@@ -180,8 +180,9 @@ class FirmwareSim:
                     self.finished = True
                     return
                 nxt = 0
-                # Restart the road from where the plant stands: keep continuity.
-                self.zr = self.zr - self.zr[0] + self.zr[-1]
+                # Restart the road from where the plant stands: keep continuity. In place:
+                # a new array per wrap fragmented the heap (firmware RSS grew ~30 KiB/s).
+                self.zr += self.zr[-1] - self.zr[0]
             v_rel = float(sel @ plant.x)
             if self.log is None:
                 force, self.last_current_a, self.last_dc_voltage_v = act.step_force(v_rel, dt)

@@ -185,3 +185,17 @@ def test_fused_hot_loop_equals_the_step_by_step_path(mode, duty):
         a, b = getattr(fast.actuator.ledger, field), getattr(slow.actuator.ledger, field)
         assert a == pytest.approx(b, rel=1e-9, abs=1e-12), field
     assert fast.last_current_a == pytest.approx(slow.last_current_a, rel=1e-9, abs=1e-12)
+
+
+def test_a_repeating_road_wraps_in_place_and_continuous():
+    # The wrap shifts the road by its net rise in place: no new array per lap (a new one
+    # each time fragmented the heap of a long-running firmware), the caller's road intact.
+    road = np.linspace(0.0, 0.01, 2_001)  # 0.2 s rising 10 mm
+    sim = FirmwareSim(road, log=False, repeat=True)
+    buffer = sim.zr
+    for _ in range(450):  # 0.45 s: two wraps
+        sim.advance(10)
+    assert sim.zr is buffer and sim.step_index == 4_500
+    assert road[0] == 0.0 and road[-1] == 0.01  # not shifted with it
+    assert sim.zr[0] == pytest.approx(0.02, abs=1e-12)  # two laps of 10 mm each
+    assert sim.plant.zr == pytest.approx(sim.zr[sim._road_index], abs=1e-15)
