@@ -222,14 +222,9 @@ class FirmwareSim:
         kem, drop, gain, kforce, c0, rm = consts
         regime = plant.regime
         block = plant.feedback_block(regime, n_steps, sel)
-        q = np.empty(block.out.shape[1])
+        z_next = self.zr[start + 1:end + 1]
+        q = block.stacked(plant.x, plant.zr, z_next)
         ns = len(plant.x)
-        q[:ns] = plant.x
-        q[ns] = plant.zr
-        q[ns + 1:ns + 1 + n_steps] = self.zr[start + 1:end + 1]
-        fcols = block.force_columns
-        q[fcols] = 0.0
-        q[-1] = 1.0
         v_free = (block.free_v @ q).tolist()
         forces: list[float] = []
         # Sums over the block for the circuit's energy ledger, with |drive| factored out
@@ -246,7 +241,7 @@ class FirmwareSim:
             s_sq += ad * ad
             s_abs += ad
             forces.append(kforce * drive + c0 * v)
-        q[fcols] = forces
+        q[block.force_columns] = forces
         out = block.out @ q
         if plant.end_stops:
             d = out[ns:].tolist()
@@ -263,9 +258,9 @@ class FirmwareSim:
         act.book_hot_loop(emf_vas=kem * gain * s_emf, friction_w=c0 * s_fric, copper_w=rm * gain * gain * s_sq,
                           diodes_w=drop * gain * s_abs, load_w=(1.0 - rm * gain) * gain * s_sq, dt_s=self.dt_s,
                           current_a=i, link_v=link)
-        zr_now = float(q[ns + n_steps])
-        plant.x, plant.zr = out[:ns].copy(), zr_now
-        plant.vr = (zr_now - float(q[ns + n_steps - 1])) / self.dt_s
+        zr_before = float(z_next[-2]) if n_steps > 1 else plant.zr
+        plant.x, plant.zr = out[:ns].copy(), float(z_next[-1])
+        plant.vr = (plant.zr - zr_before) / self.dt_s
         plant.force_n = forces[-1]
         plant.cs = 0.0
         plant.steps += n_steps

@@ -340,11 +340,10 @@ class Codec:
         self._by_id: dict[int, Message] = {m.frame_id: m for m in self.db.messages if not m.is_extended_frame}
         self._limits = {m.name: _signal_limits(m) for m in self.db.messages}
         self._data_ids = {m.name: self._read_data_id(m) for m in self.db.messages}
-        self._app_signals = {m.name: tuple(s.name for s in m.signals if s.name not in HEADER_SIGNALS)
-                             for m in self.db.messages}
-        self._app_set = {name: frozenset(sigs) for name, sigs in self._app_signals.items()}
         self._app_defs = {m.name: tuple(s for s in m.signals if s.name not in HEADER_SIGNALS)
                           for m in self.db.messages}
+        self._app_signals = {name: tuple(s.name for s in defs) for name, defs in self._app_defs.items()}
+        self._app_set = {name: frozenset(sigs) for name, sigs in self._app_signals.items()}
         self._layouts = {m.name: BitLayout(m) for m in self.db.messages if BitLayout.supports(m)}
         wanted = set(self._by_name) if receives is None else set(receives)
         unknown = wanted - set(self._by_name)

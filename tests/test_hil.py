@@ -5,7 +5,6 @@ Runs on every bus of ``tests.buses`` (the loopback bridge on the host, vcan0 ins
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -13,7 +12,8 @@ import pytest
 from bench.hil_offline import run_offline_hil
 from bench.launch import BusChoice, Hil
 from firmware_sim.physics.roads import RoadSpec, generate_road
-from protocols.can_codec import Codec, signal_resolutions
+from protocols.can_codec import signal_resolutions
+from tests import faultkit as fk
 from tests.buses import bus_spec, remote_bridge  # noqa: F401  (fixtures)
 
 pytestmark = pytest.mark.slow
@@ -72,14 +72,12 @@ def test_offline_hil_keeps_the_firmwares_info_lines_to_itself(capsys):
 
 def _until_commands(hil: Hil, n: int, timeout_s: float = 120.0) -> None:
     """Read the monitor until ``n`` ControllerCommands went by (an event, not a sleep; bounded)."""
-    command_id = Codec().frame_id("ControllerCommand")
-    seen = 0
-    deadline = time.monotonic() + timeout_s
-    while seen < n:
-        assert time.monotonic() < deadline, f"only {seen} of {n} commands in {timeout_s:g} s"
+    watch = fk.BusWatch(hil.monitor, streams=("ControllerCommand",))
+
+    def enough() -> bool:
         hil.check_children()
-        msg = hil.monitor.recv(timeout=0.05)
-        seen += msg is not None and msg.arbitration_id == command_id
+        return len(watch.frames) >= n
+    assert watch.pump(enough, timeout_s=timeout_s), f"only {len(watch.frames)} of {n} commands in {timeout_s:g} s"
 
 
 def test_realtime_traces_record_latency_at_the_ecu_and_the_phase_lock(remote_bridge, tmp_path):  # noqa: F811

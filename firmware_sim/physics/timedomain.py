@@ -451,6 +451,16 @@ class FeedbackBlock:
         start = self.out.shape[1] - 1 - self.n
         return slice(start, start + self.n)
 
+    def stacked(self, x0: np.ndarray, z0: float, z_next: np.ndarray) -> np.ndarray:
+        """``q`` for state ``x0``, road ``z0`` now and ``z_next`` (``z[1..n]``), forces 0."""
+        ns = len(x0)
+        q = np.zeros(self.out.shape[1])
+        q[:ns] = x0
+        q[ns] = z0
+        q[ns + 1:ns + 1 + self.n] = z_next
+        q[-1] = 1.0
+        return q
+
 
 def feedback_block(sys: DiscreteSystem, n: int, dt_s: float, sel: np.ndarray,
                    d_row: np.ndarray | None) -> FeedbackBlock:
