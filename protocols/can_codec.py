@@ -120,6 +120,10 @@ ENUM_SIGNALS: Mapping[str, type[enum.IntEnum]] = {
     "RequestedMode": Mode, "Mode": Mode, "State": ControllerState}
 
 
+#: Counter key of each E2E status (Enum.value is a property lookup on every frame).
+_STATUS_KEYS: Mapping[Status, str] = {s: s.value for s in Status}
+
+
 class DecodedFrame(NamedTuple):
     """A frame on a known ID with the right length, after the E2E check.
 
@@ -135,7 +139,7 @@ class DecodedFrame(NamedTuple):
     @property
     def usable(self) -> bool:
         """True when the frame may be applied: OK or OK_SOME_LOST in a VALID stream."""
-        return E2EResult(self.status, self.state).usable
+        return (self.status is Status.OK or self.status is Status.OK_SOME_LOST) and self.state is E2EState.VALID
 
 
 class RateLimitedLog:
@@ -227,9 +231,10 @@ def signal_resolutions(db: Database | None = None) -> dict[str, dict[str, float]
             for m in db.messages}
 
 
-def _signal_limits(message: Message) -> list[tuple[str, float, float, float, float, Any]]:
+def _signal_limits(message: Message) -> list[tuple[str, float, float, float, float, dict[int, Any] | None]]:
     """Per application signal of ``message``: name, accepted low/high (half a step of slack:
-    raw * scale can miss a limit by a rounding ulp), clamp low/high, enum type or None."""
+    raw * scale can miss a limit by a rounding ulp), clamp low/high, and for an enum
+    signal its members by value (None otherwise)."""
     out = []
     for sig in message.signals:
         if sig.name in HEADER_SIGNALS:
@@ -237,7 +242,9 @@ def _signal_limits(message: Message) -> list[tuple[str, float, float, float, flo
         half_step = abs(float(sig.scale)) / 2.0
         lo = -math.inf if sig.minimum is None else float(sig.minimum)
         hi = math.inf if sig.maximum is None else float(sig.maximum)
-        out.append((sig.name, lo - half_step, hi + half_step, lo, hi, ENUM_SIGNALS.get(sig.name)))
+        enum_type = ENUM_SIGNALS.get(sig.name)
+        members = {int(m): m for m in enum_type} if enum_type is not None else None
+        out.append((sig.name, lo - half_step, hi + half_step, lo, hi, members))
     return out
 
 
@@ -256,15 +263,29 @@ class BitLayout:
     ----------
     message : cantools Message
         A message :meth:`supports` accepts.
+    signals : iterable of str, optional
+        The signals this layout packs and unpacks (the others' bits stay 0 in
+        :meth:`pack`); all of the message's when None.
+
+    Raises
+    ------
+    ValueError
+        The message does not fit, or a name in ``signals`` is not one of its signals.
     """
 
-    def __init__(self, message: Message) -> None:
+    def __init__(self, message: Message, signals: Iterable[str] | None = None) -> None:
         if not self.supports(message):
             raise ValueError(f"{message.name}: not little-endian integer signals without multiplexing")
+        wanted = None if signals is None else set(signals)
+        unknown = (wanted or set()) - {sig.name for sig in message.signals}
+        if unknown:
+            raise ValueError(f"{message.name}: no signal {sorted(unknown)[0]!r}")
         self.length = int(message.length)
         #: Per signal: name, start bit, mask, sign bit (0: unsigned), raw range, scaling.
         self.fields = []
         for sig in message.signals:
+            if wanted is not None and sig.name not in wanted:
+                continue
             sign = 1 << (sig.length - 1) if sig.is_signed else 0
             lo = -sign if sig.is_signed else 0
             hi = (sign - 1) if sig.is_signed else (1 << sig.length) - 1
@@ -279,7 +300,8 @@ class BitLayout:
                         for s in message.signals))
 
     def pack(self, values: Mapping[str, Any]) -> bytearray:
-        """Scaled values (every signal, DBC units) -> payload; cantools' rounding.
+        """Scaled values (every signal of the layout, DBC units) -> payload; cantools'
+        rounding.
 
         Raises
         ------
@@ -295,8 +317,8 @@ class BitLayout:
         return bytearray(word.to_bytes(self.length, "little"))
 
     def unpack(self, data: bytes | bytearray) -> dict[str, Any]:
-        """Payload -> scaled values of every signal, as cantools' ``decode(scaling=True,
-        decode_choices=False)``."""
+        """Payload -> scaled values of every signal of the layout, as cantools'
+        ``decode(scaling=True, decode_choices=False)``."""
         word = int.from_bytes(data, "little")
         out = {}
         for name, start, mask, sign, _lo, _hi, _, to_scaled in self.fields:
@@ -343,8 +365,14 @@ class Codec:
         self._app_defs = {m.name: tuple(s for s in m.signals if s.name not in HEADER_SIGNALS)
                           for m in self.db.messages}
         self._app_signals = {name: tuple(s.name for s in defs) for name, defs in self._app_defs.items()}
+        self._bounds = {name: tuple((s.name, s, -math.inf if s.minimum is None else s.minimum,
+                                     math.inf if s.maximum is None else s.maximum) for s in defs)
+                        for name, defs in self._app_defs.items()}
         self._app_set = {name: frozenset(sigs) for name, sigs in self._app_signals.items()}
-        self._layouts = {m.name: BitLayout(m) for m in self.db.messages if BitLayout.supports(m)}
+        # The application signals only: the E2E header is written by protect() (its
+        # bits start at 0) and read by the receiver's check.
+        self._layouts = {m.name: BitLayout(m, self._app_signals[m.name])
+                         for m in self.db.messages if BitLayout.supports(m)}
         wanted = set(self._by_name) if receives is None else set(receives)
         unknown = wanted - set(self._by_name)
         if unknown:
@@ -457,11 +485,18 @@ class Codec:
                 raise FrameError(f"{name}: unknown signal {sorted(extra)[0]!r}; allowed: {', '.join(wanted)}")
             missing = [s for s in wanted if s not in signals]
             raise FrameError(f"{name}: missing signal(s) {', '.join(missing)}")
-        values: dict[str, Any] = {"E2E_CRC": 0, "AliveCounter": 0}
-        checked = self._checked
-        for sig in self._app_defs[name]:
-            values[sig.name] = checked(name, sig, signals[sig.name], saturate)
+        values = {}
+        for sig_name, sig, lo, hi in self._bounds[name]:
+            value = signals[sig_name]
+            kind = type(value)
+            # A plain number within the range is taken as it is; anything else (a bool, an
+            # enum member, NaN, out of range, not a number) is settled by _checked.
+            if not ((kind is float or kind is int) and lo <= value <= hi):
+                value = self._checked(name, sig, value, saturate)
+            values[sig_name] = value
         layout = self._layouts.get(name)
+        if layout is None:
+            values.update(E2E_CRC=0, AliveCounter=0)
         try:
             # _checked() above already held every value to its DBC range; cantools'
             # own strict re-check costs a third of the encode on the plant's hot path.
@@ -527,36 +562,42 @@ class Codec:
                               len(data), msg.dlc, msg.is_fd, message.length)
         now = self.clock() if now_s is None else now_s
         receiver = self._receivers[name]
-        if receiver.classify(data) is Status.WRONG_CRC:
-            result = receiver.check(data, now)
-            self.counters[result.status.value] += 1
+        status = receiver.classify(data)
+        if status is Status.WRONG_CRC:
+            result = receiver.check(data, now, status)
+            self.counters[_STATUS_KEYS[result.status]] += 1
             self.ratelog("wrong_crc", logging.WARNING, "%s: E2E CRC mismatch, frame not applied", name)
             return DecodedFrame(name, {}, result.status, result.state)
-        signals = self._decode_signals(message, data)
+        signals = self._decode_signals(message, data, name)
         if signals is None:
             # Authentic but outside the contract: a sender bug; like a lost frame to E2E.
             return self._drop("out_of_range", "%s: signal out of DBC range, frame dropped", name)
-        result = receiver.check(data, now)
-        self.counters[result.status.value] += 1
+        result = receiver.check(data, now, status)
+        self.counters[_STATUS_KEYS[result.status]] += 1
         if result.status in (Status.REPEATED, Status.WRONG_SEQUENCE):
             self.ratelog(result.status.value, logging.WARNING, "%s: E2E %s (counter %d)", name,
                          result.status.value, data[1] & 0x0F)
         return DecodedFrame(name, signals, result.status, result.state)
 
-    def _decode_signals(self, message: Message, data: bytes) -> dict[str, Any] | None:
-        layout = self._layouts.get(message.name)
+    def _decode_signals(self, message: Message, data: bytes, name: str) -> dict[str, Any] | None:
+        layout = self._layouts.get(name)
         try:
             raw = layout.unpack(data) if layout is not None else message.decode(data, decode_choices=False,
                                                                                 scaling=True)
         except Exception:  # a DBC/cantools mismatch must not escape the receive path
             return None
         out: dict[str, Any] = {}
-        for name, lo_ok, hi_ok, lo, hi, enum_type in self._limits[message.name]:
+        for name, lo_ok, hi_ok, lo, hi, members in self._limits[name]:
             value = raw[name]
-            if value < lo_ok or value > hi_ok:
-                return None
-            value = min(max(value, lo), hi)
-            out[name] = enum_type(int(value)) if enum_type is not None else value
+            if not lo <= value <= hi:
+                if not lo_ok <= value <= hi_ok:  # NaN fails here too
+                    return None
+                value = lo if value < lo else hi
+            if members is not None:
+                value = members.get(int(value))
+                if value is None:  # a raw value the value table does not name
+                    return None
+            out[name] = value
         return out
 
     def poll(self, now_s: float | None = None) -> dict[str, E2EResult]:

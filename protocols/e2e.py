@@ -24,6 +24,7 @@ import collections
 import dataclasses
 import enum
 from collections.abc import Iterable
+from typing import NamedTuple
 
 import e2e.p01
 
@@ -46,6 +47,11 @@ class Status(enum.Enum):
     WRONG_CRC = "wrong_crc"            # CRC mismatch: corrupted, or another data ID
     NO_NEW_DATA = "no_new_data"        # nothing arrived within no_data_timeout_s
 
+    # Members are singletons compared by identity: hash them by identity too (C-level)
+    # instead of Enum's hash of the name, a Python call at every set or dict lookup of
+    # every received frame.
+    __hash__ = object.__hash__
+
 
 class E2EState(enum.Enum):
     """Receive state of one protected stream."""
@@ -53,6 +59,8 @@ class E2EState(enum.Enum):
     INIT = "init"        # not enough evidence yet (start, or after reset())
     VALID = "valid"      # enough recent OK frames, few enough errors
     INVALID = "invalid"  # the stream must not be used
+
+    __hash__ = object.__hash__  # as Status's
 
 
 #: Statuses that count as a good frame in the window.
@@ -163,9 +171,9 @@ class E2ESender:
         self.counter = (self.counter + 1) % COUNTER_MODULO
 
 
-@dataclasses.dataclass(frozen=True)
-class E2EResult:
-    """Outcome of one :meth:`E2EReceiver.check` or :meth:`E2EReceiver.poll`."""
+class E2EResult(NamedTuple):
+    """Outcome of one :meth:`E2EReceiver.check` or :meth:`E2EReceiver.poll` (a named
+    tuple: one is made for every received frame, on the control loop's path)."""
 
     status: Status
     state: E2EState
@@ -235,7 +243,7 @@ class E2EReceiver:
             return Status.OK_SOME_LOST
         return Status.WRONG_SEQUENCE
 
-    def check(self, data: bytes | bytearray, now_s: float) -> E2EResult:
+    def check(self, data: bytes | bytearray, now_s: float, status: Status | None = None) -> E2EResult:
         """Classify one received payload and update the state machine.
 
         Parameters
@@ -244,13 +252,17 @@ class E2EReceiver:
             The received payload.
         now_s : float
             Receive time in the caller's clock (for :meth:`poll`'s timeout).
+        status : Status, optional
+            :meth:`classify` of ``data`` when the caller has just asked for it (nothing
+            changed in between): it is not worked out again.
 
         Returns
         -------
         E2EResult
             The status of this payload and the state after it.
         """
-        status = self.classify(data)
+        if status is None:
+            status = self.classify(data)
         if status is not Status.WRONG_CRC:
             # Resynchronise on any authentic frame, so a stream that skipped ahead
             # recovers after one WRONG_SEQUENCE instead of never.
