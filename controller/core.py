@@ -30,7 +30,7 @@ import dataclasses
 import logging
 import math
 from collections.abc import Iterable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 from protocols.can_codec import ControllerFaultBits, ControllerState, RateLimitedLog
 from protocols.errors import ConfigError
@@ -53,14 +53,30 @@ logger = logging.getLogger(__name__)
 #: BUS_ERROR, CONFIG_ERROR.
 Fault = ControllerFaultBits
 _NO_FAULT = Fault(0)
-_SENSOR_FAULTS = Fault.SENSOR_INVALID | Fault.SENSOR_TIMEOUT
+# The step works on the bits as plain ints and makes the Fault once, from this table: every
+# operation on an IntFlag is a Python-level call, several per period otherwise.
+_SENSOR_INVALID, _SENSOR_TIMEOUT = int(Fault.SENSOR_INVALID), int(Fault.SENSOR_TIMEOUT)
+_ACTUATOR_INVALID, _OVERRUNS, _BUS_ERROR = (int(Fault.ACTUATOR_STATUS_INVALID), int(Fault.OVERRUNS),
+                                            int(Fault.BUS_ERROR))
+_SENSOR_FAULTS = _SENSOR_INVALID | _SENSOR_TIMEOUT
+_FAULT_OF = tuple(Fault(bits) for bits in range(int(max(Fault)) << 1))
+_PASSIVE = Mode.PASSIVE
+#: The modes a command may carry, by value (OPEN is the firmware's, never requested).
+_COMMANDABLE: dict[int, Mode] = {int(m): m for m in (Mode.PASSIVE, Mode.ENERGY, Mode.REGEN)}
+_RUN, _STOPPING, _FAULT, _STATE_PASSIVE, _INIT = (ControllerState.RUN, ControllerState.STOPPING,
+                                                  ControllerState.FAULT, ControllerState.PASSIVE,
+                                                  ControllerState.INIT)
+
+
+def _fault(bits: int) -> Fault:
+    return _FAULT_OF[bits] if 0 <= bits < len(_FAULT_OF) else Fault(bits)
 #: Largest value of the heartbeat's 16-bit microsecond and 8-bit counter signals.
 _U16_MAX, _U8_MAX = 0xFFFF, 0xFF
 
 
-@dataclasses.dataclass(frozen=True)
-class StepInputs:
-    """What the core sees in one period.
+class StepInputs(NamedTuple):
+    """What the core sees in one period (immutable; a named tuple, as :class:`CommandOut`:
+    one of each is made every period, and a frozen dataclass costs 4x to create).
 
     Attributes
     ----------
@@ -98,8 +114,7 @@ class StepInputs:
     extra_faults: Fault = _NO_FAULT
 
 
-@dataclasses.dataclass(frozen=True)
-class CommandOut:
+class CommandOut(NamedTuple):
     """The command of one period (the ControllerCommand frame's content).
 
     Attributes
@@ -183,6 +198,7 @@ class ControlCore:
         self.config = config
         self.period_s = config.period_s
         self.sensor_timeout_s = config.sensor_timeout_s
+        self._actuator_timeout_s = config.actuator_status_timeout_s
         self.bus_error_hold_s = config.bus_error_hold_periods * self.period_s
         self.modes = ModeManager(config.modes, actuator_model)
         self.law = self._resolve_law(config, self.modes.semi_active_range())
@@ -259,31 +275,31 @@ class ControlCore:
         self._now_s = now_s
         if self._start_s is None:
             self._start_s = now_s
-        faults = Fault(int(inputs.extra_faults))
+        faults = int(inputs.extra_faults)
         if inputs.bus_error:
             self._bus_error_until_s = now_s + self.bus_error_hold_s
         if inputs.bus_error or now_s < self._bus_error_until_s:
-            faults |= Fault.BUS_ERROR
+            faults |= _BUS_ERROR
         if inputs.overrun:
-            faults |= Fault.OVERRUNS
+            faults |= _OVERRUNS
         status = inputs.actuator
         if status is not None:
-            fresh = inputs.actuator_valid and inputs.actuator_age_s <= self.config.actuator_status_timeout_s
+            fresh = inputs.actuator_valid and inputs.actuator_age_s <= self._actuator_timeout_s
             if not fresh or status.blocking_fault:
-                faults |= Fault.ACTUATOR_STATUS_INVALID
+                faults |= _ACTUATOR_INVALID
             if not fresh:
                 status = None  # never plan REGEN on a stale state of charge
         faults |= self._sensor_step(inputs, now_s)
         plant_step = inputs.sample.plant_step if inputs.sample is not None else None
-        command = self._decide(faults, status, plant_step)
+        command = self._decide(_fault(faults), status, plant_step)
         self._log_transitions(command)
         self.faults, self.state, self.last_command = command.faults, command.state, command
         return command
 
-    def _sensor_step(self, inputs: StepInputs, now_s: float) -> Fault:
+    def _sensor_step(self, inputs: StepInputs, now_s: float) -> int:
         """Feed a usable sample to the estimator; return the sensor fault bits."""
         sample = inputs.sample
-        faults = _NO_FAULT
+        faults = 0
         bad_frame = sample is not None and (sample.sensor_fault or not sample.is_finite())
         age_ok = math.isfinite(inputs.sensor_age_s) and inputs.sensor_age_s <= self.sensor_timeout_s
         usable = (sample is not None and inputs.sensor_valid and inputs.sensor_new and not bad_frame and age_ok)
@@ -302,17 +318,17 @@ class ControlCore:
                 self._estimate = est
                 self._warm_samples += 1
             else:  # cannot happen for a finite sample; never act on it if it does
-                faults |= Fault.SENSOR_INVALID
+                faults |= _SENSOR_INVALID
         elif bad_frame or (sample is not None and not inputs.sensor_valid and self._ever_valid):
             # INVALID after having been VALID; before the first VALID the stream is in
             # E2E INIT, which only the timeout below judges.
-            faults |= Fault.SENSOR_INVALID
+            faults |= _SENSOR_INVALID
         if not usable:
             since = self._last_sample_s if self._last_sample_s is not None else self._start_s
             # The timeout-th period without a usable sample faults (half a period of slack
             # so float rounding of k * period cannot move it by one step).
             if since is None or now_s - since > self.sensor_timeout_s - 0.5 * self.period_s:
-                faults |= Fault.SENSOR_TIMEOUT
+                faults |= _SENSOR_TIMEOUT
         if faults & _SENSOR_FAULTS:
             self._estimate = None
             self._restart_estimator = True
@@ -324,28 +340,28 @@ class ControlCore:
             # A NaN target makes the manager answer PASSIVE with duty 0.
             decision = self.modes.decide(math.nan, fault_active=bool(faults) or self._stopping, status=status)
             if self._stopping:
-                state = ControllerState.STOPPING
+                state = _STOPPING
             elif faults:
-                state = ControllerState.FAULT
+                state = _FAULT
             else:
-                state = ControllerState.PASSIVE if self._ever_ran else ControllerState.INIT
+                state = _STATE_PASSIVE if self._ever_ran else _INIT
         else:
             target = self.law.target_damping(self._estimate)
             decision = self.modes.decide(target, fault_active=False, status=status)
-            state = ControllerState.RUN
+            state = _RUN
             self._ever_ran = True
         mode, duty, damping = decision.mode, decision.duty, decision.damping_n_s_per_m
         # Last line: whatever went wrong above, never send a duty outside [0, 1] or NaN.
-        if not (math.isfinite(duty) and math.isfinite(damping)) or mode not in (Mode.PASSIVE, Mode.ENERGY,
-                                                                              Mode.REGEN):
-            mode, duty, damping = Mode.PASSIVE, 0.0, self.modes.passive_damping_n_s_per_m
+        mode = _COMMANDABLE.get(mode)
+        if not (math.isfinite(duty) and math.isfinite(damping)) or mode is None:
+            mode, duty, damping = _PASSIVE, 0.0, self.modes.passive_damping_n_s_per_m
         duty = min(1.0, max(0.0, duty))
-        return CommandOut(Mode(mode), duty, damping, faults, state, plant_step)
+        return CommandOut(mode, duty, damping, faults, state, plant_step)
 
     def _log_transitions(self, command: CommandOut) -> None:
-        raised = command.faults & ~self.faults
+        raised = int(command.faults) & ~int(self.faults)
         if raised:
-            self._log(f"fault:{int(raised)}", logging.WARNING, "controller fault %s -> PASSIVE", raised)
+            self._log(f"fault:{raised}", logging.WARNING, "controller fault %s -> PASSIVE", _fault(raised))
         if command.state is not self.state:
             self._log(f"state:{command.state.name}", logging.INFO, "controller state %s -> %s",
                       self.state.name, command.state.name)

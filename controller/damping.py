@@ -15,6 +15,7 @@ against. Pure and vectorised: arrays in, arrays out, no I/O besides the loader.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import enum
 import math
 from collections.abc import Mapping
@@ -303,30 +304,67 @@ class ActuatorModel:
             duty = np.clip((g - g0) / dg, 0.0, 1.0)
         return DutyResult(duty, clamped, self.damping_n_s_per_m(duty, m))
 
-    def _duty_for_scalar(self, target: float, m: Mode) -> DutyResult:
-        """:meth:`duty_for_damping` of one float, in plain float arithmetic (the control
-        loop calls it every period; numpy's per-call overhead dominates for one value).
-        The same formulas in the same order; 0-d results."""
+    @functools.cached_property
+    def _scalar_table(self) -> dict[Mode, tuple[float, ...]]:
+        """Per mode, what :meth:`duty_of` needs: g0, dg, the damping at duty 0 and 1, the
+        clamp bounds (widened for a fixed mode), and K, Rm, c0."""
+        table = {}
+        for m in Mode:
+            g0, dg = self._conductance_span(m)
+            c_lo = float(self._damping_of_conductance(g0))
+            c_hi = float(self._damping_of_conductance(g0 + dg))
+            lo, hi = c_lo, c_hi
+            if lo == hi:
+                tol = FIXED_MODE_RTOL * max(abs(lo), 1.0)
+                lo, hi = lo - tol, hi + tol
+            table[m] = (g0, dg, c_lo, c_hi, lo, hi, self.gain_n_s_ohm_per_m, self.Rm, self.c0)
+        return table
+
+    def duty_of(self, target: float, mode: int = Mode.ENERGY) -> tuple[float, int, float]:
+        """:meth:`duty_for_damping` of one float target, as plain numbers.
+
+        The control loop calls it every period, where numpy's per-call overhead would
+        dominate for one value: the same formulas in the same order, in float arithmetic.
+
+        Parameters
+        ----------
+        target : float
+            Target damping (finite, >= 0) [N*s/m].
+        mode : Mode
+            Mode to realise it in.
+
+        Returns
+        -------
+        tuple of (float, int, float)
+            Duty in [0, 1], :class:`Clamp` value, expected damping [N*s/m].
+
+        Raises
+        ------
+        DampingDomainError
+            Target NaN, infinite or negative; unknown mode.
+        """
         if not math.isfinite(target):
             raise DampingDomainError("target damping must be finite (got NaN or inf); allowed: finite numbers >= 0")
         if target < 0.0:
             raise DampingDomainError(f"target damping {target:g} is negative; allowed: >= 0")
-        g0, dg = self._conductance_span(m)
-        c_lo = float(self._damping_of_conductance(g0))
-        c_hi = float(self._damping_of_conductance(g0 + dg))
-        lo, hi = c_lo, c_hi
-        if lo == hi:
-            tol = FIXED_MODE_RTOL * max(abs(lo), 1.0)
-            lo, hi = lo - tol, hi + tol
-        clamp = Clamp.LOW if target < lo else (Clamp.HIGH if target > hi else Clamp.NONE)
+        row = self._scalar_table.get(mode)  # type: ignore[call-overload]
+        if row is None:
+            _mode(mode)  # raises the one-line error
+        g0, dg, c_lo, c_hi, lo, hi, gain, rm, c0 = row
+        clamp = -1 if target < lo else (1 if target > hi else 0)
         if dg == 0.0:
             duty = 0.0
         else:
-            excess = min(max(target, c_lo), c_hi) - self.c0
-            g = excess / (self.gain_n_s_ohm_per_m - self.Rm * excess)
+            excess = min(max(target, c_lo), c_hi) - c0
+            g = excess / (gain - rm * excess)
             duty = min(max((g - g0) / dg, 0.0), 1.0)
-        damping = self._damping_of_conductance(g0 + dg * duty)
-        return DutyResult(np.asarray(duty, dtype=np.float64), np.asarray(int(clamp), dtype=np.int8),
+        g = g0 + dg * duty
+        return duty, clamp, c0 + gain * g / (1.0 + rm * g)
+
+    def _duty_for_scalar(self, target: float, m: Mode) -> DutyResult:
+        """:meth:`duty_for_damping` of one float, through :meth:`duty_of`; 0-d results."""
+        duty, clamp, damping = self.duty_of(target, m)
+        return DutyResult(np.asarray(duty, dtype=np.float64), np.asarray(clamp, dtype=np.int8),
                           np.asarray(damping, dtype=np.float64))
 
     def linearity_deviation(self, mode: int = Mode.ENERGY) -> LinearityDeviation:

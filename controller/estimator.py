@@ -27,8 +27,8 @@ small ``v_u`` that can be large: groundhook inherits it).
 
 from __future__ import annotations
 
-import dataclasses
 import math
+from typing import NamedTuple
 
 #: Default corner of the leaky integrator [Hz] (bias 0.05 m/s^2 -> 0.053 m/s offset).
 DEFAULT_SPRUNG_VELOCITY_CORNER_HZ = 0.15
@@ -36,9 +36,9 @@ DEFAULT_SPRUNG_VELOCITY_CORNER_HZ = 0.15
 DEFAULT_RELATIVE_VELOCITY_BANDWIDTH_HZ = 80.0
 
 
-@dataclasses.dataclass(frozen=True)
-class SensorSample:
-    """One decoded sensor frame.
+class SensorSample(NamedTuple):
+    """One decoded sensor frame (immutable; a named tuple, as :class:`Estimate`: one of
+    each is made every control period, and a frozen dataclass costs 4x to create).
 
     Attributes
     ----------
@@ -66,8 +66,7 @@ class SensorSample:
         return math.isfinite(self.a_s) and math.isfinite(self.x_rel) and speed_ok
 
 
-@dataclasses.dataclass(frozen=True)
-class Estimate:
+class Estimate(NamedTuple):
     """Estimated state at one step (all SI).
 
     Attributes
@@ -92,7 +91,9 @@ class Estimate:
 
     def is_finite(self) -> bool:
         """Whether every field is a finite number."""
-        return all(math.isfinite(v) for v in (self.v_s, self.v_rel, self.v_u, self.a_s, self.x_rel))
+        isfinite = math.isfinite
+        return (isfinite(self.v_s) and isfinite(self.v_rel) and isfinite(self.v_u) and isfinite(self.a_s)
+                and isfinite(self.x_rel))
 
 
 _NAN_ESTIMATE = Estimate(math.nan, math.nan, math.nan, math.nan, math.nan)

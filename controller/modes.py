@@ -23,9 +23,8 @@ OPEN (friction only) is a diagnostic mode: the manager never requests it.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 from protocols.can_codec import ALLOWED_EDGES, ActuatorFaultBits, Mode
 
@@ -44,20 +43,24 @@ __all__ = ["ALLOWED_EDGES", "ActuatorStatus", "Mode", "ModeDecision", "ModeManag
 #: our missing commands; it unlatches on a fresh stream, whatever mode we ask for), and
 #: the command counter/CRC errors (link glitches, which E2E already judges).
 ACTUATOR_BLOCKING_FAULTS = ActuatorFaultBits.OVER_CURRENT | ActuatorFaultBits.OVER_VOLTAGE
+# The same as plain ints, and the modes by value: the step runs every period, and each
+# operation on an enum class or flag is a Python-level call.
+_BLOCKING_BITS = int(ACTUATOR_BLOCKING_FAULTS)
+_STORAGE_FULL_BIT = int(ActuatorFaultBits.STORAGE_FULL)
+_MODE_OF: dict[int, Mode] = {int(m): m for m in Mode}
+_PASSIVE, _ENERGY, _REGEN = Mode.PASSIVE, Mode.ENERGY, Mode.REGEN
 
 
 def edge_allowed(current: int, requested: int) -> bool:
     """Whether the firmware applies ``requested`` while in ``current`` (no faults)."""
-    try:
-        cur, req = Mode(current), Mode(requested)
-    except ValueError:
+    cur, req = _MODE_OF.get(current), _MODE_OF.get(requested)
+    if cur is None or req is None:
         return False
-    return cur is req or req is Mode.PASSIVE or (cur, req) in ALLOWED_EDGES
+    return cur is req or req is _PASSIVE or (cur, req) in ALLOWED_EDGES
 
 
-@dataclasses.dataclass(frozen=True)
-class ActuatorStatus:
-    """One decoded ActuatorStatus frame.
+class ActuatorStatus(NamedTuple):
+    """One decoded ActuatorStatus frame (immutable; a named tuple, cheap to make per frame).
 
     Attributes
     ----------
@@ -82,17 +85,16 @@ class ActuatorStatus:
     @property
     def blocking_fault(self) -> bool:
         """Whether the actuator reports a fault that puts the controller in PASSIVE."""
-        return bool(int(self.fault_bits) & ACTUATOR_BLOCKING_FAULTS)
+        return bool(int(self.fault_bits) & _BLOCKING_BITS)
 
     @property
     def storage_full(self) -> bool:
         """Whether the storage refuses charge."""
-        return bool(int(self.fault_bits) & ActuatorFaultBits.STORAGE_FULL)
+        return bool(int(self.fault_bits) & _STORAGE_FULL_BIT)
 
 
-@dataclasses.dataclass(frozen=True)
-class ModeDecision:
-    """What the manager requests for one step.
+class ModeDecision(NamedTuple):
+    """What the manager requests for one step (immutable; a named tuple, made every period).
 
     Attributes
     ----------
@@ -132,6 +134,7 @@ class ModeManager:
         self.model = actuator_model
         self._ranges = {m: actuator_model.damping_range(m) for m in (Mode.PASSIVE, Mode.ENERGY, Mode.REGEN)}
         self.passive_damping_n_s_per_m = self._ranges[Mode.PASSIVE].min_n_s_per_m
+        self._regen_range = self._ranges[Mode.REGEN]
         self.reset()
 
     def reset(self) -> None:
@@ -158,9 +161,9 @@ class ModeManager:
             self._regen_ok = True
         return bool(self._regen_ok)
 
-    def _passive(self, desired: Mode = Mode.PASSIVE) -> ModeDecision:
-        self.last_requested = Mode.PASSIVE
-        return ModeDecision(Mode.PASSIVE, 0.0, self.passive_damping_n_s_per_m, 0, desired)
+    def _passive(self, desired: Mode = _PASSIVE) -> ModeDecision:
+        self.last_requested = _PASSIVE
+        return ModeDecision(_PASSIVE, 0.0, self.passive_damping_n_s_per_m, 0, desired)
 
     def decide(self, target_n_s_per_m: float, *, fault_active: bool,
                status: ActuatorStatus | None) -> ModeDecision:
@@ -185,23 +188,20 @@ class ModeManager:
         if fault_active or not math.isfinite(target_n_s_per_m):
             return self._passive()
         target = max(0.0, float(target_n_s_per_m))
-        regen = self._ranges[Mode.REGEN]
+        regen = self._regen_range
         if (self.config.allow_regen and regen_ok
                 and regen.min_n_s_per_m <= target <= regen.max_n_s_per_m):
-            desired = Mode.REGEN
+            desired = _REGEN
         else:
-            desired = Mode.ENERGY
+            desired = _ENERGY
         current = self.last_requested
         if status is not None:
-            try:
-                current = Mode(status.mode)
-            except ValueError:
-                current = Mode.PASSIVE  # an unknown reported mode: take the only safe edge
+            # An unknown reported mode: take the only safe edge.
+            current = _MODE_OF.get(status.mode, _PASSIVE)
         if not edge_allowed(current, desired):
             return self._passive(desired)  # e.g. OPEN -> ENERGY: via PASSIVE
-        result = self.model.duty_for_damping(target, desired)
-        duty = float(result.duty)
+        duty, clamped, damping = self.model.duty_of(target, desired)
         if not 0.0 <= duty <= 1.0:  # defensive: the model clips, but a NaN must not pass
             return self._passive(desired)
         self.last_requested = desired
-        return ModeDecision(desired, duty, float(result.damping_n_s_per_m), int(result.clamped), desired)
+        return ModeDecision(desired, duty, damping, clamped, desired)
