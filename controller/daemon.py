@@ -282,6 +282,12 @@ def _sample_late(link: ControllerLink, expected_s: float, frame_period_s: float)
             and link.sample_arrival_s < expected_s - 0.5 * frame_period_s)
 
 
+#: The heartbeat goes out in a tick that leaves this share of a period before the next
+#: deadline, and at the latest this late [s] (a tenth of its 100 ms cycle).
+HEARTBEAT_SLACK = 0.6
+HEARTBEAT_MAX_DELAY_S = 0.01
+
+
 def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: Stop,
                  run_s: float = math.inf, trace: TimingTrace | None = None,
                  sleep: Callable[[float], object] = time.sleep) -> LoopScheduler:
@@ -292,6 +298,8 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
     ``config.phase_lead_s`` after the sensor frames' arrivals (:class:`PhaseLock`); a
     tick whose frame is late then waits for it up to ``config.sample_wait_s`` (at most
     half a period) past its deadline. The loop runs on ``link.clock`` and ``sleep``.
+    The heartbeat waits for a tick with room for it (:data:`HEARTBEAT_SLACK`), at most
+    :data:`HEARTBEAT_MAX_DELAY_S`.
     """
     sched = LoopScheduler(config.period_s, link.clock, sleep, overrun_limit=config.overrun_limit,
                           overrun_recovery_ticks=config.overrun_recovery_periods, stats_window=config.stats_window)
@@ -306,6 +314,7 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
         wait_s = 0.0
         log.info("sample_wait", detail="off: this process has one CPU")
     lead_s = lock.lead_s if lock is not None else 0.0
+    hb_slack_s = HEARTBEAT_SLACK * config.period_s
     sched.start()
     start = link.clock()
     next_hb = start
@@ -332,7 +341,10 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
             trace.add(tick, link.clock(), config.period_s, fresh=inputs.sensor_new,
                       phase_error_s=lock.error_s if lock is not None and inputs.sensor_new else math.nan,
                       waited_s=waited)
-        if tick.now >= next_hb:
+        if tick.now >= next_hb and (link.clock() + hb_slack_s <= sched.next_deadline()
+                                    or tick.now >= next_hb + HEARTBEAT_MAX_DELAY_S):
+            # In a tick with room before the next deadline: the statistics and the frame
+            # took 0.3-0.5 ms in the 1 kHz loop here, an overrun after a long step.
             link.send_heartbeat(core, sched)
             link.sync_clocks()
             next_hb = tick.now + config.heartbeat_period_s

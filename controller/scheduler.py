@@ -139,16 +139,20 @@ class PeriodStats:
             self.max_total_s = error_s
 
     def snapshot(self) -> PeriodStatsSnapshot:
-        """The figures now (O(window log window): call at heartbeat rate, not per tick)."""
+        """The figures now (O(window): call at heartbeat rate, not per tick)."""
         if self._filled == 0:
             return PeriodStatsSnapshot(self.ticks, self.overruns, self.missed, 0, 0.0, 0.0, 0.0, 0.0, 0.0)
         data = self._ring[: self._filled]
+        # Nearest rank (the ceil(0.99 n)-th smallest): an observed sample, as read off
+        # cyclictest's histogram; no interpolated figure that never happened. It is
+        # np.percentile(method="inverted_cdf"), by a partition instead of a sort: this runs
+        # inside a control tick (the heartbeat's), and a sort of the window took several
+        # hundred us there, an overrun at every heartbeat at 1 kHz.
+        rank = math.ceil(0.99 * data.size) - 1
         return PeriodStatsSnapshot(
             ticks=self.ticks, overruns=self.overruns, missed=self.missed, window=self._filled,
             min_s=float(data.min()), avg_s=float(data.mean()),
-            # Nearest rank (the ceil(0.99 n)-th smallest): an observed sample, as read off
-            # cyclictest's histogram; no interpolated figure that never happened.
-            p99_s=float(np.percentile(data, 99.0, method="inverted_cdf")),
+            p99_s=float(np.partition(data, rank)[rank]),
             max_s=float(data.max()), max_total_s=self.max_total_s)
 
 
@@ -231,6 +235,16 @@ class LoopScheduler:
             raise ValueError(f"shift {delta_s!r} s: allowed a finite value below half the period "
                              f"({0.5 * self.period_s:g} s) in magnitude")
         self.t0 += delta_s
+
+    def next_deadline(self) -> float:
+        """Absolute deadline of the next tick :meth:`wait_next` will release [s].
+
+        Raises
+        ------
+        RuntimeError
+            The scheduler was not started.
+        """
+        return self.deadline_of(self._next_index)
 
     def deadline_of(self, index: int) -> float:
         """Absolute deadline of period ``index`` [s].

@@ -207,3 +207,61 @@ def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s, cpus, mo
         # late frames stay unread, the ticks act on the last sample.
         assert bus.waits == 0 and not any(fresh[21:]) and set(bus.answered[20:]) == {19}
         assert not any(trace.waited)
+
+
+class _BusyTickBus:
+    """No sensor frames; the step of each tick in ``busy`` takes ``busy_s`` (of a fake clock)."""
+
+    def __init__(self, clock: _FakeClock, busy: set[int], busy_s: float, ticks: int, stop) -> None:
+        from protocols.can_codec import Codec
+
+        codec = Codec()
+        self.command_id = codec.frame_id("ControllerCommand")
+        self.heartbeat_id = codec.frame_id("ControllerHeartbeat")
+        self.clock, self.busy, self.busy_s, self.ticks, self.stop = clock, busy, busy_s, ticks, stop
+        self.commands = 0
+        self.heartbeats: list[tuple[int, float]] = []  # (tick it followed, time sent)
+
+    def recv(self, timeout=None):
+        return None
+
+    def send(self, msg):
+        if msg.arbitration_id == self.command_id:
+            tick = self.commands
+            self.commands += 1
+            if tick in self.busy:
+                self.clock.now += self.busy_s
+            if self.commands >= self.ticks:
+                self.stop.requested = True
+        elif msg.arbitration_id == self.heartbeat_id:
+            self.heartbeats.append((self.commands - 1, self.clock.now))
+
+
+def test_the_heartbeat_waits_for_a_tick_with_room_at_most_ten_ms():
+    from controller.config import load_config
+    from controller.core import ControlCore
+    from controller.daemon import HEARTBEAT_MAX_DELAY_S, ControllerLink, Stop, run_realtime
+
+    config = load_config(None, environ={}, flags={"rate_hz": 1000.0})
+    clock = _FakeClock()
+    stop = Stop()
+    # Long steps (0.7 ms of a 1 ms period) from before the second heartbeat is due until
+    # long after, and a short run of them over the third one's due time.
+    busy = set(range(95, 140)) | set(range(205, 214))
+    bus = _BusyTickBus(clock, busy, 7e-4, ticks=420, stop=stop)
+    link = ControllerLink(bus, clock=clock)
+    link.start()
+    run_realtime(ControlCore.from_config(config), link, config, stop, run_s=30.0, sleep=clock.sleep)
+    ticks = [t for t, _ in bus.heartbeats]
+    assert len(ticks) == 5 and ticks[0] == 0
+    due = 0.0
+    for k, (tick, sent) in enumerate(bus.heartbeats[1:], start=1):
+        due = bus.heartbeats[k - 1][1] + config.heartbeat_period_s
+        late = sent - due
+        assert -config.period_s <= late <= HEARTBEAT_MAX_DELAY_S + 2 * config.period_s
+        if tick in busy:  # only when forced
+            assert late >= HEARTBEAT_MAX_DELAY_S - config.period_s
+    # The second one was forced inside the long stretch; the third went out in the first
+    # tick after its short one; without long steps they keep the 100-tick cycle.
+    assert ticks[1] in busy and ticks[2] == 214
+    assert all(95 <= b - a <= 101 for a, b in zip(ticks[2:], ticks[3:]))

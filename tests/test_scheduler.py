@@ -10,6 +10,8 @@ import random
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controller.scheduler import LoopScheduler, PeriodStats, PhaseLock, Tick
 from protocols.realtime import realtime_setup
@@ -121,6 +123,20 @@ def test_stats_match_numpy_over_the_ring_window() -> None:
     assert snap.max_s == pytest.approx(window.max())
     assert snap.p99_s == pytest.approx(np.sort(window)[98])  # nearest rank: the 99th of 100
     assert snap.max_total_s == pytest.approx(max(lateness))
+
+
+@settings(max_examples=200, deadline=None)
+@given(window=st.integers(1, 400), values=st.lists(st.floats(-1e-3, 5e-2, allow_nan=False), min_size=1, max_size=900))
+def test_period_stats_p99_is_the_nearest_rank_of_the_window(window, values) -> None:
+    # The snapshot finds the p99 by a partition; it must be the nearest-rank sample that
+    # numpy's inverted-CDF percentile gives, over the ring however often it wrapped.
+    stats = PeriodStats(window=window)
+    for v in values:
+        stats.record(v)
+    kept = np.array(values[-window:])
+    snap = stats.snapshot()
+    assert snap.p99_s == np.percentile(kept, 99.0, method="inverted_cdf")
+    assert (snap.min_s, snap.max_s, snap.window) == (kept.min(), kept.max(), kept.size)
 
 
 def test_period_stats_closed_form_and_reset() -> None:
