@@ -22,6 +22,7 @@ from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, open_bus, socketcan_ava
 from protocols.can_codec import Codec
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
 from protocols.e2e import E2EState
+from protocols.idle_poll import IdlePoll
 from protocols.realtime import BRIDGE_FIFO_PRIORITY
 from protocols.errors import SbdsError
 from protocols.logfmt import parse_line
@@ -107,14 +108,19 @@ class Hil:
         permitted (controller 50 > bridge 45 > firmware 40): what keeps the control loop on
         its deadlines on a machine with few cores. Off by default: the real-time daemons
         then take nearly all CPU from ordinary processes (a monitor, the bench, pytest).
+    idle_poll : bool
+        Keep every CPU polling while the HIL runs (:mod:`protocols.idle_poll`): on a VM a
+        halted vCPU wakes slowly, and each tick starts from one. Off by default: it holds
+        every CPU at 100 %.
     """
 
     def __init__(self, workdir: str | Path, *, bus: BusChoice | None = None,
                  firmware_args: Sequence[str] = (), controller_args: Sequence[str] = (),
                  controller: bool = True, startup_timeout_s: float = STARTUP_TIMEOUT_S,
-                 wait_valid: bool = True, realtime_setup: bool = False) -> None:
+                 wait_valid: bool = True, realtime_setup: bool = False, idle_poll: bool = False) -> None:
         self.workdir = Path(workdir)
         self.realtime_setup = realtime_setup
+        self.idle_poll: IdlePoll | None = IdlePoll() if idle_poll else None
         self.bus = (bus or BusChoice()).resolved()
         self.firmware_args = list(firmware_args)
         self.controller_args = list(controller_args)
@@ -149,6 +155,8 @@ class Hil:
             A child exits during start-up or the streams do not become VALID in time.
         """
         self.workdir.mkdir(parents=True, exist_ok=True)
+        if self.idle_poll is not None:
+            self.idle_poll.start()
         if self.bus.needs_bridge():
             self.bridge = RemoteBridge(fifo_priority=BRIDGE_FIFO_PRIORITY if self.realtime_setup else 0)
             self.bridge.start()
@@ -293,6 +301,8 @@ class Hil:
         if self.bridge is not None:
             self.bridge.stop()
             self.bridge = None
+        if self.idle_poll is not None:
+            self.idle_poll.stop()
         return codes
 
 
@@ -316,6 +326,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--law", default="skyhook")
     p.add_argument("--run-s", type=float, default=float("inf"), help="stop after this many seconds")
     p.add_argument("--workdir", default="out/hil", help="where the process logs go")
+    p.add_argument("--realtime-setup", action="store_true",
+                   help="SCHED_FIFO (where permitted) for the daemons and the bridge, as the benchmark runs them")
+    p.add_argument("--idle-poll", action="store_true",
+                   help="keep every CPU polling while the HIL runs (a VM's halted vCPUs wake slowly; "
+                        "holds the CPUs at 100 %%)")
     add_debug_argument(p)
     return p
 
@@ -324,11 +339,14 @@ def _body(args: argparse.Namespace) -> int:
     stop = {"flag": False}
     signal.signal(signal.SIGTERM, lambda *a: stop.update(flag=True))
     hil = Hil(args.workdir, bus=BusChoice(args.interface, args.channel),
-              firmware_args=["--clock", args.clock], controller_args=["--clock", args.clock, "--law", args.law])
+              firmware_args=["--clock", args.clock], controller_args=["--clock", args.clock, "--law", args.law],
+              realtime_setup=args.realtime_setup, idle_poll=args.idle_poll)
     start = time.monotonic()
     try:
         with hil:
             print(f"HIL up on {' '.join(hil.bus_args)}; logs in {args.workdir}; Ctrl-C stops", flush=True)
+            if hil.idle_poll is not None:
+                print(hil.idle_poll.describe(), flush=True)
             while not stop["flag"] and time.monotonic() - start < args.run_s:
                 hil.check_children()
                 hil.monitor.recv(timeout=0.1)

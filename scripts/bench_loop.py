@@ -32,6 +32,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import os
 import sys
 import tempfile
@@ -49,6 +50,7 @@ from protocols.bus import BRIDGE_SERVERS, RemoteBridge  # noqa: E402
 from protocols.can_codec import Codec  # noqa: E402
 from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
+from protocols.idle_poll import IdlePoll  # noqa: E402
 from tests import faultkit as fk  # noqa: E402
 
 #: Issue-4 targets.
@@ -76,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-rt-throttle", action="store_true",
                    help="root: turn the kernel's real-time throttling off for the run (sched_rt_runtime_us -1, "
                         "as on a dedicated rig), restored afterwards")
+    p.add_argument("--idle-poll", choices=("on", "off"), default="on",
+                   help="on (default): a SCHED_IDLE spinner per CPU during the runs, so no vCPU halts between "
+                        "ticks (protocols/idle_poll.py); off: CPUs idle as they will")
     p.add_argument("--json", metavar="FILE", help="also write the figures here")
     p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
     add_debug_argument(p)
@@ -317,10 +322,18 @@ def _body(args: argparse.Namespace) -> int:
     os.environ["SBDS_BRIDGE_SERVER"] = args.bridge_server
     print(f"bench_loop: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start; "
           f"bridge server {args.bridge_server}; {_rt_throttle()}")
+    hot, slept = reference_step_us(), reference_step_us(1000, 1e-3)
+    with IdlePoll() as poll:
+        polled = reference_step_us(1000, 1e-3) if poll.reason is None else math.nan
     print(f"bench_loop: reference (this machine now): decode + control step + encode in one process, hot, "
-          f"{reference_step_us():.0f} us median; after sleeping 1 ms each, {reference_step_us(1000, 1e-3):.0f} us")
+          f"{hot:.0f} us median; after sleeping 1 ms each, {slept:.0f} us ({polled:.0f} us with idle polling)")
     results = []
     with contextlib.ExitStack() as stack:
+        if args.idle_poll == "on":
+            poll = stack.enter_context(IdlePoll())
+            print(f"bench_loop: {poll.describe()}")
+        else:
+            print("bench_loop: idle poll off (--idle-poll off)")
         stack.enter_context(rt_throttle_off(args.no_rt_throttle))
         if args.no_rt_throttle:
             print(f"bench_loop: for this run {_rt_throttle()} (restored at the end)")

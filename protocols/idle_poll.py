@@ -1,0 +1,171 @@
+"""Keep idle CPUs busy-polling instead of halting: a user-space stand-in for ``idle=poll``.
+
+On a virtual machine an idle vCPU halts, and the host deschedules it; the first work after
+it wakes runs 2-3x slower than back-to-back work. On this project's 2-vCPU firecracker VM
+one decode + control step + encode took 59 us hot and 165-215 us after a 1 ms sleep; with
+an idle spinner on each CPU, 77-119 us. There is no cpuidle driver to tune there
+(``/sys/devices/system/cpu/cpuidle/current_driver`` is ``none``, so ``/dev/cpu_dma_latency``
+changes nothing), and the kernel command line (``idle=poll``, ``cpuidle_haltpoll.force``)
+is the host's. So the HIL launcher can start one spinner per CPU at ``SCHED_IDLE``: it
+runs only when nothing else wants that CPU, and every other task preempts it at once.
+
+The price is a CPU at 100 % all the time (power, and a shared host's time), so it is off
+unless asked for (:class:`bench.launch.Hil` ``idle_poll``, ``bench_loop.py``'s default).
+Beside daemons started by hand: ``python -m protocols.idle_poll`` until Ctrl-C.
+
+A spinner exits by itself when the process that started it goes away, so a killed
+launcher leaves none behind.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterable, Sequence
+
+#: Empty loop passes between two looks at the parent (about 0.3 ms of Python here):
+#: rare enough to stay off the kernel, often enough to exit soon after an orphaning.
+_SPIN_BATCH = 10_000
+#: How long a spinner gets to exit after SIGTERM before SIGKILL [s].
+_STOP_TIMEOUT_S = 5.0
+
+
+def available() -> str | None:
+    """None when idle polling can run here; otherwise why not (one line)."""
+    if not hasattr(os, "SCHED_IDLE") or not hasattr(os, "sched_setaffinity"):
+        return "needs Linux (SCHED_IDLE and CPU affinity)"
+    return None
+
+
+class IdlePoll:
+    """One ``SCHED_IDLE`` spinner process per CPU (a context manager).
+
+    Parameters
+    ----------
+    cpus : iterable of int, optional
+        CPUs to keep polling; default: every CPU this process may run on.
+
+    Raises
+    ------
+    ValueError
+        An empty or unknown CPU set.
+    """
+
+    def __init__(self, cpus: Iterable[int] | None = None) -> None:
+        self.reason = available()
+        allowed = set(os.sched_getaffinity(0)) if self.reason is None else set()
+        wanted = sorted(allowed if cpus is None else set(cpus))
+        if self.reason is None:
+            unknown = sorted(set(wanted) - allowed)
+            if not wanted or unknown:
+                raise ValueError(f"idle poll CPUs {wanted}: {'unknown ' + str(unknown) if unknown else 'none'}; "
+                                 f"allowed: a subset of {sorted(allowed)}")
+        self.cpus = tuple(wanted)
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def __enter__(self) -> IdlePoll:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        """Start the spinners (nothing where :func:`available` says why not)."""
+        if self.reason is not None or self.procs:
+            return
+        path = os.pathsep.join(p for p in (_package_root(), os.environ.get("PYTHONPATH")) if p)
+        for cpu in self.cpus:
+            self.procs.append(subprocess.Popen(
+                [sys.executable, "-m", "protocols.idle_poll", "--spinner", str(cpu), str(os.getpid())],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                env={**os.environ, "PYTHONPATH": path}))
+
+    def stop(self) -> None:
+        """Stop and reap every spinner."""
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self.procs:
+            try:
+                proc.wait(timeout=_STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=_STOP_TIMEOUT_S)
+        for proc in self.procs:
+            if proc.stderr is not None:
+                proc.stderr.close()
+        self.procs = []
+
+    def describe(self) -> str:
+        """One line for a benchmark's or a log's header."""
+        if self.reason is not None:
+            return f"idle poll: not applied ({self.reason})"
+        running = sum(p.poll() is None for p in self.procs)
+        return f"idle poll: {running} SCHED_IDLE spinner(s) on CPU {', '.join(map(str, self.cpus))}"
+
+
+def _package_root() -> str:
+    return os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def spin(cpu: int, parent_pid: int) -> int:
+    """The spinner: pinned to ``cpu`` at SCHED_IDLE, until SIGTERM or ``parent_pid`` is gone.
+
+    Returns
+    -------
+    int
+        0 after a stop; 1 when SCHED_IDLE could not be set (a spinner at normal
+        priority would take CPU time from real work, so it does not run at all).
+    """
+    try:
+        os.sched_setaffinity(0, {cpu})
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except OSError as exc:
+        print(f"idle poll: cannot pin to CPU {cpu} at SCHED_IDLE ({exc.strerror})", file=sys.stderr)
+        return 1
+    stopping = []
+    signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
+    signal.signal(signal.SIGINT, lambda *_: stopping.append(True))
+    batch = range(_SPIN_BATCH)
+    # An empty loop: no system call (each one costs a VM exit's worth here) and no memory
+    # traffic to speak of, so the CPU stays awake without disturbing the other one.
+    while not stopping and os.getppid() == parent_pid:
+        for _ in batch:
+            pass
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m protocols.idle_poll [CPU ...]``: keep those CPUs (default all) polling
+    until Ctrl-C or SIGTERM."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args[:1] == ["--spinner"] and len(args) == 3:
+        return spin(int(args[1]), int(args[2]))
+    try:
+        cpus = [int(a) for a in args] or None
+        poll = IdlePoll(cpus)
+    except ValueError as exc:
+        print(f"error: {exc}" if "idle poll" in str(exc) else f"error: CPU numbers expected, got {args}",
+              file=sys.stderr)
+        return 2
+    if poll.reason is not None:
+        print(f"error: {poll.describe()}", file=sys.stderr)
+        return 2
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    with poll:
+        print(poll.describe(), flush=True)
+        try:
+            while not stop and all(p.poll() is None for p in poll.procs):
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
