@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import array
+import gc
 import math
 import os
 import signal
@@ -286,6 +287,9 @@ def _sample_late(link: ControllerLink, expected_s: float, frame_period_s: float)
 #: deadline, and at the latest this late [s] (a tenth of its 100 ms cycle).
 HEARTBEAT_SLACK = 0.6
 HEARTBEAT_MAX_DELAY_S = 0.01
+#: Every this many heartbeats the collector runs over all generations, the young ones at
+#: every heartbeat (10 s and 0.1 s at the default heartbeat period).
+FULL_GC_EVERY = 100
 
 
 def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: Stop,
@@ -299,7 +303,8 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
     tick whose frame is late then waits for it up to ``config.sample_wait_s`` (at most
     half a period) past its deadline. The loop runs on ``link.clock`` and ``sleep``.
     The heartbeat waits for a tick with room for it (:data:`HEARTBEAT_SLACK`), at most
-    :data:`HEARTBEAT_MAX_DELAY_S`.
+    :data:`HEARTBEAT_MAX_DELAY_S`; the garbage collector is off in the loop and runs right
+    after each heartbeat instead (:data:`FULL_GC_EVERY`).
     """
     sched = LoopScheduler(config.period_s, link.clock, sleep, overrun_limit=config.overrun_limit,
                           overrun_recovery_ticks=config.overrun_recovery_periods, stats_window=config.stats_window)
@@ -315,39 +320,51 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
         log.info("sample_wait", detail="off: this process has one CPU")
     lead_s = lock.lead_s if lock is not None else 0.0
     hb_slack_s = HEARTBEAT_SLACK * config.period_s
-    sched.start()
-    start = link.clock()
-    next_hb = start
-    while not stop.requested and link.clock() - start < run_s:
-        tick = sched.wait_next()
-        link.drain(0.0)
-        waited = 0.0
-        if wait_s > 0 and _sample_late(link, tick.deadline - lead_s, frame_period):
-            # This tick's frame is late: wait for it, a bounded time, rather than answer
-            # the previous one (a period of extra latency for that frame). Polled, not
-            # slept: a kernel with coarse timers (user-mode Linux: a jiffy) would turn a
-            # 0.3 ms sleep into several ms, and a sleep's wake-up starts on cold caches.
-            began = link.clock()
-            end = tick.deadline + wait_s
-            while not link.drain(0.0, until_sample=True) and link.clock() < end:
-                pass
-            waited = link.clock() - began
-        inputs = link.inputs(tick.now, overrun=sched.overrun_tripped)
-        cmd = core.step(inputs, tick.now)
-        link.send_command(cmd)
-        if lock is not None and inputs.sensor_new:
-            sched.shift(lock.correction(link.sample_arrival_s, tick.deadline))
-        if trace is not None:
-            trace.add(tick, link.clock(), config.period_s, fresh=inputs.sensor_new,
-                      phase_error_s=lock.error_s if lock is not None and inputs.sensor_new else math.nan,
-                      waited_s=waited)
-        if tick.now >= next_hb and (link.clock() + hb_slack_s <= sched.next_deadline()
-                                    or tick.now >= next_hb + HEARTBEAT_MAX_DELAY_S):
-            # In a tick with room before the next deadline: the statistics and the frame
-            # took 0.3-0.5 ms in the 1 kHz loop here, an overrun after a long step.
-            link.send_heartbeat(core, sched)
-            link.sync_clocks()
-            next_hb = tick.now + config.heartbeat_period_s
+    heartbeats = 0
+    # Collections would otherwise come wherever the allocation count trips (a young one
+    # took 0.2-0.4 ms in the 1 kHz loop here, an old one over 1 ms: overruns); they run in
+    # the heartbeat's room instead, where they find little to do (a few us hot).
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        sched.start()
+        start = link.clock()
+        next_hb = start
+        while not stop.requested and link.clock() - start < run_s:
+            tick = sched.wait_next()
+            link.drain(0.0)
+            waited = 0.0
+            if wait_s > 0 and _sample_late(link, tick.deadline - lead_s, frame_period):
+                # This tick's frame is late: wait for it, a bounded time, rather than answer
+                # the previous one (a period of extra latency for that frame). Polled, not
+                # slept: a kernel with coarse timers (user-mode Linux: a jiffy) would turn a
+                # 0.3 ms sleep into several ms, and a sleep's wake-up starts on cold caches.
+                began = link.clock()
+                end = tick.deadline + wait_s
+                while not link.drain(0.0, until_sample=True) and link.clock() < end:
+                    pass
+                waited = link.clock() - began
+            inputs = link.inputs(tick.now, overrun=sched.overrun_tripped)
+            cmd = core.step(inputs, tick.now)
+            link.send_command(cmd)
+            if lock is not None and inputs.sensor_new:
+                sched.shift(lock.correction(link.sample_arrival_s, tick.deadline))
+            if trace is not None:
+                trace.add(tick, link.clock(), config.period_s, fresh=inputs.sensor_new,
+                          phase_error_s=lock.error_s if lock is not None and inputs.sensor_new else math.nan,
+                          waited_s=waited)
+            if tick.now >= next_hb and (link.clock() + hb_slack_s <= sched.next_deadline()
+                                        or tick.now >= next_hb + HEARTBEAT_MAX_DELAY_S):
+                # In a tick with room before the next deadline: the statistics and the frame
+                # took 0.3-0.5 ms in the 1 kHz loop here, an overrun after a long step.
+                link.send_heartbeat(core, sched)
+                link.sync_clocks()
+                next_hb = tick.now + config.heartbeat_period_s
+                gc.collect(2 if heartbeats % FULL_GC_EVERY == 0 else 1)
+                heartbeats += 1
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     return sched
 
 

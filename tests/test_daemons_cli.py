@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gc
+
 import pytest
 
 from controller.daemon import main as controller_main
@@ -235,12 +237,13 @@ class _BusyTickBus:
                 self.stop.requested = True
         elif msg.arbitration_id == self.heartbeat_id:
             self.heartbeats.append((self.commands - 1, self.clock.now))
+        self.gc_on_in_loop = getattr(self, "gc_on_in_loop", False) or gc.isenabled()
 
 
 def test_the_heartbeat_waits_for_a_tick_with_room_at_most_ten_ms():
     from controller.config import load_config
     from controller.core import ControlCore
-    from controller.daemon import HEARTBEAT_MAX_DELAY_S, ControllerLink, Stop, run_realtime
+    from controller.daemon import FULL_GC_EVERY, HEARTBEAT_MAX_DELAY_S, ControllerLink, Stop, run_realtime
 
     config = load_config(None, environ={}, flags={"rate_hz": 1000.0})
     clock = _FakeClock()
@@ -251,7 +254,21 @@ def test_the_heartbeat_waits_for_a_tick_with_room_at_most_ten_ms():
     bus = _BusyTickBus(clock, busy, 7e-4, ticks=420, stop=stop)
     link = ControllerLink(bus, clock=clock)
     link.start()
-    run_realtime(ControlCore.from_config(config), link, config, stop, run_s=30.0, sleep=clock.sleep)
+    collections: list[int] = []
+
+    def seen(phase, info):
+        if phase == "start":
+            collections.append(info["generation"])
+
+    gc.callbacks.append(seen)
+    try:
+        run_realtime(ControlCore.from_config(config), link, config, stop, run_s=30.0, sleep=clock.sleep)
+    finally:
+        gc.callbacks.remove(seen)
+    # The collector was off in the loop and ran once per heartbeat instead, all of it
+    # at the first; it is on again after.
+    assert not bus.gc_on_in_loop and gc.isenabled()
+    assert collections == [2] + [1] * (len(bus.heartbeats) - 1) and FULL_GC_EVERY > len(bus.heartbeats)
     ticks = [t for t, _ in bus.heartbeats]
     assert len(ticks) == 5 and ticks[0] == 0
     due = 0.0
