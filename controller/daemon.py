@@ -283,9 +283,11 @@ def _sample_late(link: ControllerLink, expected_s: float, frame_period_s: float)
             and link.sample_arrival_s < expected_s - 0.5 * frame_period_s)
 
 
-#: The heartbeat goes out in a tick that leaves this share of a period before the next
-#: deadline, and at the latest this late [s] (a tenth of its 100 ms cycle).
+#: The heartbeat goes out in a tick that leaves room for it before the next deadline:
+#: its own cost (a running mean of what it took, this share of a period until measured)
+#: plus this share of a period; at the latest this late [s] (a tenth of its 100 ms cycle).
 HEARTBEAT_SLACK = 0.6
+HEARTBEAT_MARGIN = 0.1
 HEARTBEAT_MAX_DELAY_S = 0.01
 #: Every this many heartbeats the collector runs over all generations, the young ones at
 #: every heartbeat (10 s and 0.1 s at the default heartbeat period).
@@ -302,7 +304,7 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
     ``config.phase_lead_s`` after the sensor frames' arrivals (:class:`PhaseLock`); a
     tick whose frame is late then waits for it up to ``config.sample_wait_s`` (at most
     half a period) past its deadline. The loop runs on ``link.clock`` and ``sleep``.
-    The heartbeat waits for a tick with room for it (:data:`HEARTBEAT_SLACK`), at most
+    The heartbeat waits for a tick with room for it (:data:`HEARTBEAT_MARGIN`), at most
     :data:`HEARTBEAT_MAX_DELAY_S`; the garbage collector is off in the loop and runs right
     after each heartbeat instead (:data:`FULL_GC_EVERY`).
     """
@@ -319,7 +321,7 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
         wait_s = 0.0
         log.info("sample_wait", detail="off: this process has one CPU")
     lead_s = lock.lead_s if lock is not None else 0.0
-    hb_slack_s = HEARTBEAT_SLACK * config.period_s
+    hb_cost_s = HEARTBEAT_SLACK * config.period_s
     heartbeats = 0
     # Collections would otherwise come wherever the allocation count trips (a young one
     # took 0.2-0.4 ms in the 1 kHz loop here, an old one over 1 ms: overruns); they run in
@@ -353,15 +355,18 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
                 trace.add(tick, link.clock(), config.period_s, fresh=inputs.sensor_new,
                           phase_error_s=lock.error_s if lock is not None and inputs.sensor_new else math.nan,
                           waited_s=waited)
-            if tick.now >= next_hb and (link.clock() + hb_slack_s <= sched.next_deadline()
-                                        or tick.now >= next_hb + HEARTBEAT_MAX_DELAY_S):
-                # In a tick with room before the next deadline: the statistics and the frame
-                # took 0.3-0.5 ms in the 1 kHz loop here, an overrun after a long step.
+            now = link.clock()
+            room = sched.next_deadline() - now - HEARTBEAT_MARGIN * config.period_s
+            if tick.now >= next_hb and (hb_cost_s <= room or tick.now >= next_hb + HEARTBEAT_MAX_DELAY_S):
+                # In a tick with room before the next deadline: the statistics, the frame
+                # and the collection took 0.3-0.5 ms in the 1 kHz loop here, an overrun
+                # after a long step.
                 link.send_heartbeat(core, sched)
                 link.sync_clocks()
                 next_hb = tick.now + config.heartbeat_period_s
                 gc.collect(2 if heartbeats % FULL_GC_EVERY == 0 else 1)
                 heartbeats += 1
+                hb_cost_s += 0.25 * (link.clock() - now - hb_cost_s)
     finally:
         if gc_was_enabled:
             gc.enable()

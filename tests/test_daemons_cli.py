@@ -248,12 +248,13 @@ def test_the_heartbeat_waits_for_a_tick_with_room_at_most_ten_ms():
     config = load_config(None, environ={}, flags={"rate_hz": 1000.0})
     clock = _FakeClock()
     stop = Stop()
-    # Long steps (0.7 ms of a 1 ms period) from before the second heartbeat is due until
+    # Long steps (0.95 ms of a 1 ms period) from before the second heartbeat is due until
     # long after, and a short run of them over the third one's due time.
     busy = set(range(95, 140)) | set(range(205, 214))
-    bus = _BusyTickBus(clock, busy, 7e-4, ticks=420, stop=stop)
+    bus = _BusyTickBus(clock, busy, 9.5e-4, ticks=420, stop=stop)
     link = ControllerLink(bus, clock=clock)
     link.start()
+    core = ControlCore.from_config(config)
     collections: list[int] = []
 
     def seen(phase, info):
@@ -262,7 +263,7 @@ def test_the_heartbeat_waits_for_a_tick_with_room_at_most_ten_ms():
 
     gc.callbacks.append(seen)
     try:
-        run_realtime(ControlCore.from_config(config), link, config, stop, run_s=30.0, sleep=clock.sleep)
+        run_realtime(core, link, config, stop, run_s=30.0, sleep=clock.sleep)
     finally:
         gc.callbacks.remove(seen)
     # The collector was off in the loop and ran once per heartbeat instead, all of it
