@@ -46,7 +46,7 @@ import cantools
 import cantools.database
 from cantools.database.can import Database, Message
 
-from protocols.e2e import E2EConfig, E2EReceiver, E2EResult, E2ESender, E2EState, Status
+from protocols.e2e import E2EConfig, E2EReceiver, E2EResult, E2ESender, E2EState, Status, is_usable
 from protocols.errors import ConfigError, SbdsError
 
 logger = logging.getLogger(__name__)
@@ -139,7 +139,7 @@ class DecodedFrame(NamedTuple):
     @property
     def usable(self) -> bool:
         """True when the frame may be applied: OK or OK_SOME_LOST in a VALID stream."""
-        return (self.status is Status.OK or self.status is Status.OK_SOME_LOST) and self.state is E2EState.VALID
+        return is_usable(self.status, self.state)
 
 
 class RateLimitedLog:
@@ -365,8 +365,9 @@ class Codec:
         self._app_defs = {m.name: tuple(s for s in m.signals if s.name not in HEADER_SIGNALS)
                           for m in self.db.messages}
         self._app_signals = {name: tuple(s.name for s in defs) for name, defs in self._app_defs.items()}
-        self._bounds = {name: tuple((s.name, s, -math.inf if s.minimum is None else s.minimum,
-                                     math.inf if s.maximum is None else s.maximum) for s in defs)
+        # Per application signal of each message, for encode: name, signal, DBC range.
+        self._bounds = {name: tuple((sig.name, sig, lo, hi) for sig, (_, _, _, lo, hi, _)
+                                    in zip(defs, self._limits[name], strict=True))
                         for name, defs in self._app_defs.items()}
         self._app_set = {name: frozenset(sigs) for name, sigs in self._app_signals.items()}
         # The application signals only: the E2E header is written by protect() (its
@@ -618,7 +619,7 @@ class Codec:
         for name, receiver in self._receivers.items():
             result = receiver.poll(now)
             if result is not None:
-                self.counters[result.status.value] += 1
+                self.counters[_STATUS_KEYS[result.status]] += 1
                 out[name] = result
         return out
 

@@ -171,6 +171,12 @@ class E2ESender:
         self.counter = (self.counter + 1) % COUNTER_MODULO
 
 
+def is_usable(status: Status, state: E2EState) -> bool:
+    """Whether a payload of ``status`` may be applied in a stream in ``state``: a good
+    status (OK, OK_SOME_LOST) in a VALID stream."""
+    return status in OK_STATUSES and state is E2EState.VALID
+
+
 class E2EResult(NamedTuple):
     """Outcome of one :meth:`E2EReceiver.check` or :meth:`E2EReceiver.poll` (a named
     tuple: one is made for every received frame, on the control loop's path)."""
@@ -180,8 +186,8 @@ class E2EResult(NamedTuple):
 
     @property
     def usable(self) -> bool:
-        """True when this payload may be applied: a good status in a VALID stream."""
-        return self.status in OK_STATUSES and self.state is E2EState.VALID
+        """True when this payload may be applied (:func:`is_usable`)."""
+        return is_usable(self.status, self.state)
 
 
 class E2EReceiver:
