@@ -15,8 +15,8 @@ against. Pure and vectorised: arrays in, arrays out, no I/O besides the loader.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import enum
+import functools
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -124,6 +124,18 @@ def _as_array(values: Any, name: str) -> FloatArray:
     return arr
 
 
+_LOW, _NONE, _HIGH = int(Clamp.LOW), int(Clamp.NONE), int(Clamp.HIGH)
+
+
+def _flag_bounds(lo: float, hi: float) -> tuple[float, float]:
+    """The bounds a target is flagged LOW/HIGH against: the range, widened by
+    FIXED_MODE_RTOL where it is one value (a fixed mode), so that value itself is NONE."""
+    if lo == hi:
+        tol = FIXED_MODE_RTOL * max(abs(lo), 1.0)
+        return lo - tol, hi + tol
+    return lo, hi
+
+
 def _mode(mode: int) -> Mode:
     try:
         return Mode(mode)
@@ -206,9 +218,10 @@ class ActuatorModel:
         """Motor angle per absorber travel, i_g * k_theta [rad/m]."""
         return self.i_g * self.k_theta
 
-    @property
+    @functools.cached_property
     def gain_n_s_ohm_per_m(self) -> float:
-        """``K = ke kt (i_g k_theta)^2``: damping times circuit resistance [N*s*ohm/m]."""
+        """``K = ke kt (i_g k_theta)^2``: damping times circuit resistance [N*s*ohm/m]
+        (computed once: the control loop maps damping to duty every period)."""
         return self.ke * self.kt * self.motion_ratio ** 2
 
     def _conductance_span(self, mode: Mode) -> tuple[float, float]:
@@ -222,6 +235,11 @@ class ActuatorModel:
 
     def _damping_of_conductance(self, g: Any) -> Any:
         return self.c0 + self.gain_n_s_ohm_per_m * g / (1.0 + self.Rm * g)
+
+    def _conductance_of_damping(self, c: Any) -> Any:
+        """:meth:`_damping_of_conductance` inverted (``c`` within the mode's range)."""
+        excess = c - self.c0
+        return excess / (self.gain_n_s_ohm_per_m - self.Rm * excess)
 
     def damping_n_s_per_m(self, duty: npt.ArrayLike, mode: int = Mode.ENERGY) -> FloatArray:
         """Damping coefficient at ``duty`` in ``mode`` (eqs. 30-31) [N*s/m].
@@ -290,34 +308,26 @@ class ActuatorModel:
         target = _as_array(target_n_s_per_m, "target damping")
         m = _mode(mode)
         rng = self.damping_range(m)
-        lo, hi = rng.min_n_s_per_m, rng.max_n_s_per_m
-        if lo == hi:
-            tol = FIXED_MODE_RTOL * max(abs(lo), 1.0)
-            lo, hi = lo - tol, hi + tol
+        lo, hi = _flag_bounds(rng.min_n_s_per_m, rng.max_n_s_per_m)
         clamped = np.where(target < lo, Clamp.LOW, np.where(target > hi, Clamp.HIGH, Clamp.NONE)).astype(np.int8)
         g0, dg = self._conductance_span(m)
         if dg == 0.0:
             duty = np.zeros_like(target)
         else:
-            excess = np.clip(target, rng.min_n_s_per_m, rng.max_n_s_per_m) - self.c0
-            g = excess / (self.gain_n_s_ohm_per_m - self.Rm * excess)  # c(g) inverted
+            g = self._conductance_of_damping(np.clip(target, rng.min_n_s_per_m, rng.max_n_s_per_m))
             duty = np.clip((g - g0) / dg, 0.0, 1.0)
         return DutyResult(duty, clamped, self.damping_n_s_per_m(duty, m))
 
     @functools.cached_property
     def _scalar_table(self) -> dict[Mode, tuple[float, ...]]:
-        """Per mode, what :meth:`duty_of` needs: g0, dg, the damping at duty 0 and 1, the
-        clamp bounds (widened for a fixed mode), and K, Rm, c0."""
+        """Per mode, what :meth:`duty_of` needs: g0, dg, the damping at duty 0 and 1, and
+        the bounds a target is flagged against."""
         table = {}
         for m in Mode:
             g0, dg = self._conductance_span(m)
-            c_lo = float(self._damping_of_conductance(g0))
-            c_hi = float(self._damping_of_conductance(g0 + dg))
-            lo, hi = c_lo, c_hi
-            if lo == hi:
-                tol = FIXED_MODE_RTOL * max(abs(lo), 1.0)
-                lo, hi = lo - tol, hi + tol
-            table[m] = (g0, dg, c_lo, c_hi, lo, hi, self.gain_n_s_ohm_per_m, self.Rm, self.c0)
+            rng = self.damping_range(m)
+            table[m] = (g0, dg, rng.min_n_s_per_m, rng.max_n_s_per_m,
+                        *_flag_bounds(rng.min_n_s_per_m, rng.max_n_s_per_m))
         return table
 
     def duty_of(self, target: float, mode: int = Mode.ENERGY) -> tuple[float, int, float]:
@@ -350,16 +360,14 @@ class ActuatorModel:
         row = self._scalar_table.get(mode)  # type: ignore[call-overload]
         if row is None:
             _mode(mode)  # raises the one-line error
-        g0, dg, c_lo, c_hi, lo, hi, gain, rm, c0 = row
-        clamp = -1 if target < lo else (1 if target > hi else 0)
+        g0, dg, c_lo, c_hi, lo, hi = row
+        clamp = _LOW if target < lo else (_HIGH if target > hi else _NONE)
         if dg == 0.0:
             duty = 0.0
         else:
-            excess = min(max(target, c_lo), c_hi) - c0
-            g = excess / (gain - rm * excess)
+            g = self._conductance_of_damping(min(max(target, c_lo), c_hi))
             duty = min(max((g - g0) / dg, 0.0), 1.0)
-        g = g0 + dg * duty
-        return duty, clamp, c0 + gain * g / (1.0 + rm * g)
+        return duty, clamp, self._damping_of_conductance(g0 + dg * duty)
 
     def _duty_for_scalar(self, target: float, m: Mode) -> DutyResult:
         """:meth:`duty_for_damping` of one float, through :meth:`duty_of`; 0-d results."""
