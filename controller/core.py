@@ -70,6 +70,8 @@ _RUN, _STOPPING, _FAULT, _STATE_PASSIVE, _INIT = (ControllerState.RUN, Controlle
 
 def _fault(bits: int) -> Fault:
     return _FAULT_OF[bits] if 0 <= bits < len(_FAULT_OF) else Fault(bits)
+
+
 #: Largest value of the heartbeat's 16-bit microsecond and 8-bit counter signals.
 _U16_MAX, _U8_MAX = 0xFFFF, 0xFF
 

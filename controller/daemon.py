@@ -286,7 +286,7 @@ def _sample_late(link: ControllerLink, expected_s: float, frame_period_s: float)
 #: The heartbeat goes out in a tick that leaves room for it before the next deadline:
 #: its own cost (a running mean of what it took, this share of a period until measured)
 #: plus this share of a period; at the latest this late [s] (a tenth of its 100 ms cycle).
-HEARTBEAT_SLACK = 0.6
+HEARTBEAT_FIRST_COST = 0.6
 HEARTBEAT_MARGIN = 0.1
 HEARTBEAT_MAX_DELAY_S = 0.01
 #: Every this many heartbeats the collector runs over all generations, the young ones at
@@ -321,7 +321,7 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
         wait_s = 0.0
         log.info("sample_wait", detail="off: this process has one CPU")
     lead_s = lock.lead_s if lock is not None else 0.0
-    hb_cost_s = HEARTBEAT_SLACK * config.period_s
+    hb_cost_s = HEARTBEAT_FIRST_COST * config.period_s
     heartbeats = 0
     # Collections would otherwise come wherever the allocation count trips (a young one
     # took 0.2-0.4 ms in the 1 kHz loop here, an old one over 1 ms: overruns); they run in
@@ -355,12 +355,14 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
                 trace.add(tick, link.clock(), config.period_s, fresh=inputs.sensor_new,
                           phase_error_s=lock.error_s if lock is not None and inputs.sensor_new else math.nan,
                           waited_s=waited)
+            if tick.now < next_hb:
+                continue
+            # In a tick with room before the next deadline: the statistics, the frame and
+            # the collection took 0.3-0.5 ms in the 1 kHz loop here, an overrun after a
+            # long step.
             now = link.clock()
             room = sched.next_deadline() - now - HEARTBEAT_MARGIN * config.period_s
-            if tick.now >= next_hb and (hb_cost_s <= room or tick.now >= next_hb + HEARTBEAT_MAX_DELAY_S):
-                # In a tick with room before the next deadline: the statistics, the frame
-                # and the collection took 0.3-0.5 ms in the 1 kHz loop here, an overrun
-                # after a long step.
+            if hb_cost_s <= room or tick.now >= next_hb + HEARTBEAT_MAX_DELAY_S:
                 link.send_heartbeat(core, sched)
                 link.sync_clocks()
                 next_hb = tick.now + config.heartbeat_period_s
