@@ -20,6 +20,7 @@ launcher leaves none behind.
 from __future__ import annotations
 
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -31,6 +32,10 @@ from collections.abc import Iterable, Sequence
 _SPIN_BATCH = 10_000
 #: How long a spinner gets to exit after SIGTERM before SIGKILL [s].
 _STOP_TIMEOUT_S = 5.0
+#: How long a spinner gets to start (a Python start-up) and pin itself [s].
+_START_TIMEOUT_S = 30.0
+#: What a spinner prints once it is pinned at SCHED_IDLE.
+_READY = "ready"
 
 
 def available() -> str | None:
@@ -64,7 +69,9 @@ class IdlePoll:
                 raise ValueError(f"idle poll CPUs {wanted}: {'unknown ' + str(unknown) if unknown else 'none'}; "
                                  f"allowed: a subset of {sorted(allowed)}")
         self.cpus = tuple(wanted)
-        self.procs: list[subprocess.Popen[bytes]] = []
+        self.procs: list[subprocess.Popen[str]] = []
+        #: Why a spinner is not running, one line per CPU that failed (see :meth:`start`).
+        self.failures: list[str] = []
 
     def __enter__(self) -> IdlePoll:
         self.start()
@@ -74,15 +81,32 @@ class IdlePoll:
         self.stop()
 
     def start(self) -> None:
-        """Start the spinners (nothing where :func:`available` says why not)."""
+        """Start the spinners and wait until each is pinned at SCHED_IDLE (nothing where
+        :func:`available` says why not). A spinner that cannot pin itself, or does not
+        start within a bound, is not left running; :attr:`failures` says why."""
         if self.reason is not None or self.procs:
             return
         path = os.pathsep.join(p for p in (_package_root(), os.environ.get("PYTHONPATH")) if p)
-        for cpu in self.cpus:
-            self.procs.append(subprocess.Popen(
-                [sys.executable, "-m", "protocols.idle_poll", "--spinner", str(cpu), str(os.getpid())],
-                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                env={**os.environ, "PYTHONPATH": path}))
+        started = [(cpu, subprocess.Popen(
+            [sys.executable, "-m", "protocols.idle_poll", "--spinner", str(cpu), str(os.getpid())],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env={**os.environ, "PYTHONPATH": path})) for cpu in self.cpus]
+        deadline = time.monotonic() + _START_TIMEOUT_S
+        for cpu, proc in started:
+            assert proc.stdout is not None and proc.stderr is not None
+            readable, _, _ = select.select([proc.stdout], [], [], max(0.0, deadline - time.monotonic()))
+            if readable and proc.stdout.readline().strip() == _READY:
+                self.procs.append(proc)
+                continue
+            if proc.poll() is None:
+                proc.kill()
+                why = f"did not start within {_START_TIMEOUT_S:g} s"
+            else:
+                why = proc.stderr.read().strip() or f"exited with {proc.returncode}"
+            proc.wait(timeout=_STOP_TIMEOUT_S)
+            proc.stdout.close()
+            proc.stderr.close()
+            self.failures.append(f"CPU {cpu}: {why}")
 
     def stop(self) -> None:
         """Stop and reap every spinner."""
@@ -96,16 +120,18 @@ class IdlePoll:
                 proc.kill()
                 proc.wait(timeout=_STOP_TIMEOUT_S)
         for proc in self.procs:
-            if proc.stderr is not None:
-                proc.stderr.close()
+            for pipe in (proc.stdout, proc.stderr):
+                if pipe is not None:
+                    pipe.close()
         self.procs = []
 
     def describe(self) -> str:
         """One line for a benchmark's or a log's header."""
         if self.reason is not None:
             return f"idle poll: not applied ({self.reason})"
-        running = sum(p.poll() is None for p in self.procs)
-        return f"idle poll: {running} SCHED_IDLE spinner(s) on CPU {', '.join(map(str, self.cpus))}"
+        running = [cpu for cpu, p in zip(self.cpus, self.procs) if p.poll() is None]
+        text = f"idle poll: {len(running)} SCHED_IDLE spinner(s) on CPU {', '.join(map(str, running)) or '-'}"
+        return text + "".join(f"; not on {f}" for f in self.failures)
 
 
 def _package_root() -> str:
@@ -125,8 +151,9 @@ def spin(cpu: int, parent_pid: int) -> int:
         os.sched_setaffinity(0, {cpu})
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     except OSError as exc:
-        print(f"idle poll: cannot pin to CPU {cpu} at SCHED_IDLE ({exc.strerror})", file=sys.stderr)
+        print(f"cannot pin to CPU {cpu} at SCHED_IDLE ({exc.strerror})", file=sys.stderr)
         return 1
+    print(_READY, flush=True)
     stopping = []
     signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
     signal.signal(signal.SIGINT, lambda *_: stopping.append(True))
@@ -147,10 +174,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return spin(int(args[1]), int(args[2]))
     try:
         cpus = [int(a) for a in args] or None
+    except ValueError:
+        print(f"error: CPU numbers expected, got {args}", file=sys.stderr)
+        return 2
+    try:
         poll = IdlePoll(cpus)
     except ValueError as exc:
-        print(f"error: {exc}" if "idle poll" in str(exc) else f"error: CPU numbers expected, got {args}",
-              file=sys.stderr)
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     if poll.reason is not None:
         print(f"error: {poll.describe()}", file=sys.stderr)

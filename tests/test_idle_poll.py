@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import os
+import select
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -14,18 +14,25 @@ from protocols.idle_poll import IdlePoll
 
 pytestmark = pytest.mark.skipif(idle_poll.available() is not None, reason=str(idle_poll.available()))
 
-
-def _wait(predicate, timeout_s: float = 10.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _policy_and_cpus(pid: int) -> tuple[int, set[int]]:
     return os.sched_getscheduler(pid), os.sched_getaffinity(pid)
+
+
+def _exited(pid: int, bound_s: float = 30.0) -> bool:
+    """Whether process ``pid`` (not our child) exits within ``bound_s``: its pidfd turns
+    readable when it does (an event, not a polling loop)."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return True  # gone and reaped already
+    try:
+        readable, _, _ = select.select([fd], [], [], bound_s)
+    finally:
+        os.close(fd)
+    return bool(readable)
 
 
 def test_one_sched_idle_spinner_per_cpu_pinned_and_reaped() -> None:
@@ -33,8 +40,8 @@ def test_one_sched_idle_spinner_per_cpu_pinned_and_reaped() -> None:
     with IdlePoll() as poll:
         assert len(poll.procs) == len(cpus)
         pids = [p.pid for p in poll.procs]
-        # Each sets its own policy and affinity right after start-up.
-        assert _wait(lambda: all(_policy_and_cpus(pid)[0] == os.SCHED_IDLE for pid in pids))
+        # start() returned once each had pinned itself at SCHED_IDLE.
+        assert all(_policy_and_cpus(pid)[0] == os.SCHED_IDLE for pid in pids) and poll.failures == []
         assert sorted(next(iter(_policy_and_cpus(pid)[1])) for pid in pids) == cpus
         assert all(len(_policy_and_cpus(pid)[1]) == 1 for pid in pids)
         assert f"{len(cpus)} SCHED_IDLE spinner(s)" in poll.describe()
@@ -46,27 +53,18 @@ def test_one_sched_idle_spinner_per_cpu_pinned_and_reaped() -> None:
 
 def test_a_spinner_exits_when_its_starter_dies() -> None:
     # A starter killed without cleanup (SIGKILL) must leave no spinner running.
-    code = ("import sys, time; from protocols.idle_poll import IdlePoll; p = IdlePoll([0]); p.start(); "
-            "print(p.procs[0].pid, flush=True); time.sleep(60)")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    code = ("import signal; from protocols.idle_poll import IdlePoll; p = IdlePoll([0]); p.start(); "
+            "print(p.procs[0].pid, flush=True); signal.pause()")
     starter = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
-                               env={**os.environ, "PYTHONPATH": root})
+                               env={**os.environ, "PYTHONPATH": ROOT})
     try:
         spinner = int(starter.stdout.readline())
-        assert _wait(lambda: _policy_and_cpus(spinner)[0] == os.SCHED_IDLE)
+        assert _policy_and_cpus(spinner) == (os.SCHED_IDLE, {0})
     finally:
         starter.kill()
         starter.wait(timeout=10)
         starter.stdout.close()
-
-    def gone() -> bool:
-        try:
-            with open(f"/proc/{spinner}/stat") as fh:
-                return fh.read().split(")")[-1].split()[0] == "Z"  # exited, its parent gone too
-        except FileNotFoundError:
-            return True
-
-    assert _wait(gone)
+    assert _exited(spinner)
 
 
 def test_an_unknown_cpu_is_refused_in_one_line() -> None:
@@ -75,8 +73,16 @@ def test_an_unknown_cpu_is_refused_in_one_line() -> None:
         IdlePoll([4096])
     with pytest.raises(ValueError, match="none"):
         IdlePoll([])
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     for bad, message in ((["4096"], f"allowed: a subset of {allowed}"), (["x"], "CPU numbers expected")):
         out = subprocess.run([sys.executable, "-m", "protocols.idle_poll", *bad], capture_output=True, text=True,
-                             env={**os.environ, "PYTHONPATH": root}, timeout=60)
+                             env={**os.environ, "PYTHONPATH": ROOT}, timeout=60)
         assert out.returncode == 2 and message in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_a_spinner_that_cannot_pin_itself_is_not_left_running_and_says_why() -> None:
+    poll = IdlePoll([0])
+    poll.cpus = (4096,)  # past the constructor's check: the spinner's own pinning fails
+    with poll:
+        assert poll.procs == [] and len(poll.failures) == 1
+        assert poll.failures[0].startswith("CPU 4096: cannot pin to CPU 4096 at SCHED_IDLE (")
+        assert poll.describe() == f"idle poll: 0 SCHED_IDLE spinner(s) on CPU -; not on {poll.failures[0]}"
