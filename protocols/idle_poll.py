@@ -186,14 +186,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {poll.describe()}", file=sys.stderr)
         return 2
     stop = []
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    # A flag, not KeyboardInterrupt: a second Ctrl-C must not cut the spinners' reaping short.
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.append(True))
     with poll:
         print(poll.describe(), flush=True)
-        try:
-            while not stop and all(p.poll() is None for p in poll.procs):
-                time.sleep(0.2)
-        except KeyboardInterrupt:
-            pass
+        while not stop and all(p.poll() is None for p in poll.procs):
+            time.sleep(0.2)
     return 0
 
 
