@@ -11,6 +11,7 @@ from controller.daemon import parse_set_flags
 from firmware_sim.process import main as firmware_main
 from protocols.bus import socketcan_problem
 from protocols.errors import ConfigError
+from tests.clocks import FakeClock
 
 
 def run(main, argv, capsys):
@@ -164,20 +165,6 @@ class _LateFrameBus:
             self.late, self.polls = self._frame(), 0
 
 
-class _FakeClock:
-    """Monotonic time that moves only by sleeps, and 1 us per read (a poll loop ends)."""
-
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def __call__(self) -> float:
-        self.now += 1e-6
-        return self.now
-
-    def sleep(self, dt: float) -> None:
-        self.now += max(dt, 0.0)
-
-
 @pytest.mark.parametrize(("wait_s", "cpus"), [(3e-4, 2), (0.0, 2), (3e-4, 1)])
 def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s, cpus, monkeypatch):
     import os
@@ -189,11 +176,11 @@ def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s, cpus, mo
     config = load_config(None, environ={}, flags={"rate_hz": 1000.0, "phase_lead_s": 1e-4,
                                                   "sample_wait_s": wait_s})
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cpus)))
-    clock = _FakeClock()
+    clock = FakeClock(read_step_s=1e-6)  # a poll loop on the clock ends
     stop = Stop()
     bus = _LateFrameBus(on_time=20, ticks=60, stop=stop)
     link = ControllerLink(bus, clock=clock)
-    bus.wall = lambda: clock.now + link.epoch_offset_s
+    bus.wall = lambda: clock.now_s + link.epoch_offset_s
     link.start()
     trace = TimingTrace()
     run_realtime(ControlCore.from_config(config), link, config, stop, run_s=30.0, trace=trace, sleep=clock.sleep)
@@ -214,7 +201,7 @@ def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s, cpus, mo
 class _BusyTickBus:
     """No sensor frames; the step of each tick in ``busy`` takes ``busy_s`` (of a fake clock)."""
 
-    def __init__(self, clock: _FakeClock, busy: set[int], busy_s: float, ticks: int, stop) -> None:
+    def __init__(self, clock: FakeClock, busy: set[int], busy_s: float, ticks: int, stop) -> None:
         from protocols.can_codec import Codec
 
         codec = Codec()
@@ -232,11 +219,11 @@ class _BusyTickBus:
             tick = self.commands
             self.commands += 1
             if tick in self.busy:
-                self.clock.now += self.busy_s
+                self.clock.work(self.busy_s)
             if self.commands >= self.ticks:
                 self.stop.requested = True
         elif msg.arbitration_id == self.heartbeat_id:
-            self.heartbeats.append((self.commands - 1, self.clock.now))
+            self.heartbeats.append((self.commands - 1, self.clock.now_s))
         self.gc_on_in_loop = getattr(self, "gc_on_in_loop", False) or gc.isenabled()
 
 
@@ -246,7 +233,7 @@ def test_the_heartbeat_waits_for_a_tick_with_room_at_most_ten_ms():
     from controller.daemon import FULL_GC_EVERY, HEARTBEAT_MAX_DELAY_S, ControllerLink, Stop, run_realtime
 
     config = load_config(None, environ={}, flags={"rate_hz": 1000.0})
-    clock = _FakeClock()
+    clock = FakeClock(read_step_s=1e-6)  # a poll loop on the clock ends
     stop = Stop()
     # Long steps (0.95 ms of a 1 ms period) from before the second heartbeat is due until
     # long after, and a short run of them over the third one's due time.

@@ -15,30 +15,9 @@ from hypothesis import strategies as st
 
 from controller.scheduler import LoopScheduler, PeriodStats, PhaseLock, Tick
 from protocols.realtime import realtime_setup
+from tests.clocks import FakeClock
 
 PERIOD_S = 0.002
-
-
-class FakeClock:
-    """Monotonic time that only moves when slept on or worked on."""
-
-    def __init__(self, t0_s: float = 1000.0, *, sleep_fraction: float = 1.0) -> None:
-        self.now_s = t0_s
-        self.sleep_fraction = sleep_fraction  # < 1: sleep returns early (signals, coarse timers)
-        self.oversleep_s: list[float] = []    # extra delay per sleep call, consumed in order
-        self.sleeps = 0
-
-    def __call__(self) -> float:
-        return self.now_s
-
-    def sleep(self, seconds: float) -> None:
-        assert seconds >= 0.0
-        self.sleeps += 1
-        extra = self.oversleep_s.pop(0) if self.oversleep_s else 0.0
-        self.now_s += seconds * self.sleep_fraction + extra
-
-    def work(self, seconds: float) -> None:
-        self.now_s += seconds
 
 
 def make(clock: FakeClock, **kwargs: object) -> LoopScheduler:
