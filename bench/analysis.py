@@ -73,9 +73,9 @@ from firmware_sim.physics.buffer import BufferSpecimen, load_buffer
 from firmware_sim.physics.network import GROUND, build_network
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
 from firmware_sim.physics.timedomain import Plant, simulate
-from protocols.can_codec import Mode
-from protocols.config import from_mapping
 from protocols.errors import RecordError
+from protocols.value_tables import Mode
+from runtime.config import from_mapping
 
 FloatArray = npt.NDArray[np.float64]
 

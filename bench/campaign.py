@@ -45,15 +45,14 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
-from bench.protocols import (DAQ_RATE_HZ, PROTOCOL_NAMES, PROTOCOLS, Drive, Protocol, RandomRoad, Replay,
-                             protocol_class)
+from bench.protocols import DAQ_RATE_HZ, PROTOCOL_NAMES, PROTOCOLS, Drive, Protocol, RandomRoad, Replay, protocol_class
 from controller.config import CLOCKS
 from controller.laws import LAW_NAMES
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
 from firmware_sim.physics.roads import load_time_history
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
-from protocols.config import bounded, from_mapping, line_of, load_toml
 from protocols.errors import ConfigError
+from runtime.cli import ArgumentParser, add_debug_argument, run_main
+from runtime.config import bounded, from_mapping, line_of, load_toml
 
 #: Keys of a ``[[test]]`` table that are not protocol parameters.
 TEST_KEYS: tuple[str, ...] = ("protocol", "name", "configurations", "control_law", "damping_n_s_per_m")
@@ -91,7 +90,7 @@ class CampaignDefaults:
     control_law: str = bounded("fixed", choices=LAW_NAMES, doc="controller law")
     clock: str = bounded("lockstep", choices=CLOCKS, doc="clock mode")
     rate_hz: float = bounded(DAQ_RATE_HZ, lo=1000.0, hi=100_000.0, unit="Hz", doc="DAQ and plant rate")
-    loop_rate_hz: float = bounded(500.0, lo=50.0, hi=2000.0, unit="Hz", doc="controller loop rate")
+    loop_rate_hz: float = bounded(500.0, lo=50.0, hi=1000.0, unit="Hz", doc="controller loop rate")
     seed: int = bounded(0, lo=0, hi=2**63 - 1, doc="default seed")
     damping_n_s_per_m: float | None = bounded(None, lo=0.0, hi=1e6, unit="N*s/m", doc="fixed law damping")
 

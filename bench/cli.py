@@ -27,9 +27,9 @@ from bench.recorder import to_csv
 from bench.report import write_report
 from bench.runner import CampaignRunner, hil_faults, load_run_tests
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
-from protocols.config import load_toml
 from protocols.errors import ConfigError
+from runtime.cli import ArgumentParser, add_debug_argument, run_main
+from runtime.config import load_toml
 
 
 def _say(msg: str) -> None:

@@ -17,8 +17,8 @@ from controller.damping import load_actuator_model
 from firmware_sim.actuator.circuit import Actuator
 from firmware_sim.actuator.datasheet import load_datasheet
 from firmware_sim.actuator.identify import identify_damping
-from protocols.can_codec import Mode
 from protocols.errors import ConfigError
+from protocols.value_tables import Mode
 
 
 def duty_sweep_payload(points: int = 21, velocity_amplitude_mps: float = 0.2, freq_hz: float = 2.0,

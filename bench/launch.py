@@ -18,14 +18,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, open_bus, socketcan_available
 from protocols.can_codec import Codec
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
 from protocols.e2e import E2EState
-from protocols.idle_poll import IdlePoll
-from protocols.realtime import BRIDGE_FIFO_PRIORITY
 from protocols.errors import SbdsError
-from protocols.logfmt import parse_line
+from runtime.bus import DEFAULT_CHANNEL, RemoteBridge, open_bus, socketcan_available
+from runtime.cli import ArgumentParser, add_debug_argument, run_main
+from runtime.idle_poll import IdlePoll
+from runtime.logfmt import parse_line
+from runtime.realtime import BRIDGE_FIFO_PRIORITY
 
 #: Streams that must be VALID before a run counts as up.
 STREAMS = ("SensorFrame", "ControllerCommand", "ActuatorStatus")
@@ -109,7 +109,7 @@ class Hil:
         its deadlines on a machine with few cores. Off by default: the real-time daemons
         then take nearly all CPU from ordinary processes (a monitor, the bench, pytest).
     idle_poll : bool
-        Keep every CPU polling while the HIL runs (:mod:`protocols.idle_poll`): on a VM a
+        Keep every CPU polling while the HIL runs (:mod:`runtime.idle_poll`): on a VM a
         halted vCPU wakes slowly, and each tick starts from one. Off by default: it holds
         every CPU at 100 %.
     """

@@ -32,8 +32,8 @@ from firmware_sim.physics.network import build_network
 from firmware_sim.physics.parameters import SuspensionParameters
 from firmware_sim.physics.roads import GD_N0_M3, METHODS, RoadSpec, generate_road, load_time_history, sine_profile
 from firmware_sim.physics.timedomain import continuous_model
-from protocols.config import bounded
 from protocols.errors import ConfigError
+from runtime.config import bounded
 
 FloatArray = npt.NDArray[np.float64]
 

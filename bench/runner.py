@@ -35,8 +35,8 @@ from controller.damping import load_actuator_model
 from firmware_sim.daq import SUSPENSION_CHANNELS
 from firmware_sim.exciter import BufferBench
 from firmware_sim.physics.parameters import SuspensionParameters, write_parameters
-from protocols.can_codec import Mode
 from protocols.errors import SbdsError, StreamError
+from protocols.value_tables import Mode
 
 #: Wall-clock allowance per second of drive, plus a fixed margin [s] (lockstep runs at
 #: least ~2x real time here; UML and loaded machines are slower).
@@ -322,7 +322,7 @@ def load_run_tests(campaign: Campaign, run_dir: Path, params: SuspensionParamete
 def hil_faults(run_dir: Path) -> list[str]:
     """Watchdog trips the firmware logged during the run, except those of planned controller
     restarts (between tests, when a test needs another law or damping)."""
-    from protocols.logfmt import parse_line
+    from runtime.logfmt import parse_line
 
     hil_dir = Path(run_dir) / "hil"
     planned = []

@@ -21,8 +21,8 @@ from bench import plots
 from firmware_sim.physics import calibration as cal
 from firmware_sim.physics import frequency as fr
 from firmware_sim.physics.parameters import PUBLIC_KEYS, SuspensionParameters, load_parameters
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
 from protocols.errors import ConfigError
+from runtime.cli import ArgumentParser, add_debug_argument, run_main
 
 SUSPENSIONS = ("ideal", "original", "sbds")
 SWEEP_PARAMS = ("kh_ratio", "ch_ratio", "mh_ratio", "Mh")

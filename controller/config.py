@@ -22,11 +22,10 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from protocols.config import bounded, from_mapping, line_of, load_toml
-from protocols.errors import ConfigError
-
 from controller import laws as _laws
 from controller.estimator import DEFAULT_RELATIVE_VELOCITY_BANDWIDTH_HZ, DEFAULT_SPRUNG_VELOCITY_CORNER_HZ
+from protocols.errors import ConfigError
+from runtime.config import bounded, from_mapping, line_of, load_toml
 
 #: Prefix of the controller's environment variables.
 ENV_PREFIX = "SBDS_CONTROLLER_"
@@ -101,7 +100,7 @@ class ControllerConfig:
         A cross-key rule is broken (differentiator bandwidth at or above Nyquist).
     """
 
-    rate_hz: float = bounded(500.0, lo=50.0, hi=2000.0, unit="Hz", doc="control loop rate")
+    rate_hz: float = bounded(500.0, lo=50.0, hi=1000.0, unit="Hz", doc="control loop rate (1 kHz keeps the DBC frame set within half of 1 Mbit/s)")
     clock: str = bounded("realtime", choices=CLOCKS,
                          doc="realtime: own absolute deadlines; lockstep: the plant is time master")
     law: str = bounded("skyhook", choices=_laws.LAW_NAMES, doc="control law used")

@@ -32,44 +32,26 @@ import math
 from collections.abc import Iterable
 from typing import TYPE_CHECKING, NamedTuple
 
-from protocols.can_codec import ControllerFaultBits, ControllerState, RateLimitedLog
-from protocols.errors import ConfigError
-
 from controller.config import ControllerConfig
 from controller.estimator import Estimate, Estimator, SensorSample
 from controller.laws import Law
-from controller.modes import ActuatorStatus, Mode, ModeManager
+from controller.modes import ActuatorStatus, ModeManager
 from controller.scheduler import PeriodStatsSnapshot
+from protocols.errors import ConfigError
+from protocols.ratelog import RateLimitedLog
+from protocols.value_tables import ControllerFaultBits, ControllerState, Mode
 
 if TYPE_CHECKING:
     from controller.damping import ActuatorModel
 
-__all__ = ["CommandOut", "ControlCore", "ControllerState", "Fault", "Heartbeat", "StepInputs", "run_offline"]
+__all__ = ["COMMANDABLE_MODES", "CommandOut", "ControlCore", "Heartbeat", "StepInputs", "run_offline"]
 
 logger = logging.getLogger(__name__)
 
-#: Controller fault bits: the DBC's ControllerHeartbeat.FaultBits (one definition, in
-#: protocols). SENSOR_INVALID, SENSOR_TIMEOUT, ACTUATOR_STATUS_INVALID, OVERRUNS,
-#: BUS_ERROR, CONFIG_ERROR.
-Fault = ControllerFaultBits
-_NO_FAULT = Fault(0)
-# The step works on the bits as plain ints and makes the Fault once, from this table: every
-# operation on an IntFlag is a Python-level call, several per period otherwise.
-_SENSOR_INVALID, _SENSOR_TIMEOUT = int(Fault.SENSOR_INVALID), int(Fault.SENSOR_TIMEOUT)
-_ACTUATOR_INVALID, _OVERRUNS, _BUS_ERROR = (int(Fault.ACTUATOR_STATUS_INVALID), int(Fault.OVERRUNS),
-                                            int(Fault.BUS_ERROR))
-_SENSOR_FAULTS = _SENSOR_INVALID | _SENSOR_TIMEOUT
-_FAULT_OF = tuple(Fault(bits) for bits in range(int(max(Fault)) << 1))
-_PASSIVE = Mode.PASSIVE
-#: The modes a command may carry, by value (OPEN is the firmware's, never requested).
-_COMMANDABLE: dict[int, Mode] = {int(m): m for m in (Mode.PASSIVE, Mode.ENERGY, Mode.REGEN)}
-_RUN, _STOPPING, _FAULT, _STATE_PASSIVE, _INIT = (ControllerState.RUN, ControllerState.STOPPING,
-                                                  ControllerState.FAULT, ControllerState.PASSIVE,
-                                                  ControllerState.INIT)
-
-
-def _fault(bits: int) -> Fault:
-    return _FAULT_OF[bits] if 0 <= bits < len(_FAULT_OF) else Fault(bits)
+#: Modes a command may carry (OPEN is the firmware's diagnostic mode, never requested).
+COMMANDABLE_MODES = frozenset({Mode.PASSIVE, Mode.ENERGY, Mode.REGEN})
+_NO_FAULT = ControllerFaultBits(0)
+_SENSOR_FAULTS = ControllerFaultBits.SENSOR_INVALID | ControllerFaultBits.SENSOR_TIMEOUT
 
 
 #: Largest value of the heartbeat's 16-bit microsecond and 8-bit counter signals.
@@ -100,7 +82,7 @@ class StepInputs(NamedTuple):
         An error frame was received since the previous step.
     overrun : bool
         The scheduler's overrun flag (``LoopScheduler.overrun_tripped``).
-    extra_faults : Fault
+    extra_faults : ControllerFaultBits
         Faults the caller detected itself (e.g. CONFIG_ERROR).
     """
 
@@ -113,7 +95,7 @@ class StepInputs(NamedTuple):
     actuator_age_s: float = 0.0
     bus_error: bool = False
     overrun: bool = False
-    extra_faults: Fault = _NO_FAULT
+    extra_faults: ControllerFaultBits = _NO_FAULT
 
 
 class CommandOut(NamedTuple):
@@ -128,7 +110,7 @@ class CommandOut(NamedTuple):
     target_damping : float
         Damping the controller intends with this mode and duty, by its actuator model
         [N*s/m] (TargetDamping signal).
-    faults : Fault
+    faults : ControllerFaultBits
         Active controller faults (ControllerFault = ``bool(faults)``).
     state : ControllerState
         INIT, RUN, PASSIVE, FAULT or STOPPING.
@@ -139,7 +121,7 @@ class CommandOut(NamedTuple):
     mode: Mode
     duty: float
     target_damping: float
-    faults: Fault
+    faults: ControllerFaultBits
     state: ControllerState = ControllerState.RUN
     plant_step: int | None = None
 
@@ -157,7 +139,7 @@ class Heartbeat:
     overruns : int
         Overrun count since start, saturated to 255.
     fault_bits : int
-        :data:`Fault` mask.
+        :class:`ControllerFaultBits` mask.
     """
 
     state: ControllerState
@@ -277,31 +259,31 @@ class ControlCore:
         self._now_s = now_s
         if self._start_s is None:
             self._start_s = now_s
-        faults = int(inputs.extra_faults)
+        faults = ControllerFaultBits(inputs.extra_faults)
         if inputs.bus_error:
             self._bus_error_until_s = now_s + self.bus_error_hold_s
         if inputs.bus_error or now_s < self._bus_error_until_s:
-            faults |= _BUS_ERROR
+            faults |= ControllerFaultBits.BUS_ERROR
         if inputs.overrun:
-            faults |= _OVERRUNS
+            faults |= ControllerFaultBits.OVERRUNS
         status = inputs.actuator
         if status is not None:
             fresh = inputs.actuator_valid and inputs.actuator_age_s <= self._actuator_timeout_s
             if not fresh or status.blocking_fault:
-                faults |= _ACTUATOR_INVALID
+                faults |= ControllerFaultBits.ACTUATOR_STATUS_INVALID
             if not fresh:
                 status = None  # never plan REGEN on a stale state of charge
         faults |= self._sensor_step(inputs, now_s)
         plant_step = inputs.sample.plant_step if inputs.sample is not None else None
-        command = self._decide(_fault(faults), status, plant_step)
+        command = self._decide(faults, status, plant_step)
         self._log_transitions(command)
         self.faults, self.state, self.last_command = command.faults, command.state, command
         return command
 
-    def _sensor_step(self, inputs: StepInputs, now_s: float) -> int:
+    def _sensor_step(self, inputs: StepInputs, now_s: float) -> ControllerFaultBits:
         """Feed a usable sample to the estimator; return the sensor fault bits."""
         sample = inputs.sample
-        faults = 0
+        faults = _NO_FAULT
         bad_frame = sample is not None and (sample.sensor_fault or not sample.is_finite())
         age_ok = math.isfinite(inputs.sensor_age_s) and inputs.sensor_age_s <= self.sensor_timeout_s
         usable = (sample is not None and inputs.sensor_valid and inputs.sensor_new and not bad_frame and age_ok)
@@ -320,50 +302,49 @@ class ControlCore:
                 self._estimate = est
                 self._warm_samples += 1
             else:  # cannot happen for a finite sample; never act on it if it does
-                faults |= _SENSOR_INVALID
+                faults |= ControllerFaultBits.SENSOR_INVALID
         elif bad_frame or (sample is not None and not inputs.sensor_valid and self._ever_valid):
             # INVALID after having been VALID; before the first VALID the stream is in
             # E2E INIT, which only the timeout below judges.
-            faults |= _SENSOR_INVALID
+            faults |= ControllerFaultBits.SENSOR_INVALID
         if not usable:
             since = self._last_sample_s if self._last_sample_s is not None else self._start_s
             # The timeout-th period without a usable sample faults (half a period of slack
             # so float rounding of k * period cannot move it by one step).
             if since is None or now_s - since > self.sensor_timeout_s - 0.5 * self.period_s:
-                faults |= _SENSOR_TIMEOUT
+                faults |= ControllerFaultBits.SENSOR_TIMEOUT
         if faults & _SENSOR_FAULTS:
             self._estimate = None
             self._restart_estimator = True
         return faults
 
-    def _decide(self, faults: Fault, status: ActuatorStatus | None, plant_step: int | None) -> CommandOut:
+    def _decide(self, faults: ControllerFaultBits, status: ActuatorStatus | None, plant_step: int | None) -> CommandOut:
         warming = self._estimate is None or self._warm_samples <= self.config.warmup_periods
         if self._stopping or faults or warming or self._estimate is None:
             # A NaN target makes the manager answer PASSIVE with duty 0.
             decision = self.modes.decide(math.nan, fault_active=bool(faults) or self._stopping, status=status)
             if self._stopping:
-                state = _STOPPING
+                state = ControllerState.STOPPING
             elif faults:
-                state = _FAULT
+                state = ControllerState.FAULT
             else:
-                state = _STATE_PASSIVE if self._ever_ran else _INIT
+                state = ControllerState.PASSIVE if self._ever_ran else ControllerState.INIT
         else:
             target = self.law.target_damping(self._estimate)
             decision = self.modes.decide(target, fault_active=False, status=status)
-            state = _RUN
+            state = ControllerState.RUN
             self._ever_ran = True
         mode, duty, damping = decision.mode, decision.duty, decision.damping_n_s_per_m
         # Last line: whatever went wrong above, never send a duty outside [0, 1] or NaN.
-        mode = _COMMANDABLE.get(mode)
-        if not (math.isfinite(duty) and math.isfinite(damping)) or mode is None:
-            mode, duty, damping = _PASSIVE, 0.0, self.modes.passive_damping_n_s_per_m
+        if not (math.isfinite(duty) and math.isfinite(damping)) or mode not in COMMANDABLE_MODES:
+            mode, duty, damping = Mode.PASSIVE, 0.0, self.modes.passive_damping_n_s_per_m
         duty = min(1.0, max(0.0, duty))
         return CommandOut(mode, duty, damping, faults, state, plant_step)
 
     def _log_transitions(self, command: CommandOut) -> None:
-        raised = int(command.faults) & ~int(self.faults)
+        raised = command.faults & ~self.faults
         if raised:
-            self._log(f"fault:{raised}", logging.WARNING, "controller fault %s -> PASSIVE", _fault(raised))
+            self._log(f"fault:{int(raised)}", logging.WARNING, "controller fault %s -> PASSIVE", raised)
         if command.state is not self.state:
             self._log(f"state:{command.state.name}", logging.INFO, "controller state %s -> %s",
                       self.state.name, command.state.name)

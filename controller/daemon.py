@@ -16,7 +16,6 @@ import array
 import gc
 import math
 import os
-import signal
 import sys
 import time
 import tomllib
@@ -33,13 +32,13 @@ from controller.estimator import SensorSample
 from controller.laws import LAW_NAMES
 from controller.modes import ActuatorStatus
 from controller.scheduler import LoopScheduler, PhaseLock, Tick
-from protocols.realtime import realtime_setup
-from protocols.bus import add_bus_arguments, open_bus
 from protocols.can_codec import Codec
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
 from protocols.e2e import E2EConfig, E2EState
 from protocols.errors import ConfigError
-from protocols.logfmt import get_logger, install_logging
+from runtime.bus import add_bus_arguments, open_bus
+from runtime.cli import ArgumentParser, StopFlag, add_debug_argument, run_main, stop_on_signals
+from runtime.logfmt import get_logger, install_logging
+from runtime.realtime import realtime_setup
 
 log = get_logger("controller")
 
@@ -58,14 +57,8 @@ ARRIVAL_PLAUSIBLE_S = 1.0
 ARRIVAL_AHEAD_S = 0.01
 
 
-class Stop:
-    """Set by SIGTERM/SIGINT."""
-
-    def __init__(self) -> None:
-        self.requested = False
-
-    def __call__(self, signum: int, frame: Any) -> None:
-        self.requested = True
+#: The messages the controller consumes.
+RECEIVES = ("SensorFrame", "AbsorberFrame", "ActuatorStatus")
 
 
 class ControllerLink:
@@ -84,7 +77,7 @@ class ControllerLink:
     def __init__(self, bus: can.BusABC, codec: Codec | None = None, clock=time.monotonic) -> None:
         self.bus = bus
         self.clock = clock
-        self.codec = codec or Codec(receives=("SensorFrame", "ActuatorStatus"), clock=clock)
+        self.codec = codec or Codec(receives=RECEIVES, clock=clock)
         self.sample: SensorSample | None = None
         self.sample_s = -math.inf
         self.sample_new = False
@@ -94,6 +87,9 @@ class ControllerLink:
         self.sample_arrival_s = math.nan
         #: Wall clock minus :attr:`clock`, to put bus stamps on the loop's clock [s].
         self.epoch_offset_s = time.time() - clock()
+        #: The latest usable AbsorberFrame: (PlantStep, rocker angle [rad], motor speed
+        #: [rad/s]); a SensorFrame takes them only when its PlantStep matches.
+        self.absorber: tuple[int, float, float] | None = None
         self.status: ActuatorStatus | None = None
         self.status_s = -math.inf
         self.bus_error = False
@@ -116,7 +112,7 @@ class ControllerLink:
     def start(self) -> None:
         """Start the receive streams' clocks now (start-up time is not a silent bus)."""
         now = self.clock()
-        for name in ("SensorFrame", "ActuatorStatus"):
+        for name in RECEIVES:
             self.codec.receiver(name).reset(now)
         self.sync_clocks()
 
@@ -159,14 +155,23 @@ class ControllerLink:
             self._last_plant_step = step
             self.plant_period_index = self._plant_step_base + step
             if frame.usable:
-                speed = self.status.motor_speed_rad_s if self.status is not None else None
+                angle = speed = None
+                if self.absorber is not None and self.absorber[0] == step:
+                    _, angle, speed = self.absorber
                 self.sample = SensorSample(float(s["SprungAcc"]), float(s["Travel"]), speed,
-                                           bool(s["SensorFault"]), step)
+                                           bool(s["SensorFault"]), step, angle)
                 self.sample_s = self._stamp()
                 self.sample_new = True
                 if self.plant_period_s is None:
                     self.sample_arrival_s = self._arrival(msg)
             return True
+        if frame.name == "AbsorberFrame":
+            s = frame.signals
+            # A clipped reading is a wrong value: better none than a wrong one.
+            clipped = frame.usable and (s["AngleClipped"] or s["SpeedClipped"])
+            self.absorber = ((int(s["PlantStep"]), float(s["RockerAngle"]), float(s["MotorSpeed"]))
+                             if frame.usable and not clipped else None)
+            return False
         if frame.name == "ActuatorStatus" and frame.usable:
             s = frame.signals
             self.status = ActuatorStatus(int(s["Mode"]), float(s["StorageSoc"]), int(s["FaultBits"]),
@@ -286,7 +291,7 @@ def _sample_late(link: ControllerLink, expected_s: float, frame_period_s: float)
 #: The heartbeat goes out in a tick that leaves room for it before the next deadline:
 #: its own cost (a running mean of what it took, this share of a period until measured)
 #: plus this share of a period; at the latest this late [s] (a tenth of its 100 ms cycle).
-HEARTBEAT_FIRST_COST = 0.6
+HEARTBEAT_FIRST_COST_FRACTION = 0.6
 HEARTBEAT_MARGIN = 0.1
 HEARTBEAT_MAX_DELAY_S = 0.01
 #: Every this many heartbeats the collector runs over all generations, the young ones at
@@ -294,7 +299,7 @@ HEARTBEAT_MAX_DELAY_S = 0.01
 FULL_GC_EVERY = 100
 
 
-def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: Stop,
+def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: StopFlag,
                  run_s: float = math.inf, trace: TimingTrace | None = None,
                  sleep: Callable[[float], object] = time.sleep) -> LoopScheduler:
     """Fixed-rate loop on absolute deadlines: drain, step, send; heartbeat every 100 ms.
@@ -321,7 +326,7 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
         wait_s = 0.0
         log.info("sample_wait", detail="off: this process has one CPU")
     lead_s = lock.lead_s if lock is not None else 0.0
-    hb_cost_s = HEARTBEAT_FIRST_COST * config.period_s
+    hb_cost_s = HEARTBEAT_FIRST_COST_FRACTION * config.period_s
     heartbeats = 0
     # Collections would otherwise come wherever the allocation count trips (a young one
     # took 0.2-0.4 ms in the 1 kHz loop here, an old one over 1 ms: overruns); they run in
@@ -375,7 +380,7 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
     return sched
 
 
-def run_lockstep(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: Stop,
+def run_lockstep(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: StopFlag,
                  run_s: float = math.inf, grace_s: float = LOCKSTEP_GRACE_S) -> None:
     """One step per SensorFrame (plant time); without frames for :data:`LOCKSTEP_GRACE_S`,
     one step per wall-clock period (so the core sees the silence and faults)."""
@@ -416,7 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(p)
     p.add_argument("--config", metavar="TOML", help="controller config (default: built-in defaults)")
     p.add_argument("--law", choices=LAW_NAMES, help="control law")
-    p.add_argument("--rate-hz", type=float, help="loop rate [Hz] (50..2000)")
+    p.add_argument("--rate-hz", type=float, help="loop rate [Hz] (50..1000)")
     p.add_argument("--clock", choices=CLOCKS, help="realtime or lockstep")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="any config key, e.g. laws.fixed.c=7300 (repeatable)")
@@ -463,41 +468,39 @@ def _body(args: argparse.Namespace) -> int:
     install_logging(log.proc)
     config = load_config(args.config, flags=_flags(args))
     core = ControlCore.from_config(config)
-    stop = Stop()
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    if args.realtime_setup:
-        for line in realtime_setup().lines():
-            log.info("realtime_setup", detail=line)
-    for name in ("lockstep_grace_s", "no_data_timeout_s"):
-        if not 0 < getattr(args, name) <= 60:
-            raise ConfigError(f"--{name.replace('_', '-')} {getattr(args, name)}; allowed: (0, 60] s")
-    e2e_config = E2EConfig(no_data_timeout_s=args.no_data_timeout_s)
-    with open_bus(args) as bus:
-        link = ControllerLink(bus, Codec(receives=("SensorFrame", "ActuatorStatus"), e2e_config=e2e_config))
-        link.start()
-        log.info("start", law=config.law, rate_hz=config.rate_hz, clock=config.clock, bus=bus.channel_info)
-        sched = None
-        try:
-            if config.clock == "lockstep":
-                run_lockstep(core, link, config, stop, args.run_s, args.lockstep_grace_s)
-            else:
-                trace = TimingTrace() if args.timing_npz else None
-                try:
-                    sched = run_realtime(core, link, config, stop, args.run_s, trace)
-                finally:
-                    if trace is not None:
-                        trace.save(args.timing_npz)
-        finally:
-            core.stop()
-            # Fail safe on the way out: PASSIVE, answering the last plant step.
-            cmd = core.step(link.inputs(link.clock()), link.clock())
-            link.send_command(cmd)
-            stats = sched.stats.snapshot() if sched is not None else None
-            log.info("stop", mode=cmd.mode.name, commands=link.commands_sent, frames=link.frames,
-                     codec=dict(link.codec.counters),
-                     **({"p99_us": round(stats.p99_s * 1e6, 1), "max_us": round(stats.max_s * 1e6, 1),
-                         "overruns": stats.overruns} if stats else {}))
+    with stop_on_signals() as stop:
+        if args.realtime_setup:
+            for line in realtime_setup().lines():
+                log.info("realtime_setup", detail=line)
+        for name in ("lockstep_grace_s", "no_data_timeout_s"):
+            if not 0 < getattr(args, name) <= 60:
+                raise ConfigError(f"--{name.replace('_', '-')} {getattr(args, name)}; allowed: (0, 60] s")
+        e2e_config = E2EConfig(no_data_timeout_s=args.no_data_timeout_s)
+        with open_bus(args) as bus:
+            link = ControllerLink(bus, Codec(receives=RECEIVES, e2e_config=e2e_config))
+            link.start()
+            log.info("start", law=config.law, rate_hz=config.rate_hz, clock=config.clock, bus=bus.channel_info)
+            sched = None
+            try:
+                if config.clock == "lockstep":
+                    run_lockstep(core, link, config, stop, args.run_s, args.lockstep_grace_s)
+                else:
+                    trace = TimingTrace() if args.timing_npz else None
+                    try:
+                        sched = run_realtime(core, link, config, stop, args.run_s, trace)
+                    finally:
+                        if trace is not None:
+                            trace.save(args.timing_npz)
+            finally:
+                core.stop()
+                # Fail safe on the way out: PASSIVE, answering the last plant step.
+                cmd = core.step(link.inputs(link.clock()), link.clock())
+                link.send_command(cmd)
+                stats = sched.stats.snapshot() if sched is not None else None
+                log.info("stop", mode=cmd.mode.name, commands=link.commands_sent, frames=link.frames,
+                         codec=dict(link.codec.counters),
+                         **({"p99_us": round(stats.p99_s * 1e6, 1), "max_us": round(stats.max_s * 1e6, 1),
+                             "overruns": stats.overruns} if stats else {}))
     return 0
 
 

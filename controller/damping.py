@@ -25,15 +25,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from protocols.actuator_params import SHARED_ACTUATOR_SPECS
-from protocols.can_codec import Mode
-from protocols.config import (
-    Quantity,
-    QuantitySpec,
-    load_parsed,
-    parse_quantities,
-)
 from protocols.errors import ConfigError, SbdsError
+from protocols.value_tables import Mode
+from runtime.actuator_params import SHARED_ACTUATOR_SPECS
+from runtime.config import Quantity, QuantitySpec, load_parsed, parse_quantities
 
 __all__ = ["ActuatorModel", "Clamp", "DampingDomainError", "DampingRange", "DutyResult", "LinearityDeviation",
            "MODEL_SPECS", "Mode", "default_model_path", "load_actuator_model"]
@@ -167,7 +162,7 @@ class ActuatorModel:
     converter_efficiency : float
         Converter power out / power in [-].
     provenance : mapping
-        For every field, its :class:`~protocols.config.Quantity`.
+        For every field, its :class:`~runtime.config.Quantity`.
 
     Raises
     ------

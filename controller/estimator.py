@@ -47,11 +47,15 @@ class SensorSample(NamedTuple):
     x_rel : float
         Suspension travel ``z_s - z_u`` [m], positive = extension.
     motor_speed_rad_s : float or None
-        Motor shaft speed [rad/s] when known (ActuatorStatus), positive = extension.
+        Motor shaft speed [rad/s] when known (AbsorberFrame of the same PlantStep),
+        positive = extension.
     sensor_fault : bool
         The sender marked a reading bad (SensorFrame.SensorFault): never use it.
     plant_step : int or None
         PlantStep of the frame (lockstep pairs command k with sensor frame k).
+    rocker_angle_rad : float or None
+        Rocker-arm angle from its static position [rad] when known (AbsorberFrame of the
+        same PlantStep): k_theta times the absorber's stroke.
     """
 
     a_s: float
@@ -59,11 +63,13 @@ class SensorSample(NamedTuple):
     motor_speed_rad_s: float | None = None
     sensor_fault: bool = False
     plant_step: int | None = None
+    rocker_angle_rad: float | None = None
 
     def is_finite(self) -> bool:
         """Whether the readings the estimator uses are finite numbers."""
         speed_ok = self.motor_speed_rad_s is None or math.isfinite(self.motor_speed_rad_s)
-        return math.isfinite(self.a_s) and math.isfinite(self.x_rel) and speed_ok
+        angle_ok = self.rocker_angle_rad is None or math.isfinite(self.rocker_angle_rad)
+        return math.isfinite(self.a_s) and math.isfinite(self.x_rel) and speed_ok and angle_ok
 
 
 class Estimate(NamedTuple):

@@ -38,10 +38,9 @@ import math
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
-from protocols.config import bounded, from_mapping, line_of
-from protocols.errors import ConfigError
-
 from controller.estimator import Estimate
+from protocols.errors import ConfigError
+from runtime.config import bounded, from_mapping, line_of
 
 #: Largest damping any law may ask for [N*s/m] (the DBC's TargetDamping range).
 C_LIMIT_N_S_PER_M = 100_000.0

@@ -1,12 +1,9 @@
 """Actuator modes as the controller sees them, and the mode manager that requests one.
 
-``Mode`` is the DBC value table's (``protocols.can_codec.Mode``: PASSIVE=0, ENERGY=1,
-REGEN=2, OPEN=3), re-exported here so controller code has one name for it.
-
 The controller only requests; the firmware applies a request only along an allowed edge
-and only when no fault forbids it. The manager knows the same edge table
-(:data:`ALLOWED_EDGES`, the contract in ``protocols.can_codec`` that the firmware applies)
-so it never asks for an edge the firmware would refuse: it routes through PASSIVE instead.
+and only when no fault forbids it. The manager plans along the same edge table
+(``protocols.value_tables.ALLOWED_EDGES``, the contract the firmware applies) so it never
+asks for an edge the firmware would refuse: it routes through PASSIVE instead.
 
 Per step, for a target damping ``c`` [N*s/m] (:meth:`ModeManager.decide`):
 
@@ -26,37 +23,19 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, NamedTuple
 
-from protocols.can_codec import ALLOWED_EDGES, ActuatorFaultBits, Mode
-
 from controller.config import ModeConfig
+from protocols.value_tables import ActuatorFaultBits, Mode, edge_allowed
 
 if TYPE_CHECKING:  # the damping module is another concern's; only its API is used here
     from controller.damping import ActuatorModel
 
-__all__ = ["ALLOWED_EDGES", "ActuatorStatus", "Mode", "ModeDecision", "ModeManager", "edge_allowed"]
-
-
-
+__all__ = ["ACTUATOR_BLOCKING_FAULTS", "ActuatorStatus", "ModeDecision", "ModeManager"]
 
 #: Actuator fault bits that are faults for the controller too (-> PASSIVE). Not in it:
 #: STORAGE_FULL (only forbids REGEN), COMMAND_TIMEOUT_LATCHED (the actuator's reaction to
 #: our missing commands; it unlatches on a fresh stream, whatever mode we ask for), and
 #: the command counter/CRC errors (link glitches, which E2E already judges).
 ACTUATOR_BLOCKING_FAULTS = ActuatorFaultBits.OVER_CURRENT | ActuatorFaultBits.OVER_VOLTAGE
-# The same as plain ints, and the modes by value: the step runs every period, and each
-# operation on an enum class or flag is a Python-level call.
-_BLOCKING_BITS = int(ACTUATOR_BLOCKING_FAULTS)
-_STORAGE_FULL_BIT = int(ActuatorFaultBits.STORAGE_FULL)
-_MODE_OF: dict[int, Mode] = {int(m): m for m in Mode}
-_PASSIVE, _ENERGY, _REGEN = Mode.PASSIVE, Mode.ENERGY, Mode.REGEN
-
-
-def edge_allowed(current: int, requested: int) -> bool:
-    """Whether the firmware applies ``requested`` while in ``current`` (no faults)."""
-    cur, req = _MODE_OF.get(current), _MODE_OF.get(requested)
-    if cur is None or req is None:
-        return False
-    return cur is req or req is _PASSIVE or (cur, req) in ALLOWED_EDGES
 
 
 class ActuatorStatus(NamedTuple):
@@ -85,12 +64,12 @@ class ActuatorStatus(NamedTuple):
     @property
     def blocking_fault(self) -> bool:
         """Whether the actuator reports a fault that puts the controller in PASSIVE."""
-        return bool(int(self.fault_bits) & _BLOCKING_BITS)
+        return bool(self.fault_bits & ACTUATOR_BLOCKING_FAULTS)
 
     @property
     def storage_full(self) -> bool:
         """Whether the storage refuses charge."""
-        return bool(int(self.fault_bits) & _STORAGE_FULL_BIT)
+        return bool(self.fault_bits & ActuatorFaultBits.STORAGE_FULL)
 
 
 class ModeDecision(NamedTuple):
@@ -161,9 +140,9 @@ class ModeManager:
             self._regen_ok = True
         return bool(self._regen_ok)
 
-    def _passive(self, desired: Mode = _PASSIVE) -> ModeDecision:
-        self.last_requested = _PASSIVE
-        return ModeDecision(_PASSIVE, 0.0, self.passive_damping_n_s_per_m, 0, desired)
+    def _passive(self, desired: Mode = Mode.PASSIVE) -> ModeDecision:
+        self.last_requested = Mode.PASSIVE
+        return ModeDecision(Mode.PASSIVE, 0.0, self.passive_damping_n_s_per_m, 0, desired)
 
     def decide(self, target_n_s_per_m: float, *, fault_active: bool,
                status: ActuatorStatus | None) -> ModeDecision:
@@ -191,13 +170,15 @@ class ModeManager:
         regen = self._regen_range
         if (self.config.allow_regen and regen_ok
                 and regen.min_n_s_per_m <= target <= regen.max_n_s_per_m):
-            desired = _REGEN
+            desired = Mode.REGEN
         else:
-            desired = _ENERGY
+            desired = Mode.ENERGY
         current = self.last_requested
         if status is not None:
-            # An unknown reported mode: take the only safe edge.
-            current = _MODE_OF.get(status.mode, _PASSIVE)
+            try:
+                current = Mode(status.mode)
+            except ValueError:  # an unknown reported mode: take the only safe edge
+                current = Mode.PASSIVE
         if not edge_allowed(current, desired):
             return self._passive(desired)  # e.g. OPEN -> ENERGY: via PASSIVE
         duty, clamped, damping = self.model.duty_of(target, desired)

@@ -37,7 +37,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from firmware_sim.hil import FirmwareSim
+from firmware_sim.simulator import FirmwareSim
 from protocols.daq_wire import MAX_FRAME_BYTES, SampleBlock
 from protocols.errors import SbdsError
 

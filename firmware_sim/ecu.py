@@ -22,9 +22,10 @@ import time
 from collections.abc import Callable
 
 from firmware_sim.actuator.circuit import Actuator
-from firmware_sim.actuator.modes import Fault, Mode, Refusal
-from protocols.can_codec import ActuatorFaultBits, DecodedFrame
+from firmware_sim.actuator.modes import Interlock, Refusal
+from protocols.can_codec import DecodedFrame
 from protocols.e2e import E2EState
+from protocols.value_tables import ActuatorFaultBits, Mode
 
 #: Command timeout after which the actuator falls to PASSIVE [s] (RELIABILITY.md).
 COMMAND_TIMEOUT_S = 0.05
@@ -77,8 +78,8 @@ class ActuatorEcu:
         self.last_valid_s: float | None = None
         self.last_refusal: Refusal | None = None
         self.counters = EcuCounters()
-        self.faults = Fault.NONE
-        self.actuator.command(Mode.PASSIVE, 0.0, Fault.COMMAND_INVALID)
+        self.faults = Interlock.NONE
+        self.actuator.command(Mode.PASSIVE, 0.0, Interlock.COMMAND_INVALID)
         self.passive_since_s: float | None = clock()
 
     @property
@@ -127,7 +128,7 @@ class ActuatorEcu:
         self.pending_since_s = None
         self.latched = False
         sig = frame.signals
-        faults = self.faults | (Fault.CONTROLLER if sig.get("ControllerFault") else Fault.NONE)
+        faults = self.faults | (Interlock.CONTROLLER if sig.get("ControllerFault") else Interlock.NONE)
         refusal = self.actuator.command(int(sig["RequestedMode"]), float(sig["Duty"]), faults)
         self.last_refusal = refusal
         if refusal is not None:
@@ -171,7 +172,7 @@ class ActuatorEcu:
         self.latched_since_s = now_s
         self._fresh = 0
         self.counters.timeouts += int(timeout)
-        self.actuator.command(Mode.PASSIVE, 0.0, Fault.COMMAND_INVALID)
+        self.actuator.command(Mode.PASSIVE, 0.0, Interlock.COMMAND_INVALID)
         self.passive_since_s = now_s
 
     def on_stream_invalid(self, now_s: float | None = None) -> None:
@@ -186,9 +187,9 @@ class ActuatorEcu:
             bits |= ActuatorFaultBits.COMMAND_TIMEOUT_LATCHED
         if self.actuator.storage_full:
             bits |= ActuatorFaultBits.STORAGE_FULL
-        if self.faults & Fault.OVER_CURRENT:
+        if self.faults & Interlock.OVER_CURRENT:
             bits |= ActuatorFaultBits.OVER_CURRENT
-        if self.faults & Fault.OVER_VOLTAGE:
+        if self.faults & Interlock.OVER_VOLTAGE:
             bits |= ActuatorFaultBits.OVER_VOLTAGE
         if codec_counters:
             if codec_counters.get("wrong_crc", 0):

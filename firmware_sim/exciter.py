@@ -3,7 +3,7 @@
 The exciter plays an uploaded drive file (road displacement ``zr`` at its own rate,
 resampled linearly to the plant step) into whatever specimen is mounted:
 
-- ``SUSP`` (default): the road-wheel station, i.e. the :class:`~firmware_sim.hil.FirmwareSim`
+- ``SUSP`` (default): the road-wheel station, i.e. the :class:`~firmware_sim.simulator.FirmwareSim`
   plant with the actuator, rebuilt on START for the set-up (SBDS fitted -> configuration
   ``sbds``, removed -> ``original``; sprung mass FIXED/FREE; torsion bar ON/OFF) and the
   drive, at rest, not repeating;
@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 
 from firmware_sim.daq import DaqSource, SuspensionSource
-from firmware_sim.hil import FirmwareSim
 from firmware_sim.physics.buffer import BufferSpecimen, load_buffer
+from firmware_sim.simulator import FirmwareSim
 from protocols.errors import ConfigError, SbdsError
 from protocols.rig_wire import ErrorQueue, RigCommand, RigHeader, RigState, ScpiCode, Specimen, SprungMass
 

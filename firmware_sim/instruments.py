@@ -36,12 +36,12 @@ from collections.abc import Callable
 from types import TracebackType
 from typing import Any
 
-from firmware_sim.daq import Acquisition, DaqRequestError, ERR_BAD_REQUEST
+from firmware_sim.daq import ERR_BAD_REQUEST, Acquisition, DaqRequestError
 from firmware_sim.exciter import Exciter
 from protocols.daq_wire import ControlMessage, FrameDecoder, SampleBlock, encode_frame
 from protocols.errors import SbdsError
-from protocols.logfmt import get_logger
 from protocols.rig_wire import MAX_DRIVE_BYTES, RigCommandParser, format_reply
+from runtime.logfmt import get_logger
 
 #: Default address every server binds (RELIABILITY.md "Security").
 DEFAULT_HOST = "127.0.0.1"

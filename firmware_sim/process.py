@@ -28,7 +28,6 @@ import argparse
 import array
 import contextlib
 import math
-import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -37,20 +36,20 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.actuator.modes import Mode
 from firmware_sim.exciter import Exciter
-from firmware_sim.hil import FirmwareSim
 from firmware_sim.instruments import RigStation
 from firmware_sim.physics.parameters import load_parameters
 from firmware_sim.physics.roads import RoadSpec, generate_road, load_time_history
 from firmware_sim.sensors import Sensors
-from protocols.bus import add_bus_arguments, open_bus
+from firmware_sim.simulator import FirmwareSim
 from protocols.can_codec import Codec
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main
 from protocols.e2e import E2EConfig, E2EState
 from protocols.errors import ConfigError
-from protocols.logfmt import get_logger, install_logging
-from protocols.realtime import FIRMWARE_FIFO_PRIORITY, realtime_setup
+from protocols.value_tables import Mode
+from runtime.bus import add_bus_arguments, open_bus
+from runtime.cli import ArgumentParser, StopFlag, add_debug_argument, run_main, stop_on_signals
+from runtime.logfmt import get_logger, install_logging
+from runtime.realtime import FIRMWARE_FIFO_PRIORITY, realtime_setup
 
 #: ActuatorStatus period [s] (DBC cycle time).
 STATUS_PERIOD_S = 0.01
@@ -58,16 +57,6 @@ STATUS_PERIOD_S = 0.01
 SENSOR_PERIOD_S = 0.001
 
 log = get_logger("firmware")
-
-
-class Stop:
-    """Set by SIGTERM/SIGINT; checked by the loops."""
-
-    def __init__(self) -> None:
-        self.requested = False
-
-    def __call__(self, signum: int, frame: Any) -> None:
-        self.requested = True
 
 
 def _road(args: argparse.Namespace) -> np.ndarray:
@@ -194,12 +183,17 @@ class FirmwareLink:
 
     def send_sensors(self, plant_step: int, *, request: bool = False) -> None:
         """Send the SensorFrame of ``plant_step``; ``request``: lockstep, a command is owed."""
-        msg = self.codec.encode("SensorFrame", self.sim.sensor_signals(plant_step), saturate=True)
+        frames = self.sim.sensor_frames(plant_step)
+        absorber = self.codec.encode("AbsorberFrame", frames["AbsorberFrame"], saturate=True)
+        sensor = self.codec.encode("SensorFrame", frames["SensorFrame"], saturate=True)
+        # The AbsorberFrame first: the SensorFrame is what a controller answers, and by
+        # then the rest of the sample is there.
+        self.bus.send(absorber)
         if self.realtime:  # lockstep times the pending request instead (a clock read saved)
             # Stamped before the send: stamped after, a firmware preempted between the two
             # could stamp its sample later than the controller's answer reached the bus.
             self.sent_s[plant_step & 0xFFFF] = time.monotonic()
-        self.bus.send(msg)
+        self.bus.send(sensor)
         self.sensors_sent += 1
         if request and self.load_box_duty is None:
             self.sim.ecu.request_sent()
@@ -215,7 +209,7 @@ def _more(sim: FirmwareSim, run_s: float, station: RigStation | None) -> bool:
     return station is not None or (sim.time_s < run_s and not sim.finished)
 
 
-def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: Stop,
+def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: StopFlag,
                  station: RigStation | None = None) -> None:
     """Plant as time master: sensors k -> wait for command k -> advance one period.
 
@@ -249,7 +243,7 @@ def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: Stop,
         k += 1
 
 
-def run_realtime(link: FirmwareLink, run_s: float, stop: Stop, station: RigStation | None = None) -> None:
+def run_realtime(link: FirmwareLink, run_s: float, stop: StopFlag, station: RigStation | None = None) -> None:
     """Plant at wall-clock speed on absolute deadlines; sensors every 1 ms.
 
     At each deadline the sensors sample and their frame goes out at once, then the plant
@@ -327,8 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check(args: argparse.Namespace) -> None:
-    if not 50 <= args.rate_hz <= 2000:
-        raise ConfigError(f"--rate-hz {args.rate_hz}; allowed: 50..2000 Hz")
+    if not 50 <= args.rate_hz <= 1000:
+        raise ConfigError(f"--rate-hz {args.rate_hz}; allowed: 50..1000 Hz")
     if not 0 < args.speed_kmh <= 150:
         raise ConfigError(f"--speed-kmh {args.speed_kmh}; allowed: (0, 150]")
     if not 0 < args.command_timeout_ms <= 10000:
@@ -361,50 +355,48 @@ def _body(args: argparse.Namespace) -> int:
     sim = build_sim(args)
     if args.load_box is not None:
         apply_load_box(sim, args.load_box)
-    stop = Stop()
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    if args.realtime_setup and args.clock == "realtime":
-        # No mlockall: the per-step log may grow for the whole run.
-        for line in realtime_setup(fifo_priority=FIRMWARE_FIFO_PRIORITY, lock_memory=False).lines():
-            log.info("realtime_setup", detail=line)
-    station = build_station(args, sim) if rig_mode(args) else None
-    with open_bus(args) as bus, (station or contextlib.nullcontext()):
-        codec = Codec(receives=("ControllerCommand", "ControllerHeartbeat"),
-                      e2e_config=E2EConfig(no_data_timeout_s=args.no_data_timeout_s))
-        link = FirmwareLink(sim, bus, codec, load_box_duty=args.load_box)
-        if args.latency_npz:
-            link.latency = array.array("d")
-        link.start()
-        if station is not None:
-            print(station.ports_line(), flush=True)
-        log.info("start", clock=args.clock, suspension=args.suspension, rate_hz=args.rate_hz,
-                 bus=f"{bus.channel_info}", rig=station.ports_line() if station else "off",
-                 load_box=args.load_box if args.load_box is not None else "off")
-        run_start = time.monotonic()
-        try:
-            if args.clock == "lockstep":
-                run_lockstep(link, 1.0 / args.rate_hz, args.run_s, stop, station)
-            else:
-                run_realtime(link, args.run_s, stop, station)
-        finally:
-            # Fail safe on the way out too.
-            sim.ecu.trip(time.monotonic(), timeout=False)
-            if args.log_npz and sim.log is not None:
-                path = Path(args.log_npz)
-                tmp = path.with_suffix(".tmp.npz")
-                np.savez(tmp, **sim.log.arrays(), counters=np.array([sim.ecu.counters.applied,
-                                                                      sim.ecu.counters.rejected,
-                                                                      sim.ecu.counters.timeouts]))
-                tmp.replace(path)
-            if args.latency_npz and link.latency is not None:
-                pairs = np.frombuffer(link.latency, dtype=float).reshape(-1, 2)
-                np.savez(args.latency_npz, stamp_s=pairs[:, 0], latency_s=pairs[:, 1],
-                         sensors_sent=link.sensors_sent, status_sent=link.status_sent, commands=link.commands,
-                         run_wall_s=time.monotonic() - run_start)
-            log.info("stop", plant_time_s=round(sim.time_s, 4), commands=link.commands,
-                     rejected=sim.ecu.counters.rejected, stale=sim.ecu.counters.stale,
-                     timeouts=sim.ecu.counters.timeouts, codec=dict(link.codec.counters))
+    with stop_on_signals() as stop:
+        if args.realtime_setup and args.clock == "realtime":
+            # No mlockall: the per-step log may grow for the whole run.
+            for line in realtime_setup(fifo_priority=FIRMWARE_FIFO_PRIORITY, lock_memory=False).lines():
+                log.info("realtime_setup", detail=line)
+        station = build_station(args, sim) if rig_mode(args) else None
+        with open_bus(args) as bus, (station or contextlib.nullcontext()):
+            codec = Codec(receives=("ControllerCommand", "ControllerHeartbeat"),
+                          e2e_config=E2EConfig(no_data_timeout_s=args.no_data_timeout_s))
+            link = FirmwareLink(sim, bus, codec, load_box_duty=args.load_box)
+            if args.latency_npz:
+                link.latency = array.array("d")
+            link.start()
+            if station is not None:
+                print(station.ports_line(), flush=True)
+            log.info("start", clock=args.clock, suspension=args.suspension, rate_hz=args.rate_hz,
+                     bus=f"{bus.channel_info}", rig=station.ports_line() if station else "off",
+                     load_box=args.load_box if args.load_box is not None else "off")
+            run_start = time.monotonic()
+            try:
+                if args.clock == "lockstep":
+                    run_lockstep(link, 1.0 / args.rate_hz, args.run_s, stop, station)
+                else:
+                    run_realtime(link, args.run_s, stop, station)
+            finally:
+                # Fail safe on the way out too.
+                sim.ecu.trip(time.monotonic(), timeout=False)
+                if args.log_npz and sim.log is not None:
+                    path = Path(args.log_npz)
+                    tmp = path.with_suffix(".tmp.npz")
+                    np.savez(tmp, **sim.log.arrays(), counters=np.array([sim.ecu.counters.applied,
+                                                                          sim.ecu.counters.rejected,
+                                                                          sim.ecu.counters.timeouts]))
+                    tmp.replace(path)
+                if args.latency_npz and link.latency is not None:
+                    pairs = np.frombuffer(link.latency, dtype=float).reshape(-1, 2)
+                    np.savez(args.latency_npz, stamp_s=pairs[:, 0], latency_s=pairs[:, 1],
+                             sensors_sent=link.sensors_sent, status_sent=link.status_sent, commands=link.commands,
+                             run_wall_s=time.monotonic() - run_start)
+                log.info("stop", plant_time_s=round(sim.time_s, 4), commands=link.commands,
+                         rejected=sim.ecu.counters.rejected, stale=sim.ecu.counters.stale,
+                         timeouts=sim.ecu.counters.timeouts, codec=dict(link.codec.counters))
     return 0
 
 

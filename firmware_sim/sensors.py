@@ -1,8 +1,9 @@
 """Sensor models of the rig: noise, ADC quantisation and sample-and-hold at the sensor rate.
 
-What the controller sees of the plant: the sprung-mass accelerometer and the suspension
-travel (wire displacement / rocker angle), sampled at ``rate_hz`` (held between samples),
-with white noise and the quantisation of a ``bits``-bit ADC over its range.
+What the controller sees of the plant: the sprung-mass accelerometer, the suspension
+travel (wire displacement), the rocker (inertial mass) angle and the motor speed, sampled
+at ``rate_hz`` (held between samples), with white noise and the quantisation of a
+``bits``-bit converter over its range.
 """
 
 from __future__ import annotations
@@ -39,6 +40,12 @@ class Channel:
 ACCELEROMETER = Channel(noise_rms=0.02, full_scale=200.0)
 #: Travel sensor: 20 um RMS noise, +-0.5 m (assumed: a wire potentiometer over the 400 mm travel).
 TRAVEL = Channel(noise_rms=20e-6, full_scale=0.5)
+#: Rocker angle: 5e-5 rad RMS noise, +-0.65 rad (assumed: a 16-bit absolute encoder, 2e-5
+#: rad per count, 20 um at the suspension coordinate through k_theta = 2.5 rad/m).
+ROCKER_ANGLE = Channel(noise_rms=5e-5, full_scale=0.65)
+#: Motor speed: 0.05 rad/s RMS noise, +-320 rad/s (assumed: resolver-derived speed; 320
+#: rad/s is 2.7 m/s of absorber velocity through i_g k_theta = 120 rad/m).
+MOTOR_SPEED = Channel(noise_rms=0.05, full_scale=320.0)
 
 
 #: Noise samples drawn per generator call.
@@ -51,8 +58,12 @@ class Reading:
 
     sprung_acc_mps2: float
     travel_m: float
+    rocker_angle_rad: float
+    motor_speed_rad_s: float
     acc_clipped: bool
     travel_clipped: bool
+    angle_clipped: bool
+    speed_clipped: bool
     plant_step: int
 
 
@@ -70,13 +81,16 @@ class Sensors:
     """
 
     def __init__(self, rate_hz: float = 1000.0, *, seed: int = 0, noise: bool = True,
-                 accelerometer: Channel = ACCELEROMETER, travel: Channel = TRAVEL) -> None:
+                 accelerometer: Channel = ACCELEROMETER, travel: Channel = TRAVEL,
+                 rocker_angle: Channel = ROCKER_ANGLE, motor_speed: Channel = MOTOR_SPEED) -> None:
         if not rate_hz > 0:
             raise ValueError(f"sensor rate {rate_hz} Hz; allowed: > 0")
         self.rate_hz = float(rate_hz)
         self.noise = noise
         self.acc = accelerometer
         self.travel = travel
+        self.rocker_angle = rocker_angle
+        self.motor_speed = motor_speed
         self._rng = np.random.default_rng(seed)
         self._z: list[float] = []
         self._next = 0
@@ -98,8 +112,11 @@ class Sensors:
         value = min(max(value, -ch.full_scale), ch.full_scale - ch.lsb)
         return round(value / ch.lsb) * ch.lsb, clipped
 
-    def sample(self, sprung_acc_mps2: float, travel_m: float, plant_step: int) -> Reading:
-        """Convert true plant values into a reading."""
+    def sample(self, sprung_acc_mps2: float, travel_m: float, rocker_angle_rad: float, motor_speed_rad_s: float,
+               plant_step: int) -> Reading:
+        """Convert true plant values into a reading (noise drawn in this order)."""
         a, a_clip = self._convert(sprung_acc_mps2, self.acc)
         x, x_clip = self._convert(travel_m, self.travel)
-        return Reading(a, x, a_clip, x_clip, plant_step)
+        angle, angle_clip = self._convert(rocker_angle_rad, self.rocker_angle)
+        speed, speed_clip = self._convert(motor_speed_rad_s, self.motor_speed)
+        return Reading(a, x, angle, speed, a_clip, x_clip, angle_clip, speed_clip, plant_step)

@@ -19,6 +19,7 @@ message                CAN ID  data ID  cycle
 =====================  ======  =======  ==========
 ControllerCommand      0x100   0x5B01   control period (2 ms at 500 Hz)
 SensorFrame            0x110   0x5B02   1 ms
+AbsorberFrame          0x111   0x5B05   1 ms (just before the SensorFrame of its PlantStep)
 ActuatorStatus         0x120   0x5B03   10 ms
 ControllerHeartbeat    0x180   0x5B04   100 ms
 =====================  ======  =======  ==========
@@ -48,6 +49,8 @@ from cantools.database.can import Database, Message
 
 from protocols.e2e import E2EConfig, E2EReceiver, E2EResult, E2ESender, E2EState, Status, is_usable
 from protocols.errors import ConfigError, SbdsError
+from protocols.ratelog import RateLimitedLog
+from protocols.value_tables import ENUM_SIGNALS
 
 logger = logging.getLogger(__name__)
 
@@ -65,62 +68,7 @@ class FrameError(SbdsError, ValueError):
     """A frame cannot be encoded: unknown message, missing/unknown or out-of-range signal."""
 
 
-class Mode(enum.IntEnum):
-    """Actuator mode (value table of RequestedMode and Mode)."""
-
-    PASSIVE = 0  # Db closes Rb: the fail-safe state
-    ENERGY = 1   # Dh chopped by PWM onto Rh
-    REGEN = 2    # De feeds the converter into the storage
-    OPEN = 3     # all switches open (c0 only)
-
-
-#: The mode-transition contract both sides share: transitions between distinct modes the
-#: firmware applies (staying is always allowed). PASSIVE <-> ENERGY, REGEN, OPEN;
-#: ENERGY <-> REGEN; anything -> PASSIVE; OPEN only via PASSIVE. The controller plans
-#: along these edges, the firmware refuses any other.
-ALLOWED_EDGES: frozenset[tuple[Mode, Mode]] = frozenset(
-    {(a, b) for x, y in ((Mode.PASSIVE, Mode.ENERGY), (Mode.PASSIVE, Mode.REGEN), (Mode.PASSIVE, Mode.OPEN),
-                         (Mode.ENERGY, Mode.REGEN)) for a, b in ((x, y), (y, x))})
-
-
-class ControllerState(enum.IntEnum):
-    """Controller daemon state (value table of ControllerHeartbeat.State)."""
-
-    INIT = 0
-    RUN = 1
-    PASSIVE = 2
-    FAULT = 3
-    STOPPING = 4
-
-
-class ActuatorFaultBits(enum.IntFlag):
-    """Bits of ActuatorStatus.FaultBits."""
-
-    COMMAND_TIMEOUT_LATCHED = 1
-    COMMAND_COUNTER_ERROR = 2
-    COMMAND_CRC_ERROR = 4
-    STORAGE_FULL = 8
-    OVER_CURRENT = 16
-    OVER_VOLTAGE = 32
-
-
-class ControllerFaultBits(enum.IntFlag):
-    """Bits of ControllerHeartbeat.FaultBits."""
-
-    SENSOR_INVALID = 1
-    SENSOR_TIMEOUT = 2
-    ACTUATOR_STATUS_INVALID = 4
-    OVERRUNS = 8
-    BUS_ERROR = 16
-    CONFIG_ERROR = 32
-
-
-#: Signals decoded into an enum (the DBC value tables; a test checks they agree).
-ENUM_SIGNALS: Mapping[str, type[enum.IntEnum]] = {
-    "RequestedMode": Mode, "Mode": Mode, "State": ControllerState}
-
-
-#: Counter key of each E2E status (Enum.value is a property lookup on every frame).
+#: Counter key of each E2E status.
 _STATUS_KEYS: Mapping[Status, str] = {s: s.value for s in Status}
 
 
@@ -140,48 +88,6 @@ class DecodedFrame(NamedTuple):
     def usable(self) -> bool:
         """True when the frame may be applied: OK or OK_SOME_LOST in a VALID stream."""
         return is_usable(self.status, self.state)
-
-
-class RateLimitedLog:
-    """Log at most one record per key and interval; count what it suppressed.
-
-    Parameters
-    ----------
-    log : logging.Logger
-        Where records go.
-    interval_s : float
-        Minimum time between two records of the same key.
-    clock : callable
-        Monotonic time source in seconds (injected for tests).
-    """
-
-    def __init__(self, log: logging.Logger, *, interval_s: float = 1.0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        self.log = log
-        self.interval_s = interval_s
-        self.clock = clock
-        self._last_s: dict[str, float] = {}
-        self.suppressed: collections.Counter[str] = collections.Counter()
-
-    def __call__(self, key: str, level: int, msg: str, *args: Any) -> bool:
-        """Log ``msg % args`` under ``key`` unless one was logged within ``interval_s``.
-
-        Returns
-        -------
-        bool
-            True when the record was emitted.
-        """
-        now = self.clock()
-        last = self._last_s.get(key)
-        if last is not None and now - last < self.interval_s:
-            self.suppressed[key] += 1
-            return False
-        self._last_s[key] = now
-        skipped = self.suppressed.pop(key, 0)
-        if skipped:
-            msg = f"{msg} ({skipped} similar suppressed)"
-        self.log.log(level, msg, *args)
-        return True
 
 
 @functools.lru_cache(maxsize=8)
@@ -248,87 +154,6 @@ def _signal_limits(message: Message) -> list[tuple[str, float, float, float, flo
     return out
 
 
-class BitLayout:
-    """One message's signals packed with integer bit operations, for the hot paths.
-
-    cantools stays the DBC's parser and each signal's scaling (its ``conversion``): only
-    the bit placement is done here, as one 64-bit little-endian integer, instead of
-    through cantools' general per-call machinery (a third of a frame's encode or decode
-    cost, in every frame of the 1 kHz loop). It covers what this DBC uses, little-endian
-    integer signals without multiplexing; :meth:`supports` says whether a message fits,
-    and the codec falls back on cantools for one that does not. Tests check that it is
-    bit-exact with cantools' encode and decode.
-
-    Parameters
-    ----------
-    message : cantools Message
-        A message :meth:`supports` accepts.
-    signals : iterable of str, optional
-        The signals this layout packs and unpacks (the others' bits stay 0 in
-        :meth:`pack`); all of the message's when None.
-
-    Raises
-    ------
-    ValueError
-        The message does not fit, or a name in ``signals`` is not one of its signals.
-    """
-
-    def __init__(self, message: Message, signals: Iterable[str] | None = None) -> None:
-        if not self.supports(message):
-            raise ValueError(f"{message.name}: not little-endian integer signals without multiplexing")
-        wanted = None if signals is None else set(signals)
-        unknown = (wanted or set()) - {sig.name for sig in message.signals}
-        if unknown:
-            raise ValueError(f"{message.name}: no signal {sorted(unknown)[0]!r}")
-        self.length = int(message.length)
-        #: Per signal: name, start bit, mask, sign bit (0: unsigned), raw range, scaling.
-        self.fields = []
-        for sig in message.signals:
-            if wanted is not None and sig.name not in wanted:
-                continue
-            sign = 1 << (sig.length - 1) if sig.is_signed else 0
-            lo = -sign if sig.is_signed else 0
-            hi = (sign - 1) if sig.is_signed else (1 << sig.length) - 1
-            self.fields.append((sig.name, int(sig.start), (1 << sig.length) - 1, sign, lo, hi,
-                                sig.conversion.numeric_scaled_to_raw, sig.conversion.raw_to_scaled))
-
-    @staticmethod
-    def supports(message: Message) -> bool:
-        """True when every signal is little-endian, integer, and not multiplexed (<= 8 bytes)."""
-        return (message.length <= 8 and not message.is_multiplexed()
-                and all(s.byte_order == "little_endian" and not s.is_float and not s.multiplexer_ids
-                        for s in message.signals))
-
-    def pack(self, values: Mapping[str, Any]) -> bytearray:
-        """Scaled values (every signal of the layout, DBC units) -> payload; cantools'
-        rounding.
-
-        Raises
-        ------
-        FrameError
-            A raw value does not fit its signal's bits.
-        """
-        word = 0
-        for name, start, mask, _sign, lo, hi, to_raw, _ in self.fields:
-            raw = to_raw(values[name])
-            if raw < lo or raw > hi:
-                raise FrameError(f"{name}: raw value {raw} does not fit; allowed: [{lo}, {hi}]")
-            word |= (raw & mask) << start
-        return bytearray(word.to_bytes(self.length, "little"))
-
-    def unpack(self, data: bytes | bytearray) -> dict[str, Any]:
-        """Payload -> scaled values of every signal of the layout, as cantools'
-        ``decode(scaling=True, decode_choices=False)``."""
-        word = int.from_bytes(data, "little")
-        out = {}
-        for name, start, mask, sign, _lo, _hi, _, to_scaled in self.fields:
-            raw = (word >> start) & mask
-            if raw & sign:
-                raw -= sign << 1
-            out[name] = to_scaled(raw, False)
-        return out
-
-
 class Codec:
     """Encode and decode every DBC message with E2E protection; drop bad frames.
 
@@ -365,15 +190,7 @@ class Codec:
         self._app_defs = {m.name: tuple(s for s in m.signals if s.name not in HEADER_SIGNALS)
                           for m in self.db.messages}
         self._app_signals = {name: tuple(s.name for s in defs) for name, defs in self._app_defs.items()}
-        # Per application signal of each message, for encode: name, signal, DBC range.
-        self._bounds = {name: tuple((sig.name, sig, lo, hi) for sig, (_, _, _, lo, hi, _)
-                                    in zip(defs, self._limits[name], strict=True))
-                        for name, defs in self._app_defs.items()}
         self._app_set = {name: frozenset(sigs) for name, sigs in self._app_signals.items()}
-        # The application signals only: the E2E header is written by protect() (its
-        # bits start at 0) and read by the receiver's check.
-        self._layouts = {m.name: BitLayout(m, self._app_signals[m.name])
-                         for m in self.db.messages if BitLayout.supports(m)}
         wanted = set(self._by_name) if receives is None else set(receives)
         unknown = wanted - set(self._by_name)
         if unknown:
@@ -486,24 +303,12 @@ class Codec:
                 raise FrameError(f"{name}: unknown signal {sorted(extra)[0]!r}; allowed: {', '.join(wanted)}")
             missing = [s for s in wanted if s not in signals]
             raise FrameError(f"{name}: missing signal(s) {', '.join(missing)}")
-        values = {}
-        for sig_name, sig, lo, hi in self._bounds[name]:
-            value = signals[sig_name]
-            kind = type(value)
-            # A plain number within the range is taken as it is; anything else (a bool, an
-            # enum member, NaN, out of range, not a number) is settled by _checked.
-            if not ((kind is float or kind is int) and lo <= value <= hi):
-                value = self._checked(name, sig, value, saturate)
-            values[sig_name] = value
-        layout = self._layouts.get(name)
-        if layout is None:
-            values.update(E2E_CRC=0, AliveCounter=0)
+        # The header is written by protect() below (its bits start at 0).
+        values = {"E2E_CRC": 0, "AliveCounter": 0}
+        for sig in self._app_defs[name]:
+            values[sig.name] = self._checked(name, sig, signals[sig.name], saturate)
         try:
-            # _checked() above already held every value to its DBC range; cantools'
-            # own strict re-check costs a third of the encode on the plant's hot path.
-            data = layout.pack(values) if layout is not None else bytearray(message.encode(values, strict=False))
-        except FrameError:
-            raise
+            data = bytearray(message.encode(values, strict=True))
         except Exception as exc:  # cantools EncodeError and friends: a contract bug
             raise FrameError(f"{name}: cannot encode: {exc}") from exc
         self.sender(name).protect(data)
@@ -581,10 +386,8 @@ class Codec:
         return DecodedFrame(name, signals, result.status, result.state)
 
     def _decode_signals(self, message: Message, data: bytes, name: str) -> dict[str, Any] | None:
-        layout = self._layouts.get(name)
         try:
-            raw = layout.unpack(data) if layout is not None else message.decode(data, decode_choices=False,
-                                                                                scaling=True)
+            raw = message.decode(data, decode_choices=False, scaling=True)
         except Exception:  # a DBC/cantools mismatch must not escape the receive path
             return None
         out: dict[str, Any] = {}

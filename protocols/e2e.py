@@ -28,7 +28,6 @@ from typing import NamedTuple
 
 import e2e.p01
 
-from protocols.config import bounded
 from protocols.errors import ConfigError
 
 #: Number of distinct alive-counter values in Profile 1 (0..14; 15 is never sent).
@@ -47,11 +46,6 @@ class Status(enum.Enum):
     WRONG_CRC = "wrong_crc"            # CRC mismatch: corrupted, or another data ID
     NO_NEW_DATA = "no_new_data"        # nothing arrived within no_data_timeout_s
 
-    # Members are singletons compared by identity: hash them by identity too (C-level)
-    # instead of Enum's hash of the name, a Python call at every set or dict lookup of
-    # every received frame.
-    __hash__ = object.__hash__
-
 
 class E2EState(enum.Enum):
     """Receive state of one protected stream."""
@@ -59,8 +53,6 @@ class E2EState(enum.Enum):
     INIT = "init"        # not enough evidence yet (start, or after reset())
     VALID = "valid"      # enough recent OK frames, few enough errors
     INVALID = "invalid"  # the stream must not be used
-
-    __hash__ = object.__hash__  # as Status's
 
 
 #: Statuses that count as a good frame in the window.
@@ -70,35 +62,61 @@ OK_STATUSES = frozenset({Status.OK, Status.OK_SOME_LOST})
 ERROR_STATUSES = frozenset({Status.WRONG_CRC, Status.WRONG_SEQUENCE})
 
 
+#: Allowed range of each E2EConfig threshold (inclusive; no_data_timeout_s must be > 0).
+_CONFIG_RANGES: dict[str, tuple[float, float]] = {
+    "max_delta_counter": (1, COUNTER_MODULO - 1), "window_size": (1, 64), "min_ok_init": (1, 64),
+    "max_error_init": (0, 64), "min_ok_valid": (1, 64), "max_error_valid": (0, 64), "min_ok_invalid": (1, 64),
+    "max_error_invalid": (0, 64), "no_data_timeout_s": (0.0, float("inf")),
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class E2EConfig:
     """Thresholds of the receive classification and state machine (AUTOSAR names in brackets).
 
     The window holds the statuses of the last ``window_size`` checks; in each state the
     stream is (or becomes) VALID only while the window holds at least the state's
-    ``min_ok_*`` good statuses and at most its ``max_error_*`` errors. Loadable from TOML
-    with :func:`protocols.config.from_mapping`.
+    ``min_ok_*`` good statuses and at most its ``max_error_*`` errors.
+
+    Attributes
+    ----------
+    max_delta_counter : int
+        Largest counter step still OK_SOME_LOST [MaxDeltaCounter].
+    window_size : int
+        Statuses kept for the decision [WindowSize].
+    min_ok_init, max_error_init : int
+        OKs to leave INIT for VALID, errors tolerated there [MinOkStateInit, MaxErrorStateInit].
+    min_ok_valid, max_error_valid : int
+        OKs needed to stay VALID, errors tolerated [MinOkStateValid, MaxErrorStateValid].
+    min_ok_invalid, max_error_invalid : int
+        OKs to leave INVALID, errors tolerated [MinOkStateInvalid, MaxErrorStateInvalid].
+    no_data_timeout_s : float
+        Silence after which :meth:`E2EReceiver.poll` reports NO_NEW_DATA [s].
 
     Raises
     ------
     ConfigError
-        A ``min_ok_*`` or ``max_error_*`` threshold larger than ``window_size``.
+        A value out of its range, or a ``min_ok_*`` / ``max_error_*`` threshold larger than
+        ``window_size``.
     """
 
-    max_delta_counter: int = bounded(2, lo=1, hi=COUNTER_MODULO - 1,
-                                     doc="largest counter step still OK_SOME_LOST [MaxDeltaCounter]")
-    window_size: int = bounded(8, lo=1, hi=64, doc="statuses kept for the decision [WindowSize]")
-    min_ok_init: int = bounded(3, lo=1, hi=64, doc="OKs to leave INIT for VALID [MinOkStateInit]")
-    max_error_init: int = bounded(0, lo=0, hi=64, doc="errors tolerated in INIT [MaxErrorStateInit]")
-    min_ok_valid: int = bounded(3, lo=1, hi=64, doc="OKs needed to stay VALID [MinOkStateValid]")
-    max_error_valid: int = bounded(2, lo=0, hi=64, doc="errors tolerated in VALID [MaxErrorStateValid]")
-    min_ok_invalid: int = bounded(5, lo=1, hi=64, doc="OKs to leave INVALID [MinOkStateInvalid]")
-    max_error_invalid: int = bounded(0, lo=0, hi=64, doc="errors tolerated to leave INVALID "
-                                                          "[MaxErrorStateInvalid]")
-    no_data_timeout_s: float = bounded(0.05, lo=0.0, lo_open=True, unit="s",
-                                       doc="silence after which poll() reports NO_NEW_DATA")
+    max_delta_counter: int = 2
+    window_size: int = 8
+    min_ok_init: int = 3
+    max_error_init: int = 0
+    min_ok_valid: int = 3
+    max_error_valid: int = 2
+    min_ok_invalid: int = 5
+    max_error_invalid: int = 0
+    no_data_timeout_s: float = 0.05
 
     def __post_init__(self) -> None:
+        for name, (lo, hi) in _CONFIG_RANGES.items():
+            value = getattr(self, name)
+            open_low = name == "no_data_timeout_s"
+            if not ((value > lo if open_low else value >= lo) and value <= hi):
+                low = f"({lo:g}" if open_low else f"[{lo:g}"
+                raise ConfigError(f"{value} is out of range; allowed: {low}, {hi:g}]", key=name)
         for name in ("min_ok_init", "min_ok_valid", "min_ok_invalid",
                      "max_error_init", "max_error_valid", "max_error_invalid"):
             if getattr(self, name) > self.window_size:

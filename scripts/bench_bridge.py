@@ -26,9 +26,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from protocols.bus import BRIDGE_SERVERS, RemoteBridge  # noqa: E402
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
+from runtime.bus import BRIDGE_SERVERS, RemoteBridge  # noqa: E402
+from runtime.cli import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 
 
 def _cpu_s(pid: int) -> tuple[float, float]:

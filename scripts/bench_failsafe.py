@@ -41,9 +41,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.launch import BusChoice, Hil  # noqa: E402
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
+from runtime.cli import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 from tests import faultkit as fk  # noqa: E402
-
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -103,7 +102,7 @@ def npz_check(path: Path, spans: Sequence[tuple[float, float]]) -> bool:
 
 #: Trials per HIL (and per bridge): a fresh HIL per batch keeps every trial in the same
 #: conditions. (The lag that once grew over long sessions was the bridge keeping the queue
-#: of each killed controller, fixed in protocols/bus.py; the batches stay as a bound.)
+#: of each killed controller, fixed in runtime/bus.py; the batches stay as a bound.)
 BATCH_TRIALS = 20
 
 

@@ -45,12 +45,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.launch import BusChoice, Hil  # noqa: E402
-from protocols.realtime import BRIDGE_FIFO_PRIORITY  # noqa: E402
-from protocols.bus import BRIDGE_SERVERS, RemoteBridge  # noqa: E402
 from protocols.can_codec import Codec  # noqa: E402
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
-from protocols.idle_poll import IdlePoll  # noqa: E402
+from runtime.bus import BRIDGE_SERVERS, RemoteBridge  # noqa: E402
+from runtime.cli import ArgumentParser, add_debug_argument, run_main  # noqa: E402
+from runtime.idle_poll import IdlePoll  # noqa: E402
+from runtime.realtime import BRIDGE_FIFO_PRIORITY  # noqa: E402
 from tests import faultkit as fk  # noqa: E402
 
 #: Issue-4 targets.
@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "as on a dedicated rig), restored afterwards")
     p.add_argument("--idle-poll", choices=("on", "off"), default="on",
                    help="on (default): a SCHED_IDLE spinner per CPU during the runs, so no vCPU halts between "
-                        "ticks (protocols/idle_poll.py); off: CPUs idle as they will")
+                        "ticks (runtime/idle_poll.py); off: CPUs idle as they will")
     p.add_argument("--json", metavar="FILE", help="also write the figures here")
     p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
     add_debug_argument(p)

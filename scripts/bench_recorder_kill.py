@@ -35,8 +35,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 from protocols.records import RecordWriter, TornTailError, read_records  # noqa: E402
+from runtime.cli import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 
 MAX_SAMPLES_PER_RECORD = 4096
 #: Paced runs write records small enough to stay in the writer's 8 KiB buffer.

@@ -22,9 +22,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import can  # noqa: E402
 
-from protocols.can_codec import ENUM_SIGNALS, HEADER_SIGNALS, Codec, load_database  # noqa: E402
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
+from protocols.can_codec import HEADER_SIGNALS, Codec, load_database
 from protocols.e2e import crc_ok  # noqa: E402
+from protocols.value_tables import ENUM_SIGNALS  # noqa: E402
+from runtime.cli import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 
 
 def rss_kib() -> int:

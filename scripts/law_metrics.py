@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """RMS metrics of every control law versus fixed damping, with and without SBDS (issue 4).
 
-Each run is the closed loop in one process (:func:`bench.hil_offline.run_offline_hil`: the
+Each run is the closed loop in one process (:func:`bench.reference_loop.run_reference_loop`: the
 firmware's plant, actuator and sensors and the controller's core exchanging the DBC frames
 in lockstep, the reference the CAN loop reproduces exactly) on an ISO 8608 road. The
 baseline is the ``fixed`` law at the model's nominal cs (the damping the bench's
@@ -26,12 +26,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.hil_offline import run_offline_hil  # noqa: E402
+from bench.reference_loop import run_reference_loop  # noqa: E402
 from controller.laws import LAW_NAMES  # noqa: E402
 from firmware_sim.physics.parameters import load_parameters  # noqa: E402
 from firmware_sim.physics.roads import RoadSpec, generate_road  # noqa: E402
-from protocols.cliutil import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
+from runtime.cli import ArgumentParser, add_debug_argument, run_main  # noqa: E402
 
 METRICS = ("sprung_acc", "dynamic_load", "deflection", "inertial_force")
 LABELS = {"sprung_acc": "a_s m/s2", "dynamic_load": "dyn load", "deflection": "defl mm", "inertial_force": "F_in N"}
@@ -73,7 +73,7 @@ def one_run(job: tuple[str, float, str, str, float, int]) -> tuple[tuple[str, fl
     t0 = time.perf_counter()
     road = generate_road(RoadSpec(cls, kmh, duration_s, seed=seed))
     flags = {"laws.fixed.c": load_parameters().cs} if law == "fixed" else {}
-    result = run_offline_hil(road.zr_m, configuration=configuration, law=law, flags=flags, seed=seed)
+    result = run_reference_loop(road.zr_m, configuration=configuration, law=law, flags=flags, seed=seed)
     log = result.log
     keep = log["t_s"] >= SETTLE_S
     rms = {m: float(np.sqrt(np.mean(np.square(log[m][keep])))) for m in METRICS}

@@ -6,7 +6,7 @@
 # Needs root (uses sudo when not root) and a kernel with the vcan module. Where the
 # kernel has none (containers, these build machines), run the SocketCAN tier inside
 # user-mode Linux instead (scripts/uml-vcan.sh CMD...) or use the loopback bridge
-# (-i remote -c ws://127.0.0.1:PORT/, see protocols/bus.py RemoteBridge).
+# (-i remote -c ws://127.0.0.1:PORT/, see runtime/bus.py RemoteBridge).
 set -euo pipefail
 
 dev="${1:-vcan0}"

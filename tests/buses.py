@@ -2,7 +2,7 @@
 
 The same test runs on two buses:
 
-- ``remote``: a :class:`protocols.bus.RemoteBridge` (python-can-remote protocol on
+- ``remote``: a :class:`runtime.bus.RemoteBridge` (python-can-remote protocol on
   127.0.0.1, default server, one per test session) -- runs everywhere;
 - ``socketcan``: the kernel's vcan0 -- runs where it exists (inside
   ``scripts/uml-vcan.sh``), skipped elsewhere with the reason.
@@ -34,7 +34,7 @@ from typing import Any
 import can
 import pytest
 
-from protocols.bus import DEFAULT_CHANNEL, RemoteBridge, open_bus, socketcan_problem
+from runtime.bus import DEFAULT_CHANNEL, RemoteBridge, open_bus, socketcan_problem
 
 #: The parametrisation: every bus-parametrised test runs once per kind; the socketcan
 #: case carries the ``socketcan`` marker, so ``-m socketcan`` selects it (inside UML) and

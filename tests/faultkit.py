@@ -41,11 +41,12 @@ import e2e.p01
 import numpy as np
 
 from bench.launch import BusChoice, Hil
-from protocols.bus import RemoteBridge
 from firmware_sim.ecu import UNLATCH_FRAMES
-from protocols.can_codec import ActuatorFaultBits, ControllerFaultBits, Codec, Mode
+from protocols.can_codec import Codec
 from protocols.e2e import COUNTER_MODULO, crc_ok
-from protocols.logfmt import parse_line
+from protocols.value_tables import ActuatorFaultBits, ControllerFaultBits, Mode
+from runtime.bus import RemoteBridge
+from runtime.logfmt import parse_line
 
 #: RELIABILITY.md target: the actuator is PASSIVE this soon after the controller stops [s].
 PASSIVE_TARGET_S = 0.060
@@ -1068,8 +1069,8 @@ def bench_buses(choice: str) -> list[str]:
     protocols.errors.BusUnavailableError
         ``socketcan`` asked for explicitly and vcan0 is not there.
     """
-    from protocols.bus import DEFAULT_CHANNEL, socketcan_problem
     from protocols.errors import BusUnavailableError
+    from runtime.bus import DEFAULT_CHANNEL, socketcan_problem
     out = ["remote"] if choice in ("all", "remote") else []
     if choice in ("all", "socketcan"):
         problem = socketcan_problem(DEFAULT_CHANNEL)
@@ -1087,7 +1088,7 @@ def bench_buses(choice: str) -> list[str]:
 def bench_bus(kind: str, fifo_priority: int = 0) -> Iterator[tuple[BusChoice, RemoteBridge | None]]:
     """The bus of ``kind`` and, for ``remote``, the bridge serving it (SCHED_FIFO
     ``fifo_priority`` where permitted, 0: normal scheduling)."""
-    from protocols.bus import DEFAULT_CHANNEL
+    from runtime.bus import DEFAULT_CHANNEL
     if kind == "remote":
         with RemoteBridge(fifo_priority=fifo_priority) as bridge:
             yield BusChoice("remote", bridge.url), bridge

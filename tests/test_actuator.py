@@ -16,10 +16,10 @@ from controller.damping import load_actuator_model
 from firmware_sim.actuator.circuit import Actuator, ActuatorInputError
 from firmware_sim.actuator.datasheet import default_datasheet_path, load_datasheet
 from firmware_sim.actuator.identify import dead_zone_fundamental_ratio, diode_threshold_mps, identify_damping
-from firmware_sim.actuator.modes import (ALLOWED_EDGES, BLOCKING_FAULTS, SWITCHES, Fault, Mode, Refusal,
-                                         apply_request)
-from protocols.config import SOURCES
+from firmware_sim.actuator.modes import BLOCKING_INTERLOCKS, SWITCHES, Interlock, Refusal, apply_request
 from protocols.errors import ConfigError
+from protocols.value_tables import ALLOWED_EDGES, Mode
+from runtime.config import SOURCES
 
 SHEET = load_datasheet()
 IDEAL = SHEET.replace(diode_drop_v=0.0)
@@ -234,7 +234,7 @@ def test_actuator_boots_passive_and_clamps_the_duty() -> None:
     actuator.command(Mode.ENERGY, 0.4)
     assert actuator.command(Mode.ENERGY, math.nan) is Refusal.BAD_DUTY and actuator.duty == 0.4
     assert actuator.command(Mode.OPEN, 0.4) is Refusal.EDGE_NOT_ALLOWED and actuator.mode is Mode.ENERGY
-    assert actuator.command(Mode.ENERGY, 0.4, Fault.COMMAND_INVALID) is Refusal.FAULT_ACTIVE
+    assert actuator.command(Mode.ENERGY, 0.4, Interlock.COMMAND_INVALID) is Refusal.FAULT_ACTIVE
     assert actuator.mode is Mode.PASSIVE
 
 
@@ -249,18 +249,18 @@ def test_bad_step_inputs_raise(v: float, dt: float) -> None:
         Actuator(SHEET).step(v, dt)
 
 
-ALL_FAULTS = [Fault(bits) for bits in range(2 ** len(list(Fault)))]
+ALL_FAULTS = [Interlock(bits) for bits in range(2 ** len(list(Interlock)))]
 
 
 @pytest.mark.parametrize("faults", ALL_FAULTS)
-def test_transition_table_properties(faults: Fault) -> None:
+def test_transition_table_properties(faults: Interlock) -> None:
     for current, requested in itertools.product(Mode, [*Mode, 9]):
         new, refused = apply_request(current, requested, faults)
         assert (refused is None) == (new == requested)
         assert new in (current, requested, Mode.PASSIVE)
         if faults and new is Mode.REGEN:
             pytest.fail(f"REGEN with faults {faults!r}")
-        if faults & BLOCKING_FAULTS:
+        if faults & BLOCKING_INTERLOCKS:
             assert new is Mode.PASSIVE
         if requested == Mode.PASSIVE:
             assert (new, refused) == (Mode.PASSIVE, None)
@@ -274,10 +274,10 @@ def test_named_transitions() -> None:
     assert apply_request(Mode.OPEN, Mode.REGEN) == (Mode.OPEN, Refusal.EDGE_NOT_ALLOWED)
     assert apply_request(Mode.PASSIVE, Mode.OPEN) == (Mode.OPEN, None)
     assert apply_request(Mode.ENERGY, Mode.REGEN) == (Mode.REGEN, None)
-    assert apply_request(Mode.PASSIVE, Mode.REGEN, Fault.STORAGE_FULL) == (Mode.PASSIVE, Refusal.STORAGE_FULL)
-    assert apply_request(Mode.REGEN, Mode.REGEN, Fault.STORAGE_FULL) == (Mode.PASSIVE, Refusal.STORAGE_FULL)
-    assert apply_request(Mode.REGEN, Mode.ENERGY, Fault.STORAGE_FULL) == (Mode.ENERGY, None)
-    assert apply_request(Mode.ENERGY, Mode.ENERGY, Fault.OVER_CURRENT) == (Mode.PASSIVE, Refusal.FAULT_ACTIVE)
+    assert apply_request(Mode.PASSIVE, Mode.REGEN, Interlock.STORAGE_FULL) == (Mode.PASSIVE, Refusal.STORAGE_FULL)
+    assert apply_request(Mode.REGEN, Mode.REGEN, Interlock.STORAGE_FULL) == (Mode.PASSIVE, Refusal.STORAGE_FULL)
+    assert apply_request(Mode.REGEN, Mode.ENERGY, Interlock.STORAGE_FULL) == (Mode.ENERGY, None)
+    assert apply_request(Mode.ENERGY, Mode.ENERGY, Interlock.OVER_CURRENT) == (Mode.PASSIVE, Refusal.FAULT_ACTIVE)
     assert apply_request(Mode.ENERGY, 7) == (Mode.ENERGY, Refusal.UNKNOWN_MODE)
 
 

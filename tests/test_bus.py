@@ -9,10 +9,18 @@ import sys
 import can
 import pytest
 
-from protocols.bus import (BRIDGE_SERVERS, RemoteBridge, add_bus_arguments, open_bus, resolve_bus_config, socketcan_available,
-                           socketcan_problem)
-from protocols.can_codec import Codec, Mode
+from protocols.can_codec import Codec
 from protocols.errors import BusUnavailableError, ConfigError
+from protocols.value_tables import Mode
+from runtime.bus import (
+    BRIDGE_SERVERS,
+    RemoteBridge,
+    add_bus_arguments,
+    open_bus,
+    resolve_bus_config,
+    socketcan_available,
+    socketcan_problem,
+)
 from tests.buses import bus_pair, bus_spec, remote_bridge  # noqa: F401  (fixtures)
 
 ENV_KEYS = ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG")

@@ -15,13 +15,21 @@ from hypothesis import strategies as st
 
 from controller import laws
 from controller.config import ControllerConfig, ModeConfig, default_config_path, load_config
-from controller.core import CommandOut, ControlCore, ControllerState, Fault, StepInputs, run_offline
+from controller.core import CommandOut, ControlCore, StepInputs, run_offline
 from controller.damping import ActuatorModel, load_actuator_model
 from controller.estimator import Estimate, Estimator, SensorSample
-from controller.modes import ALLOWED_EDGES, ActuatorStatus, Mode, ModeManager, edge_allowed
+from controller.modes import ActuatorStatus, ModeManager
 from controller.scheduler import PeriodStats
-from protocols.can_codec import ActuatorFaultBits, Codec
+from protocols.can_codec import Codec
 from protocols.errors import ConfigError
+from protocols.value_tables import (
+    ALLOWED_EDGES,
+    ActuatorFaultBits,
+    ControllerFaultBits,
+    ControllerState,
+    Mode,
+    edge_allowed,
+)
 
 DT_S = 0.002
 
@@ -289,24 +297,24 @@ def test_sensor_missing_faults_in_the_timeout_period_and_recovers(model: Actuato
     stale = StepInputs(body_sample(9), sensor_new=False)
     out = [core.step(stale, k * core.period_s) for k in range(10, 16)]
     # Periods 10..13 (1..4 without a frame) hold; the 5th without one faults.
-    assert [bool(o.faults & Fault.SENSOR_TIMEOUT) for o in out] == [False] * 4 + [True] * 2
+    assert [bool(o.faults & ControllerFaultBits.SENSOR_TIMEOUT) for o in out] == [False] * 4 + [True] * 2
     assert out[4].mode is Mode.PASSIVE and out[4].duty == 0.0 and out[4].state is ControllerState.FAULT
     back = run_valid(core, 3, start=16)
-    assert back[0].faults == Fault(0) and back[-1].state is ControllerState.RUN
+    assert back[0].faults == ControllerFaultBits(0) and back[-1].state is ControllerState.RUN
 
 
 def test_no_sensor_from_start_faults_after_timeout(model: ActuatorModel) -> None:
     core = make_core(model)
     out = [core.step(StepInputs(None), k * core.period_s) for k in range(6)]
     assert [o.state for o in out[:5]] == [ControllerState.INIT] * 5
-    assert out[5].faults == Fault.SENSOR_TIMEOUT and out[5].mode is Mode.PASSIVE
+    assert out[5].faults == ControllerFaultBits.SENSOR_TIMEOUT and out[5].mode is Mode.PASSIVE
 
 
 def test_sensor_invalid_after_valid_is_immediate(model: ActuatorModel) -> None:
     core = make_core(model, warmup_periods=3)
     run_valid(core, 10)
     out = core.step(StepInputs(body_sample(10), sensor_valid=False), 10 * core.period_s)
-    assert out.faults == Fault.SENSOR_INVALID and out.mode is Mode.PASSIVE
+    assert out.faults == ControllerFaultBits.SENSOR_INVALID and out.mode is Mode.PASSIVE
     # Back to VALID: estimator restarted, PASSIVE (not INIT) while it warms up again.
     back = run_valid(core, 5, start=11)
     assert [o.state for o in back] == [ControllerState.PASSIVE] * 3 + [ControllerState.RUN] * 2
@@ -315,7 +323,7 @@ def test_sensor_invalid_after_valid_is_immediate(model: ActuatorModel) -> None:
 def test_sensor_init_state_is_not_a_fault_before_timeout(model: ActuatorModel) -> None:
     core = make_core(model)
     out = [core.step(StepInputs(body_sample(k), sensor_valid=False), k * core.period_s) for k in range(4)]
-    assert all(o.faults == Fault(0) and o.state is ControllerState.INIT for o in out)
+    assert all(o.faults == ControllerFaultBits(0) and o.state is ControllerState.INIT for o in out)
 
 
 @pytest.mark.parametrize("bad", [SensorSample(math.nan, 0.0), SensorSample(0.0, math.inf),
@@ -324,13 +332,13 @@ def test_bad_sample_is_sensor_invalid(model: ActuatorModel, bad: SensorSample) -
     core = make_core(model, warmup_periods=0)
     run_valid(core, 5)
     out = core.step(StepInputs(bad), 5 * core.period_s)
-    assert out.faults == Fault.SENSOR_INVALID and (out.mode, out.duty) == (Mode.PASSIVE, 0.0)
+    assert out.faults == ControllerFaultBits.SENSOR_INVALID and (out.mode, out.duty) == (Mode.PASSIVE, 0.0)
 
 
 def test_overrun_flag_is_passive_in_the_same_period(model: ActuatorModel) -> None:
     core = make_core(model, warmup_periods=0)
     run_valid(core, 5)
-    assert core.step(StepInputs(body_sample(5), overrun=True), 5 * core.period_s).faults == Fault.OVERRUNS
+    assert core.step(StepInputs(body_sample(5), overrun=True), 5 * core.period_s).faults == ControllerFaultBits.OVERRUNS
     assert run_valid(core, 1, start=6)[0].state is ControllerState.RUN
 
 
@@ -338,7 +346,7 @@ def test_bus_error_degrades_within_one_period_and_is_held(model: ActuatorModel) 
     core = make_core(model, warmup_periods=0, bus_error_hold_periods=3)
     run_valid(core, 5)
     out = [core.step(StepInputs(body_sample(5), bus_error=True), 5 * core.period_s)] + run_valid(core, 4, start=6)
-    assert [bool(o.faults & Fault.BUS_ERROR) for o in out] == [True, True, True, False, False]
+    assert [bool(o.faults & ControllerFaultBits.BUS_ERROR) for o in out] == [True, True, True, False, False]
     assert out[0].mode is Mode.PASSIVE and out[-1].state is ControllerState.RUN
 
 
@@ -347,20 +355,20 @@ def test_actuator_faults(model: ActuatorModel) -> None:
     run_valid(core, 3)
     hot = status(faults=ActuatorFaultBits.OVER_CURRENT)
     assert core.step(StepInputs(body_sample(3), actuator=hot), 3 * core.period_s).faults == \
-        Fault.ACTUATOR_STATUS_INVALID
+        ControllerFaultBits.ACTUATOR_STATUS_INVALID
     stale = StepInputs(body_sample(4), actuator=status(), actuator_age_s=1.0)
-    assert core.step(stale, 4 * core.period_s).faults == Fault.ACTUATOR_STATUS_INVALID
+    assert core.step(stale, 4 * core.period_s).faults == ControllerFaultBits.ACTUATOR_STATUS_INVALID
     invalid = StepInputs(body_sample(5), actuator=status(), actuator_valid=False)
     assert core.step(invalid, 5 * core.period_s).mode is Mode.PASSIVE
     full = status(faults=ActuatorFaultBits.STORAGE_FULL | ActuatorFaultBits.COMMAND_TIMEOUT_LATCHED)
-    assert core.step(StepInputs(body_sample(6), actuator=full), 6 * core.period_s).faults == Fault(0)
+    assert core.step(StepInputs(body_sample(6), actuator=full), 6 * core.period_s).faults == ControllerFaultBits(0)
 
 
 def test_extra_faults_and_stop(model: ActuatorModel) -> None:
     core = make_core(model, warmup_periods=0)
     run_valid(core, 3)
-    cfg = core.step(StepInputs(body_sample(3), extra_faults=Fault.CONFIG_ERROR), 3 * core.period_s)
-    assert cfg.faults == Fault.CONFIG_ERROR and cfg.mode is Mode.PASSIVE
+    cfg = core.step(StepInputs(body_sample(3), extra_faults=ControllerFaultBits.CONFIG_ERROR), 3 * core.period_s)
+    assert cfg.faults == ControllerFaultBits.CONFIG_ERROR and cfg.mode is Mode.PASSIVE
     core.stop()
     out = run_valid(core, 2, start=4)
     assert all(o.state is ControllerState.STOPPING and o.mode is Mode.PASSIVE for o in out)
@@ -425,7 +433,7 @@ def write(tmp_path: Path, text: str) -> Path:
 @pytest.mark.parametrize(("text", "key", "line", "fragment"), [
     ("rate_hz = 500.0\nrate_hzz = 1\n", "rate_hzz", 2, "unknown key"),
     ('rate_hz = "fast"\n', "rate_hz", 1, "expected a number"),
-    ("rate_hz = 5000.0\n", "rate_hz", 1, "allowed: [50.0, 2000.0] Hz"),
+    ("rate_hz = 5000.0\n", "rate_hz", 1, "allowed: [50.0, 1000.0] Hz"),
     ('law = "pid"\n', "law", 1, "allowed: fixed, skyhook_onoff"),
     ('clock = "wall"\n', "clock", 1, "allowed: realtime, lockstep"),
     ("[laws.skyhook]\nc_min = 5.0\n[laws.add]\nc_min = 9000.0\nc_max = 10.0\n", "laws.add.c_min", 4, "exceeds"),

@@ -9,8 +9,8 @@ import pytest
 from controller.daemon import main as controller_main
 from controller.daemon import parse_set_flags
 from firmware_sim.process import main as firmware_main
-from protocols.bus import socketcan_problem
 from protocols.errors import ConfigError
+from runtime.bus import socketcan_problem
 from tests.clocks import FakeClock
 
 
@@ -171,13 +171,14 @@ def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s, cpus, mo
 
     from controller.config import load_config
     from controller.core import ControlCore
-    from controller.daemon import ControllerLink, Stop, TimingTrace, run_realtime
+    from controller.daemon import ControllerLink, TimingTrace, run_realtime
+    from runtime.cli import StopFlag
 
     config = load_config(None, environ={}, flags={"rate_hz": 1000.0, "phase_lead_s": 1e-4,
                                                   "sample_wait_s": wait_s})
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cpus)))
     clock = FakeClock(read_step_s=1e-6)  # a poll loop on the clock ends
-    stop = Stop()
+    stop = StopFlag()
     bus = _LateFrameBus(on_time=20, ticks=60, stop=stop)
     link = ControllerLink(bus, clock=clock)
     bus.wall = lambda: clock.now_s + link.epoch_offset_s
@@ -230,11 +231,12 @@ class _BusyTickBus:
 def test_the_heartbeat_waits_for_a_tick_with_room_at_most_ten_ms():
     from controller.config import load_config
     from controller.core import ControlCore
-    from controller.daemon import FULL_GC_EVERY, HEARTBEAT_MAX_DELAY_S, ControllerLink, Stop, run_realtime
+    from controller.daemon import FULL_GC_EVERY, HEARTBEAT_MAX_DELAY_S, ControllerLink, run_realtime
+    from runtime.cli import StopFlag
 
     config = load_config(None, environ={}, flags={"rate_hz": 1000.0})
     clock = FakeClock(read_step_s=1e-6)  # a poll loop on the clock ends
-    stop = Stop()
+    stop = StopFlag()
     # Long steps (0.95 ms of a 1 ms period) from before the second heartbeat is due until
     # long after, and a short run of them over the third one's due time.
     busy = set(range(95, 140)) | set(range(205, 214))

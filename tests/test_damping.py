@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.damping import (ActuatorModel, Clamp, DampingDomainError, Mode, default_model_path,
-                                load_actuator_model)
-from protocols.config import load_toml
+from controller.damping import ActuatorModel, Clamp, DampingDomainError, default_model_path, load_actuator_model
 from protocols.errors import ConfigError
+from protocols.value_tables import Mode
+from runtime.config import load_toml
 
 MODEL = load_actuator_model()
 #: c(1) from the file's numbers, written out independently of the module.
@@ -161,8 +161,8 @@ def test_shipped_model_file_is_derived_from_the_datasheet() -> None:
 
 
 def test_controller_and_firmware_share_the_dbc_mode_enum() -> None:
-    from firmware_sim.actuator.modes import Mode as FirmwareMode
-    from protocols.can_codec import Mode as DbcMode
+    from protocols.value_tables import Mode as DbcMode
+    from protocols.value_tables import Mode as FirmwareMode
 
     assert Mode is DbcMode and FirmwareMode is DbcMode
 

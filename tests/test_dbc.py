@@ -11,10 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocols import busload
-from protocols.can_codec import (ENUM_SIGNALS, HEADER_SIGNALS, BitLayout, Codec, ControllerState, FrameError, Mode,
-                                 load_database, signal_resolutions)
+from protocols.can_codec import HEADER_SIGNALS, Codec, FrameError, load_database, signal_resolutions
 from protocols.e2e import Status
 from protocols.errors import ConfigError
+from protocols.value_tables import ENUM_SIGNALS, ControllerState, Mode
 
 DB = load_database()
 NAMES = [m.name for m in DB.messages]
@@ -22,7 +22,7 @@ NAMES = [m.name for m in DB.messages]
 
 def test_four_messages_classic_frames_with_unique_ids_and_data_ids():
     codec = Codec()
-    assert set(NAMES) == {"ControllerCommand", "SensorFrame", "ActuatorStatus", "ControllerHeartbeat"}
+    assert set(NAMES) == {"ControllerCommand", "SensorFrame", "AbsorberFrame", "ActuatorStatus", "ControllerHeartbeat"}
     for m in DB.messages:
         assert not m.is_extended_frame and m.frame_id <= 0x7FF
         assert m.length <= 8
@@ -109,45 +109,6 @@ def test_round_trip_within_resolution(name, data):
         sent, got = signals[sig.name], decoded.signals[sig.name]
         assert abs(got - sent) <= sig.scale / 2 * (1 + 1e-9) + 1e-12, sig.name
         assert sig.minimum <= got <= sig.maximum
-
-
-def test_every_message_takes_the_bit_layout_fast_path():
-    assert all(BitLayout.supports(m) for m in DB.messages)
-
-
-@pytest.mark.parametrize("name", NAMES)
-@settings(max_examples=300, deadline=None)
-@given(data=st.data())
-def test_bit_layout_is_bit_exact_with_cantools(name, data):
-    # Any raw bits (in range of their width, not of the DBC's min/max): the packed payload
-    # and the decoded values must be cantools' own, rounding and sign included.
-    m = DB.get_message_by_name(name)
-    layout = BitLayout(m)
-    raw = {}
-    for sig in m.signals:
-        lo, hi = (-(1 << sig.length - 1), (1 << sig.length - 1) - 1) if sig.is_signed else (0, (1 << sig.length) - 1)
-        raw[sig.name] = data.draw(st.integers(lo, hi), label=sig.name)
-    payload = m.encode(raw, scaling=False, strict=False)
-    want = m.decode(payload, decode_choices=False, scaling=True)
-    got = layout.unpack(payload)
-    assert got == want and all(type(got[k]) is type(want[k]) for k in want)
-    # Scaled values near raw steps (a rounding tie or a hair off it) pack as cantools packs.
-    scaled = {k: v + data.draw(st.sampled_from([0.0, 0.49, -0.49, 0.5, -0.5]), label=f"{k} offset")
-              * float(m.get_signal_by_name(k).scale) for k, v in want.items()}
-    try:
-        expected = m.encode(scaled, strict=False)
-    except Exception:  # a tie rounded past the bit width: ours must refuse too
-        with pytest.raises(FrameError):
-            layout.pack(scaled)
-    else:
-        assert bytes(layout.pack(scaled)) == expected
-
-
-def test_bit_layout_refuses_raw_values_that_do_not_fit():
-    layout = BitLayout(DB.get_message_by_name("SensorFrame"))
-    values = {s.name: 0 for s in DB.get_message_by_name("SensorFrame").signals}
-    with pytest.raises(FrameError, match="PlantStep: raw value 65536 does not fit; allowed: \\[0, 65535\\]"):
-        layout.pack({**values, "PlantStep": 65536})
 
 
 def _protected(codec, name, raw_signals):

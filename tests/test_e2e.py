@@ -10,11 +10,22 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protocols.can_codec import Codec, Mode, RateLimitedLog, load_database
-from protocols.config import from_mapping
-from protocols.e2e import (COUNTER_MODULO, E2EConfig, E2EReceiver, E2ESender, E2EState, Status, counter_of,
-                           crc_ok, next_state)
+from protocols.can_codec import Codec, load_database
+from protocols.e2e import (
+    COUNTER_MODULO,
+    E2EConfig,
+    E2EReceiver,
+    E2ESender,
+    E2EState,
+    Status,
+    counter_of,
+    crc_ok,
+    next_state,
+)
 from protocols.errors import ConfigError
+from protocols.ratelog import RateLimitedLog
+from protocols.value_tables import Mode
+from runtime.config import from_mapping
 
 DATA_ID = 0x5B01
 

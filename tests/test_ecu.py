@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_sim.hil import FirmwareSim
-from protocols.can_codec import Codec, Mode
+from firmware_sim.simulator import FirmwareSim
+from protocols.can_codec import Codec
+from protocols.value_tables import Mode
 
 
 class Clock:

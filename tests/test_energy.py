@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_sim.hil import FirmwareSim
 from firmware_sim.physics.roads import RoadSpec, generate_road
-from protocols.can_codec import Mode
+from firmware_sim.simulator import FirmwareSim
+from protocols.value_tables import Mode
 
 ROAD = generate_road(RoadSpec(road_class="E", speed_kmh=40.0, duration_s=20.0, seed=3)).zr_m
 

@@ -38,10 +38,11 @@ import pytest
 
 from bench.launch import STARTUP_TIMEOUT_S, BusChoice, Hil
 from controller.config import load_config
-from controller.core import ControlCore, ControllerState
-from controller.daemon import ControllerLink
+from controller.core import ControlCore
+from controller.daemon import RECEIVES, ControllerLink
 from firmware_sim.ecu import UNLATCH_FRAMES
-from protocols.can_codec import ActuatorFaultBits, Codec, ControllerFaultBits, Mode
+from protocols.can_codec import Codec
+from protocols.value_tables import ActuatorFaultBits, ControllerFaultBits, ControllerState, Mode
 from tests import faultkit as fk
 from tests.buses import BusSpec, bus_spec, remote_bridge  # noqa: F401  (fixtures)
 
@@ -253,7 +254,7 @@ def test_error_frame_degrades_the_next_step():
     plant = Codec()
     with can.Bus(interface="virtual", channel=channel) as ctrl_bus, \
             can.Bus(interface="virtual", channel=channel) as plant_bus:
-        link = ControllerLink(ctrl_bus, Codec(receives=("SensorFrame", "ActuatorStatus"), clock=clock), clock=clock)
+        link = ControllerLink(ctrl_bus, Codec(receives=RECEIVES, clock=clock), clock=clock)
         link.start()
 
         def period(k: int, error: bool = False):

@@ -5,12 +5,11 @@ Runs on every bus of ``tests.buses`` (the loopback bridge on the host, vcan0 ins
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
-from bench.hil_offline import run_offline_hil
 from bench.launch import BusChoice, Hil
+from bench.reference_loop import run_reference_loop
 from firmware_sim.physics.roads import RoadSpec, generate_road
 from protocols.can_codec import signal_resolutions
 from tests import faultkit as fk
@@ -42,7 +41,7 @@ def test_lockstep_closed_loop_matches_one_process_run(bus_spec, tmp_path):  # no
     assert codes == {"controller": 0, "firmware": 0}
     on = np.load(tmp_path / "fw.npz")
     road = generate_road(RoadSpec(road_class="E", speed_kmh=40, duration_s=duration, seed=0))
-    off = run_offline_hil(road.zr_m, law="skyhook").log
+    off = run_reference_loop(road.zr_m, law="skyhook").log
     n = min(len(on["t_s"]), len(off["t_s"]))
     assert n >= int(duration / 1e-4) - 40
     res = signal_resolutions()
@@ -58,7 +57,7 @@ def test_lockstep_closed_loop_matches_one_process_run(bus_spec, tmp_path):  # no
 
 def test_offline_hil_keeps_the_firmwares_info_lines_to_itself(capsys):
     road = generate_road(RoadSpec(road_class="E", speed_kmh=40.0, duration_s=0.3, rate_hz=10_000.0, seed=3))
-    result = run_offline_hil(road.zr_m, law="skyhook")
+    result = run_reference_loop(road.zr_m, law="skyhook")
     assert len(result.commands) > 100
     err = capsys.readouterr().err
     assert "event=unlatch" not in err, err[-500:]  # (logging records depend on earlier tests)

@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-from protocols import idle_poll
-from protocols.idle_poll import IdlePoll
+from runtime import idle_poll
+from runtime.idle_poll import IdlePoll
 
 pytestmark = pytest.mark.skipif(idle_poll.available() is not None, reason=str(idle_poll.available()))
 
@@ -53,7 +53,7 @@ def test_one_sched_idle_spinner_per_cpu_pinned_and_reaped() -> None:
 
 def test_a_spinner_exits_when_its_starter_dies() -> None:
     # A starter killed without cleanup (SIGKILL) must leave no spinner running.
-    code = ("import signal; from protocols.idle_poll import IdlePoll; p = IdlePoll([0]); p.start(); "
+    code = ("import signal; from runtime.idle_poll import IdlePoll; p = IdlePoll([0]); p.start(); "
             "print(p.procs[0].pid, flush=True); signal.pause()")
     starter = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
                                env={**os.environ, "PYTHONPATH": ROOT})
@@ -74,7 +74,7 @@ def test_an_unknown_cpu_is_refused_in_one_line() -> None:
     with pytest.raises(ValueError, match="none"):
         IdlePoll([])
     for bad, message in ((["4096"], f"allowed: a subset of {allowed}"), (["x"], "CPU numbers expected")):
-        out = subprocess.run([sys.executable, "-m", "protocols.idle_poll", *bad], capture_output=True, text=True,
+        out = subprocess.run([sys.executable, "-m", "runtime.idle_poll", *bad], capture_output=True, text=True,
                              env={**os.environ, "PYTHONPATH": ROOT}, timeout=60)
         assert out.returncode == 2 and message in out.stderr and len(out.stderr.strip().splitlines()) == 1
 

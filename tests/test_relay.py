@@ -1,4 +1,4 @@
-"""The loopback bridge's relay (protocols/relay.py): framing, filters, protocol corners.
+"""The loopback bridge's relay (runtime/relay.py): framing, filters, protocol corners.
 
 The bus semantics every client relies on (who receives what, filters, a stalled or killed
 client) are tested over both bridge servers in tests/test_bus.py; here the pieces the
@@ -18,8 +18,8 @@ from can_remote.websocket import WebSocket
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocols.bus import RemoteBridge
-from protocols.relay import matches, unmask, ws_frame
+from runtime.bus import RemoteBridge
+from runtime.relay import matches, unmask, ws_frame
 
 
 def _python_can_unmask(payload: bytes, mask: bytes) -> bytes:

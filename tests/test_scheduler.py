@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controller.scheduler import LoopScheduler, PeriodStats, PhaseLock, Tick
-from protocols.realtime import realtime_setup
+from runtime.realtime import realtime_setup
 from tests.clocks import FakeClock
 
 PERIOD_S = 0.002

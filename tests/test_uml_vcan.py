@@ -19,9 +19,10 @@ from pathlib import Path
 import can
 import pytest
 
-from protocols.bus import DEFAULT_CHANNEL, open_bus, socketcan_problem
-from protocols.can_codec import ENUM_SIGNALS, HEADER_SIGNALS, Codec, load_database
+from protocols.can_codec import HEADER_SIGNALS, Codec, load_database
 from protocols.e2e import Status, crc_ok
+from protocols.value_tables import ENUM_SIGNALS
+from runtime.bus import DEFAULT_CHANNEL, open_bus, socketcan_problem
 
 _PROBLEM = socketcan_problem(DEFAULT_CHANNEL)
 needs_vcan = pytest.mark.skipif(

@@ -44,8 +44,9 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_sim.actuator.datasheet import Datasheet
-from firmware_sim.actuator.modes import Fault, Mode, Refusal, apply_request
+from firmware_sim.actuator.modes import Interlock, Refusal, apply_request
 from protocols.errors import SbdsError
+from protocols.value_tables import Mode
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -305,7 +306,7 @@ class Actuator:
         """A snapshot of the cumulative energy ledger."""
         return dataclasses.replace(self._ledger)
 
-    def command(self, mode: int, duty: float, faults: Fault = Fault.NONE) -> Refusal | None:
+    def command(self, mode: int, duty: float, faults: Interlock = Interlock.NONE) -> Refusal | None:
         """Apply a mode/duty request along the allowed edges (firmware side).
 
         The duty is clamped to [0, 1]; a non-finite duty keeps the previous one. The
@@ -317,7 +318,7 @@ class Actuator:
             Requested mode (a :class:`Mode` or its DBC value).
         duty : float
             Requested duty.
-        faults : Fault
+        faults : Interlock
             Active faults known to the firmware.
 
         Returns
@@ -326,7 +327,7 @@ class Actuator:
             Why the request was not applied as asked, or None.
         """
         if self.storage_full:
-            faults |= Fault.STORAGE_FULL
+            faults |= Interlock.STORAGE_FULL
         self._mode, refused = apply_request(self._mode, mode, faults)
         try:
             value = float(duty)

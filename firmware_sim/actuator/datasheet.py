@@ -14,14 +14,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from protocols.actuator_params import SHARED_ACTUATOR_SPECS
-from protocols.config import (
-    Quantity,
-    QuantitySpec,
-    load_parsed,
-    parse_quantities,
-)
 from protocols.errors import ConfigError
+from runtime.actuator_params import SHARED_ACTUATOR_SPECS
+from runtime.config import Quantity, QuantitySpec, load_parsed, parse_quantities
 
 #: What a datasheet file may hold: SI unit and the physically allowed range (sanity bounds).
 DATASHEET_SPECS: dict[str, QuantitySpec] = {
@@ -75,7 +70,7 @@ class Datasheet:
     max_current_a : float
         Peak DC-side current [A].
     provenance : mapping
-        For every field, its :class:`~protocols.config.Quantity` (unit, source, note).
+        For every field, its :class:`~runtime.config.Quantity` (unit, source, note).
     """
 
     ke: float

@@ -14,7 +14,7 @@ import numpy as np
 
 from firmware_sim.actuator.circuit import Actuator, ActuatorInputError
 from firmware_sim.actuator.datasheet import Datasheet
-from firmware_sim.actuator.modes import Mode
+from protocols.value_tables import Mode
 
 #: Fewest samples per excitation cycle the identification accepts.
 MIN_SAMPLES_PER_CYCLE = 32

@@ -12,7 +12,7 @@ REGEN    2   off            off   on    c(Rmax) .. c(Rmin), du    storage, conve
 OPEN     3   off            off   off   c0 (friction only)        nowhere (diagnostics)
 ====== ===== ============== ===== ===== ========================= ==========================
 
-:class:`Mode` is the DBC value table's (``protocols.can_codec.Mode``), re-exported here.
+:class:`~protocols.value_tables.Mode` and ``ALLOWED_EDGES`` are the contract's (``protocols.value_tables``).
 
 Allowed edges (``ALLOWED_EDGES``; staying in a mode is always allowed)::
 
@@ -21,7 +21,7 @@ Allowed edges (``ALLOWED_EDGES``; staying in a mode is always allowed)::
     ENERGY  <-> REGEN              both semi-active: swap the load, keep control
     OPEN only via PASSIVE          a semi-active mode never drops straight to no damping
 
-Faults: any fault other than ``STORAGE_FULL`` allows only PASSIVE (the current mode is
+Interlocks: any other than ``STORAGE_FULL`` allows only PASSIVE (the current mode is
 forced to PASSIVE too). ``STORAGE_FULL`` forbids REGEN only: a REGEN request is refused
 and a mode already in REGEN falls back to PASSIVE (so damping never collapses to c0
 when the converter stops accepting charge).
@@ -34,14 +34,17 @@ import enum
 from collections.abc import Mapping
 from types import MappingProxyType
 
-from protocols.can_codec import ALLOWED_EDGES, Mode
+from protocols.value_tables import ALLOWED_EDGES, Mode
 
-__all__ = ["ALLOWED_EDGES", "BLOCKING_FAULTS", "SWITCHES", "Fault", "Mode", "Refusal", "Switches",
+__all__ = ["BLOCKING_INTERLOCKS", "SWITCHES", "Interlock", "Refusal", "Switches",
            "apply_request", "mode_allowed"]
 
 
-class Fault(enum.IntFlag):
-    """Conditions the mode switch takes into account (combine with ``|``)."""
+class Interlock(enum.IntFlag):
+    """Conditions that interlock the firmware's mode switch (combine with ``|``).
+
+    Not the DBC's fault masks (``ActuatorFaultBits`` reported, ``ControllerFaultBits``
+    received): what the mode switch itself takes into account."""
 
     NONE = 0
     #: The storage is at its upper voltage limit; the converter refuses charge.
@@ -57,7 +60,7 @@ class Fault(enum.IntFlag):
 
 
 #: Faults after which only PASSIVE is allowed.
-BLOCKING_FAULTS = Fault.COMMAND_INVALID | Fault.OVER_CURRENT | Fault.OVER_VOLTAGE | Fault.CONTROLLER
+BLOCKING_INTERLOCKS = Interlock.COMMAND_INVALID | Interlock.OVER_CURRENT | Interlock.OVER_VOLTAGE | Interlock.CONTROLLER
 
 
 class Refusal(enum.Enum):
@@ -91,16 +94,16 @@ SWITCHES: Mapping[Mode, Switches] = MappingProxyType({
 
 
 
-def mode_allowed(mode: Mode, faults: Fault) -> bool:
+def mode_allowed(mode: Mode, faults: Interlock) -> bool:
     """Whether ``mode`` may stay active while ``faults`` are present."""
     if mode is Mode.PASSIVE:
         return True
-    if faults & BLOCKING_FAULTS:
+    if faults & BLOCKING_INTERLOCKS:
         return False
-    return not (mode is Mode.REGEN and faults & Fault.STORAGE_FULL)
+    return not (mode is Mode.REGEN and faults & Interlock.STORAGE_FULL)
 
 
-def apply_request(current: Mode, requested: int, faults: Fault = Fault.NONE) -> tuple[Mode, Refusal | None]:
+def apply_request(current: Mode, requested: int, faults: Interlock = Interlock.NONE) -> tuple[Mode, Refusal | None]:
     """Decide the mode to apply when ``requested`` arrives while in ``current``.
 
     Pure: no state, no I/O. A request is never an error (it comes off the bus); a refused
@@ -136,9 +139,9 @@ def apply_request(current: Mode, requested: int, faults: Fault = Fault.NONE) -> 
         return base, Refusal.UNKNOWN_MODE
     if req is Mode.PASSIVE:
         return Mode.PASSIVE, None
-    if faults & BLOCKING_FAULTS:
+    if faults & BLOCKING_INTERLOCKS:
         return Mode.PASSIVE, Refusal.FAULT_ACTIVE
-    if req is Mode.REGEN and faults & Fault.STORAGE_FULL:
+    if req is Mode.REGEN and faults & Interlock.STORAGE_FULL:
         return base, Refusal.STORAGE_FULL
     if req is not base and (base, req) not in ALLOWED_EDGES:
         return base, Refusal.EDGE_NOT_ALLOWED

@@ -14,7 +14,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from protocols.config import Quantity, QuantitySpec, load_parsed, parse_quantities
+from runtime.config import Quantity, QuantitySpec, load_parsed, parse_quantities
 
 #: What a buffer parameter file may hold: SI unit and the physically allowed range
 #: (wide sanity bounds: positivity, finiteness).
@@ -41,7 +41,7 @@ class BufferSpecimen:
     mb : float
         Moving plate mass weighed by the exciter's load cell [kg].
     provenance : mapping
-        For every field, its :class:`~protocols.config.Quantity` (unit, source, note).
+        For every field, its :class:`~runtime.config.Quantity` (unit, source, note).
     """
 
     kb: float

@@ -28,9 +28,9 @@ from scipy.optimize import differential_evolution, minimize
 
 from firmware_sim.physics import frequency as fr
 from firmware_sim.physics.network import build_network
-from firmware_sim.physics.roads import RoadSpec, velocity_psd
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters, write_parameters
-from protocols.config import Quantity, QuantitySpec, dump_quantities, load_quantities
+from firmware_sim.physics.roads import RoadSpec, velocity_psd
+from runtime.config import Quantity, QuantitySpec, dump_quantities, load_quantities
 
 #: Table 6 of the study: output -> (SBDS vs original %, SBDS vs ideal %) (paper).
 TABLE6_PCT: dict[str, tuple[float, float]] = {

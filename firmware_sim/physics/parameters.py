@@ -13,14 +13,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from protocols.config import (
-    Quantity,
-    QuantitySpec,
-    dump_quantities,
-    load_parsed,
-    parse_quantities,
-)
 from protocols.errors import ConfigError
+from runtime.config import Quantity, QuantitySpec, dump_quantities, load_parsed, parse_quantities
 
 #: Standard gravity used for the relative dynamic load [m/s^2].
 GRAVITY_MPS2 = 9.80665
@@ -66,7 +60,7 @@ class SuspensionParameters:
     stop_k, stop_c : float
         End-stop contact stiffness [N/m] and damping [N*s/m] past +-Mh.
     provenance : mapping
-        For every field, its :class:`~protocols.config.Quantity` (unit, source, note).
+        For every field, its :class:`~runtime.config.Quantity` (unit, source, note).
     """
 
     ms: float

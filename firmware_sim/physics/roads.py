@@ -42,8 +42,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.signal import lfilter
 
-from protocols.config import QuantitySpec, check_quantity
 from protocols.errors import ConfigError
+from runtime.config import QuantitySpec, check_quantity
 
 FloatArray = npt.NDArray[np.float64]
 

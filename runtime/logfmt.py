@@ -23,7 +23,7 @@ class StructuredLogger:
     """A tiny logfmt logger: one line per event, machine- and human-readable.
 
     ``min_level`` (one of :data:`LEVELS`, default ``"info"``) drops lines below it, e.g.
-    for a daemon's code run inside another tool (``bench/hil_offline.py``).
+    for a daemon's code run inside another tool (``bench/reference_loop.py``).
     """
 
     def __init__(self, proc: str, stream: TextIO | None = None, min_level: str = "info") -> None:

@@ -8,10 +8,9 @@ flags, data; the constants come from :mod:`can_remote.protocol`).
 
 Why not python-can-remote's server (still selectable: ``RemoteBridge(server="can-remote")``):
 it runs two threads per client and relays each frame through a ``virtual`` bus, i.e. a
-deep copy and a queue hand-off to another thread per recipient. Measured here
-(``python scripts/bench_bridge.py``) that costs 120-240 us of CPU per frame, the largest
-CPU user of a 1 kHz HIL on two cores. This relay reads every client from one selector
-loop and writes each frame straight to the recipients' sockets.
+deep copy and a queue hand-off to another thread per recipient, several times the CPU per
+frame of this relay (``python scripts/bench_bridge.py`` measures both), which reads every
+client from one selector loop and writes each frame straight to the recipients' sockets.
 
 Semantics kept from the virtual bus behind python-can-remote's server:
 
@@ -29,8 +28,8 @@ Semantics kept from the virtual bus behind python-can-remote's server:
 Periodic send tasks of the protocol (``periodic_start``) are refused with an error event
 naming the reason; the project sends its cyclic frames from the daemons' own loops.
 
-Run as ``python -m protocols.relay HOST PORT CHANNEL FIFO_PRIORITY``: prints the port,
-serves until its standard input closes (the parent's :class:`protocols.bus.RemoteBridge`
+Run as ``python -m runtime.relay HOST PORT CHANNEL FIFO_PRIORITY``: prints the port,
+serves until its standard input closes (the parent's :class:`runtime.bus.RemoteBridge`
 owns it), then prints one summary line to stderr.
 """
 
@@ -45,8 +44,16 @@ import sys
 import time
 from typing import Any
 
-from can_remote.protocol import (BINARY_MESSAGE_TYPE, BINARY_MSG_STRUCT, IS_BRS, IS_ERROR_FRAME, IS_ESI,
-                                 IS_EXTENDED_ID, IS_FD, IS_REMOTE_FRAME)
+from can_remote.protocol import (
+    BINARY_MESSAGE_TYPE,
+    BINARY_MSG_STRUCT,
+    IS_BRS,
+    IS_ERROR_FRAME,
+    IS_ESI,
+    IS_EXTENDED_ID,
+    IS_FD,
+    IS_REMOTE_FRAME,
+)
 from can_remote.websocket import get_accept_key
 
 #: Per-client bytes queued for a client that does not read; beyond this its frames are
@@ -398,7 +405,7 @@ class Relay:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m protocols.relay HOST PORT CHANNEL FIFO_PRIORITY`` (see the module docstring)."""
+    """``python -m runtime.relay HOST PORT CHANNEL FIFO_PRIORITY`` (see the module docstring)."""
     host, port, channel, priority = (argv if argv is not None else sys.argv[1:])[:4]
     if int(priority) > 0:
         try:

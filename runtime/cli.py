@@ -1,10 +1,14 @@
-"""What every console script shares: one-line errors with exit code 2, ``--debug``."""
+"""What every console script shares: one-line errors with exit code 2, ``--debug``, and
+the stop flag SIGTERM/SIGINT set for the daemons' loops."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 from protocols.errors import SbdsError
 
@@ -55,3 +59,28 @@ def run_main(body: Callable[[argparse.Namespace], int | None], parser: argparse.
         print(f"{parser.prog}: interrupted", file=sys.stderr)
         return 130
     return int(code or 0)
+
+
+class StopFlag:
+    """Set when a stop was asked for (SIGTERM/SIGINT while :func:`stop_on_signals` holds
+    it); the daemons' loops check :attr:`requested` once per period."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def __call__(self, signum: int = 0, frame: Any = None) -> None:
+        self.requested = True
+
+
+@contextlib.contextmanager
+def stop_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)) -> Iterator[StopFlag]:
+    """A :class:`StopFlag` set by ``signals`` within the block; the previous handlers are
+    restored on the way out, whatever ends the block (an in-process caller, a test runner,
+    keeps its own handlers)."""
+    stop = StopFlag()
+    previous = {sig: signal.signal(sig, stop) for sig in signals}
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

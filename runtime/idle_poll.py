@@ -1,20 +1,16 @@
 """Keep idle CPUs busy-polling instead of halting: a user-space stand-in for ``idle=poll``.
 
-On a virtual machine an idle vCPU halts, and the host deschedules it; the first work after
-it wakes runs 2-3x slower than back-to-back work. On this project's 2-vCPU firecracker VM
-one decode + control step + encode took 59 us hot and 165-215 us after a 1 ms sleep; with
-an idle spinner on each CPU, 77-119 us. There is no cpuidle driver to tune there
-(``/sys/devices/system/cpu/cpuidle/current_driver`` is ``none``, so ``/dev/cpu_dma_latency``
-changes nothing), and the kernel command line (``idle=poll``, ``cpuidle_haltpoll.force``)
-is the host's. So the HIL launcher can start one spinner per CPU at ``SCHED_IDLE``: it
-runs only when nothing else wants that CPU, and every other task preempts it at once.
+On a virtual machine an idle vCPU halts and the host deschedules it, so the first work
+after a wake-up runs several times slower than back-to-back work (``scripts/bench_loop.py``
+prints the reference step both ways; README "Benchmarks"). Where the kernel cannot be told
+``idle=poll`` (no cpuidle driver to tune, the command line is the host's), the HIL
+launcher can start one spinner per CPU at ``SCHED_IDLE``: it runs only when nothing else
+wants that CPU, and every other task preempts it at once.
 
-The price is a CPU at 100 % all the time (power, and a shared host's time), so it is off
-unless asked for (:class:`bench.launch.Hil` ``idle_poll``, ``bench_loop.py``'s default).
-Beside daemons started by hand: ``python -m protocols.idle_poll`` until Ctrl-C.
-
-A spinner exits by itself when the process that started it goes away, so a killed
-launcher leaves none behind.
+The price is a CPU at 100 % all the time, so it is off unless asked for
+(:class:`bench.launch.Hil` ``idle_poll``, ``bench_loop.py``'s default). Beside daemons
+started by hand: ``python -m runtime.idle_poll`` until Ctrl-C. A spinner exits by itself
+when the process that started it goes away, so a killed launcher leaves none behind.
 """
 
 from __future__ import annotations
@@ -88,7 +84,7 @@ class IdlePoll:
             return
         path = os.pathsep.join(p for p in (_package_root(), os.environ.get("PYTHONPATH")) if p)
         started = [(cpu, subprocess.Popen(
-            [sys.executable, "-m", "protocols.idle_poll", "--spinner", str(cpu), str(os.getpid())],
+            [sys.executable, "-m", "runtime.idle_poll", "--spinner", str(cpu), str(os.getpid())],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             env={**os.environ, "PYTHONPATH": path})) for cpu in self.cpus]
         deadline = time.monotonic() + _START_TIMEOUT_S
@@ -98,12 +94,13 @@ class IdlePoll:
             if readable and proc.stdout.readline().strip() == _READY:
                 self.procs.append(proc)
                 continue
-            if proc.poll() is None:
-                proc.kill()
-                why = f"did not start within {_START_TIMEOUT_S:g} s"
-            else:
+            if readable:  # its output ended without "ready": it failed and is exiting
+                proc.wait(timeout=_STOP_TIMEOUT_S)
                 why = proc.stderr.read().strip() or f"exited with {proc.returncode}"
-            proc.wait(timeout=_STOP_TIMEOUT_S)
+            else:
+                proc.kill()
+                proc.wait(timeout=_STOP_TIMEOUT_S)
+                why = f"did not start within {_START_TIMEOUT_S:g} s"
             proc.stdout.close()
             proc.stderr.close()
             self.failures.append(f"CPU {cpu}: {why}")
@@ -167,7 +164,7 @@ def spin(cpu: int, parent_pid: int) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m protocols.idle_poll [CPU ...]``: keep those CPUs (default all) polling
+    """``python -m runtime.idle_poll [CPU ...]``: keep those CPUs (default all) polling
     until Ctrl-C or SIGTERM."""
     args = list(sys.argv[1:] if argv is None else argv)
     if args[:1] == ["--spinner"] and len(args) == 3:

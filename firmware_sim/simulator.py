@@ -327,6 +327,12 @@ class FirmwareSim:
         self.last_current_a, self.last_dc_voltage_v = i, link
         return True
 
+    def absorber_stroke(self) -> float:
+        """Stroke of the absorber's ends from static equilibrium (upper minus lower) [m]."""
+        nodes = self.plant.net.nodes
+        z = {nd: self.plant.node(nd, 0) for nd in (self._upper, self._lower) if nd in nodes}
+        return z.get(self._upper, 0.0) - z.get(self._lower, 0.0)
+
     def absorber_velocity(self) -> float:
         """Relative velocity of the absorber's ends (upper minus lower) [m/s]."""
         nodes = self.plant.net.nodes
@@ -338,15 +344,24 @@ class FirmwareSim:
         return self.plant.outputs_now()
 
     def read_sensors(self) -> Reading:
-        """Sample the sensors now (sprung mass acceleration and suspension travel zs - zu)."""
+        """Sample the sensors now: sprung mass acceleration, suspension travel zs - zu, the
+        rocker angle (k_theta times the absorber's stroke) and the motor speed."""
         y = self.plant.outputs_now()
-        return self.sensors.sample(y["sprung_acc"], y["deflection"], self.step_index)
+        ds = self.actuator.datasheet
+        return self.sensors.sample(y["sprung_acc"], y["deflection"], ds.k_theta * self.absorber_stroke(),
+                                   ds.motion_ratio * self.absorber_velocity(), self.step_index)
 
-    def sensor_signals(self, plant_step: int) -> dict[str, float | int]:
-        """SensorFrame signals (DBC names) for the present state."""
+    def sensor_frames(self, plant_step: int) -> dict[str, dict[str, float | int]]:
+        """The signals (DBC names) of the AbsorberFrame and the SensorFrame of one sample of
+        the sensors, in the order they go on the bus."""
         r = self.read_sensors()
-        return {"Travel": r.travel_m, "SprungAcc": r.sprung_acc_mps2, "AccClipped": int(r.acc_clipped),
-                "TravelClipped": int(r.travel_clipped), "SensorFault": 0, "PlantStep": plant_step & 0xFFFF}
+        step = plant_step & 0xFFFF
+        return {"AbsorberFrame": {"RockerAngle": r.rocker_angle_rad, "MotorSpeed": r.motor_speed_rad_s,
+                                  "AngleClipped": int(r.angle_clipped), "SpeedClipped": int(r.speed_clipped),
+                                  "PlantStep": step},
+                "SensorFrame": {"Travel": r.travel_m, "SprungAcc": r.sprung_acc_mps2,
+                                "AccClipped": int(r.acc_clipped), "TravelClipped": int(r.travel_clipped),
+                                "SensorFault": 0, "PlantStep": step}}
 
     def status_signals(self, codec_counters: Mapping[str, int] | None = None) -> dict[str, float | int]:
         """ActuatorStatus signals (DBC names)."""

@@ -14,7 +14,7 @@ Each key is resolved on its own (as :func:`can.util.load_config` does), so
 
 Without SocketCAN (these build machines) use the loopback bridge: :class:`RemoteBridge`
 starts a python-can-remote protocol server on 127.0.0.1 in a child process (the one-thread
-relay of :mod:`protocols.relay`, or python-can-remote's own server with a ``virtual`` bus);
+relay of :mod:`runtime.relay`, or python-can-remote's own server with a ``virtual`` bus);
 every process connects with ``-i remote -c ws://127.0.0.1:PORT/``.
 
 ``receive_own_messages`` (both buses, python-can semantics): a bus never receives the
@@ -253,13 +253,13 @@ server.server_close()
 
 
 #: Servers of the loopback bridge: the project's one-thread relay of python-can-remote's
-#: protocol (protocols/relay.py, default: a fraction of the CPU per frame) or
+#: protocol (runtime/relay.py, default: a fraction of the CPU per frame) or
 #: python-can-remote's own server with a ``virtual`` bus.
 BRIDGE_SERVERS = ("relay", "can-remote")
 _RELAY_CHILD = f"""
 import sys
 sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
-from protocols.relay import main
+from runtime.relay import main
 sys.exit(main())
 """
 
@@ -270,7 +270,7 @@ class RemoteBridge:
     Every client connects with ``can.Bus(interface="remote", channel=bridge.url)`` (or
     ``-i remote -c URL``) and sees every other client's frames (see the module docstring
     for ``receive_own_messages``). Shut clients down before the bridge. The server is
-    :mod:`protocols.relay` (one thread, frames written straight to the recipients) or,
+    :mod:`runtime.relay` (one thread, frames written straight to the recipients) or,
     with ``server="can-remote"``, python-can-remote's own (two threads per client and a
     ``virtual`` bus); clients cannot tell them apart.
 

@@ -3,7 +3,7 @@ and the controller's actuator model (its belief) use these specs, units and rang
 
 from __future__ import annotations
 
-from protocols.config import QuantitySpec
+from runtime.config import QuantitySpec
 
 #: Keys shared by ``firmware_sim/actuator/datasheet.toml`` and ``controller/actuator_model.toml``.
 SHARED_ACTUATOR_SPECS: dict[str, QuantitySpec] = {

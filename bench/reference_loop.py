@@ -22,12 +22,12 @@ import numpy as np
 
 from controller.config import load_config
 from controller.core import ControlCore
-from controller.daemon import ControllerLink
-from firmware_sim.hil import FirmwareSim
+from controller.daemon import RECEIVES, ControllerLink
 from firmware_sim.physics.parameters import SuspensionParameters
 from firmware_sim.process import STATUS_PERIOD_S, FirmwareLink
 from firmware_sim.process import log as firmware_log
 from firmware_sim.sensors import Sensors
+from firmware_sim.simulator import FirmwareSim
 
 _channel_ids = itertools.count()
 
@@ -43,7 +43,7 @@ class _Clock:
 
 
 @dataclasses.dataclass
-class OfflineResult:
+class ReferenceRun:
     """Per-step plant log and the commands of an offline closed-loop run."""
 
     log: dict[str, np.ndarray]
@@ -51,10 +51,10 @@ class OfflineResult:
     rate_hz: float
 
 
-def run_offline_hil(zr_m: np.ndarray, *, configuration: str = "sbds", law: str = "skyhook",
+def run_reference_loop(zr_m: np.ndarray, *, configuration: str = "sbds", law: str = "skyhook",
                     rate_hz: float = 500.0, params: SuspensionParameters | None = None, seed: int = 0,
                     noise: bool = True, flags: Mapping[str, Any] | None = None,
-                    progress: Callable[[float], None] | None = None) -> OfflineResult:
+                    progress: Callable[[float], None] | None = None) -> ReferenceRun:
     """Run controller and firmware in lockstep in this process over the whole road.
 
     Parameters
@@ -78,7 +78,7 @@ def run_offline_hil(zr_m: np.ndarray, *, configuration: str = "sbds", law: str =
 
     Returns
     -------
-    OfflineResult
+    ReferenceRun
     """
     config = load_config(None, environ={}, flags={"law": law, "rate_hz": rate_hz, "clock": "lockstep",
                                                   **dict(flags or {})})
@@ -98,7 +98,7 @@ def run_offline_hil(zr_m: np.ndarray, *, configuration: str = "sbds", law: str =
         from protocols.can_codec import Codec
 
         fw = FirmwareLink(sim, fw_bus, Codec(receives=("ControllerCommand", "ControllerHeartbeat"), clock=clock))
-        ct = ControllerLink(ct_bus, Codec(receives=("SensorFrame", "ActuatorStatus"), clock=clock), clock=clock)
+        ct = ControllerLink(ct_bus, Codec(receives=RECEIVES, clock=clock), clock=clock)
         fw.start()
         ct.start()
         ct.plant_period_s = period
@@ -121,4 +121,4 @@ def run_offline_hil(zr_m: np.ndarray, *, configuration: str = "sbds", law: str =
             sim.advance(steps)
             if progress is not None and k % 500 == 0:
                 progress(k / n_periods)
-    return OfflineResult(sim.log.arrays(), commands, rate_hz)
+    return ReferenceRun(sim.log.arrays(), commands, rate_hz)
