@@ -112,12 +112,16 @@ class Hil:
         Keep every CPU polling while the HIL runs (:mod:`runtime.idle_poll`): on a VM a
         halted vCPU wakes slowly, and each tick starts from one. Off by default: it holds
         every CPU at 100 %.
+    monitor_messages : sequence of str, optional
+        DBC messages :attr:`monitor` receives (the filter runs in the bridge or the
+        kernel; see :meth:`filter_monitor`); None: every frame.
     """
 
     def __init__(self, workdir: str | Path, *, bus: BusChoice | None = None,
                  firmware_args: Sequence[str] = (), controller_args: Sequence[str] = (),
                  controller: bool = True, startup_timeout_s: float = STARTUP_TIMEOUT_S,
-                 wait_valid: bool = True, realtime_setup: bool = False, idle_poll: bool = False) -> None:
+                 wait_valid: bool = True, realtime_setup: bool = False, idle_poll: bool = False,
+                 monitor_messages: Sequence[str] | None = None) -> None:
         self.workdir = Path(workdir)
         self.realtime_setup = realtime_setup
         self.idle_poll: IdlePoll | None = IdlePoll() if idle_poll else None
@@ -132,6 +136,7 @@ class Hil:
         self.retired: list[Child] = []
         self.monitor: Any = None
         self.monitor_streams: tuple[str, ...] = STREAMS
+        self.monitor_messages = None if monitor_messages is None else tuple(monitor_messages)
         self.bus_args: list[str] = []
 
     # -- lifecycle ----------------------------------------------------------------------
@@ -161,10 +166,9 @@ class Hil:
             self.bridge = RemoteBridge(fifo_priority=BRIDGE_FIFO_PRIORITY if self.realtime_setup else 0)
             self.bridge.start()
             self.bus_args = self.bridge.cli_args()
-            self.monitor = self.bridge.open()
         else:
             self.bus_args = ["-i", self.bus.interface] + (["-c", self.bus.channel] if self.bus.channel else [])
-            self.monitor = open_bus(interface=self.bus.interface, channel=self.bus.channel)
+        self._open_monitor(self.monitor_messages)
         self._spawn("firmware", "firmware_sim.process", self.firmware_args)
         if self.with_controller:
             self._spawn("controller", "controller.daemon", self.controller_args)
@@ -233,8 +237,12 @@ class Hil:
         handed the 1 kHz SensorFrames it does not look at (it would fall behind the bus).
         :meth:`wait_valid` then checks only the streams the monitor still sees.
         """
+        self._open_monitor(names)
+
+    def _open_monitor(self, names: Sequence[str] | None) -> None:
         codec = Codec()
-        filters = [{"can_id": codec.message(n).frame_id, "can_mask": 0x7FF, "extended": False} for n in names]
+        filters = None if names is None else [{"can_id": codec.message(n).frame_id, "can_mask": 0x7FF,
+                                               "extended": False} for n in names]
         old = self.monitor
         if self.bridge is not None:
             self.monitor = self.bridge.open(can_filters=filters)
@@ -242,7 +250,7 @@ class Hil:
             self.monitor = open_bus(interface=self.bus.interface, channel=self.bus.channel, can_filters=filters)
         if old is not None:
             old.shutdown()
-        self.monitor_streams = tuple(s for s in STREAMS if s in names)
+        self.monitor_streams = STREAMS if names is None else tuple(s for s in STREAMS if s in names)
 
     def wait_valid(self, timeout_s: float | None = None) -> None:
         """Watch the bus until every stream the monitor sees (:data:`STREAMS`) is VALID."""

@@ -81,6 +81,9 @@ def hil(bus_spec: BusSpec, workdir, **kwargs) -> Hil:  # noqa: F811
     clock = trial_clock(bus_spec)
     kwargs.setdefault("firmware_args", clock)
     kwargs.setdefault("controller_args", [*clock, *fk.TOLERANT_CONTROLLER])
+    # Only what the trials watch: on the single-CPU socketcan tier a monitor handed every
+    # frame of a lockstep plant falls behind the bus and its E2E view breaks down.
+    kwargs.setdefault("monitor_messages", fk.STREAMS)
     return Hil(workdir, bus=BusChoice(bus_spec.interface, bus_spec.channel), **kwargs)
 
 
