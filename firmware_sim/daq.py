@@ -9,20 +9,8 @@ stamped ``t = i / rate_hz`` from its START; blocks of ``block_samples`` samples 
 When a drive ends or the acquisition stops, the samples gathered so far go out as a
 shorter block, so nothing sampled is held back.
 
-Channels (:data:`CHANNEL_UNITS`): what the rig's sensors measure on the station,
-
-- ``sprung_acc`` [m/s^2], ``sprung_disp`` [m] (wire displacement z_s; 0 when clamped),
-- ``exciter_disp`` [m] (zr), ``exciter_force`` [N] (wheel pad load
-  ``ku (zr - zu) + cu (vr - vu)``, compression positive),
-- ``rocker_angle`` [rad] (``k_theta`` of the datasheet times the absorber stroke
-  ``z_upper - z_lower``), ``motor_current`` [A], ``motor_voltage`` [V] (DC link),
-
-the model's truth for comparison (PHYSICS.md "Outputs"): ``dynamic_load`` [-],
-``deflection`` [m], ``inertial_acc`` [m/s^2], ``absorber_force`` [N] (circuit force plus
-inertial force), ``sbds_deformation`` [m] (0 without SBDS), ``absorber_velocity`` [m/s];
-and, with the buffer alone on the exciter, ``buffer_disp`` [m] and ``buffer_force`` [N]
-(the exciter's own ``exciter_disp`` and ``exciter_force`` read the same there).
-A configured channel the mounted specimen does not have reads NaN.
+Channels: :mod:`protocols.daq_channels` (names, units and what each measures); a
+configured channel the mounted specimen does not have reads NaN.
 
 The acquisition itself is transport-free; :class:`firmware_sim.instruments.DaqServer`
 carries its control messages and blocks.
@@ -38,22 +26,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from firmware_sim.simulator import FirmwareSim
+from protocols.daq_channels import CHANNELS, SUSPENSION_CHANNELS
 from protocols.daq_wire import MAX_FRAME_BYTES, SampleBlock
 from protocols.errors import SbdsError
 
-#: Every channel the rig can acquire, with its SI unit.
-CHANNEL_UNITS: dict[str, str] = {
-    "sprung_acc": "m/s^2", "sprung_disp": "m", "exciter_disp": "m", "exciter_force": "N",
-    "rocker_angle": "rad", "motor_current": "A", "motor_voltage": "V",
-    "dynamic_load": "-", "deflection": "m", "inertial_acc": "m/s^2", "absorber_force": "N",
-    "sbds_deformation": "m", "absorber_velocity": "m/s",
-    "buffer_disp": "m", "buffer_force": "N",
-}
-#: What the station (suspension specimen) provides, in :meth:`SuspensionSource.daq_row` order.
-SUSPENSION_CHANNELS: tuple[str, ...] = (
-    "sprung_acc", "sprung_disp", "exciter_disp", "exciter_force", "rocker_angle", "motor_current",
-    "motor_voltage", "dynamic_load", "deflection", "inertial_acc", "absorber_force", "sbds_deformation",
-    "absorber_velocity")
 #: Samples per block by default (0.1 s at 10 kHz, the DH5929N's transfer size as set up here).
 DEFAULT_BLOCK_SAMPLES = 1000
 #: Completed blocks held for the transport before the oldest are dropped (and counted).
@@ -163,10 +139,10 @@ def check_channels(channels: Sequence[str]) -> tuple[str, ...]:
     names = tuple(channels)
     if not names or len(set(names)) != len(names) or not all(isinstance(c, str) for c in names):
         raise DaqRequestError(ERR_BAD_REQUEST, "channels must be one or more distinct names")
-    unknown = [c for c in names if c not in CHANNEL_UNITS]
+    unknown = [c for c in names if c not in CHANNELS]
     if unknown:
         raise DaqRequestError(ERR_UNKNOWN_CHANNEL, f"unknown channel {unknown[0]!r}; allowed: "
-                              f"{', '.join(CHANNEL_UNITS)}")
+                              f"{', '.join(CHANNELS)}")
     return names
 
 

@@ -38,50 +38,17 @@ import numpy as np
 from firmware_sim.daq import DaqSource, SuspensionSource
 from firmware_sim.physics.buffer import BufferSpecimen, load_buffer
 from firmware_sim.simulator import FirmwareSim
+from protocols.daq_channels import BUFFER_CHANNELS
 from protocols.errors import ConfigError, SbdsError
-from protocols.rig_wire import ErrorQueue, RigCommand, RigHeader, RigState, ScpiCode, Specimen, SprungMass
+from protocols.rig_wire import (EXCITER_STROKE_M, ErrorQueue, RigCommand, RigHeader, RigSetup, RigState, ScpiCode,
+                                Specimen, SprungMass)
 
 #: ``*IDN?`` reply: manufacturer, model, serial, firmware version (IEEE 488.2 fields).
 IDENTITY = "SBDS-HIL,MTS exciter (simulated),0,0.1.0"
 #: Drive rate assumed until ``DRIVE:RATE`` is sent [Hz]: the plant's and the DAQ's 10 kHz.
 DEFAULT_DRIVE_RATE_HZ = 10_000.0
-#: Largest exciter displacement accepted [m] (assumed: the hydraulic actuator's +-250 mm
-#: stroke, beyond the station's 0-400 mm travel around its static position).
-MAX_DISPLACEMENT_M = 0.25
 #: Longest drive after resampling, in plant steps (1 h at 10 kHz; bounds memory).
 MAX_DRIVE_STEPS = 36_000_000
-
-
-@dataclasses.dataclass(frozen=True)
-class RigSetup:
-    """How the rig is set up.
-
-    Attributes
-    ----------
-    sbds : bool
-        SBDS fitted (plant configuration ``sbds``) or removed (``original``).
-    sprung : SprungMass
-        Sprung mass FIXED to the frame or FREE.
-    torsion_bar : bool
-        Torsion bar connected.
-    specimen : Specimen
-        The road-wheel station or the buffer alone.
-    """
-
-    sbds: bool = True
-    sprung: SprungMass = SprungMass.FREE
-    torsion_bar: bool = True
-    specimen: Specimen = Specimen.SUSPENSION
-
-    @property
-    def configuration(self) -> str:
-        """Plant configuration name (``sbds`` or ``original``)."""
-        return "sbds" if self.sbds else "original"
-
-    def as_dict(self) -> dict[str, Any]:
-        """Plain values for recordings and logs."""
-        return {"sbds": self.sbds, "sprung": str(self.sprung), "torsion_bar": self.torsion_bar,
-                "specimen": str(self.specimen), "configuration": self.configuration}
 
 
 # -- the buffer alone ------------------------------------------------------------------------
@@ -114,7 +81,7 @@ class BufferBench:
         Noise seed.
     """
 
-    daq_channels: tuple[str, ...] = ("buffer_disp", "buffer_force", "exciter_disp", "exciter_force")
+    daq_channels: tuple[str, ...] = BUFFER_CHANNELS
 
     def __init__(self, x_m: np.ndarray, dt_s: float, specimen: BufferSpecimen, *, noise: bool = False,
                  seed: int = 0) -> None:
@@ -220,7 +187,7 @@ class Exciter:
     """
 
     def __init__(self, sim: FirmwareSim, *, buffer: BufferSpecimen | None = None, buffer_noise: bool = False,
-                 errors: ErrorQueue | None = None, max_displacement_m: float = MAX_DISPLACEMENT_M,
+                 errors: ErrorQueue | None = None, max_displacement_m: float = EXCITER_STROKE_M,
                  identity: str = IDENTITY) -> None:
         self.sim = sim
         self.buffer = buffer if buffer is not None else load_buffer()

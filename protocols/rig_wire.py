@@ -1,4 +1,5 @@
-"""The rig link: SCPI-style text commands, the drive-file block, the error queue, a client.
+"""The rig link: SCPI-style text commands, the rig set-up they carry, the drive-file block, the error
+queue, a client.
 
 Commands are ASCII lines ended by ``\\n`` (a ``\\r`` before it is ignored). Headers are
 case-insensitive, may start with ``:`` and accept SCPI long and short forms
@@ -46,6 +47,10 @@ MAX_LINE_BYTES = 4096
 MAX_DRIVE_BYTES = 64 * 1024 * 1024
 #: Allowed drive-file sample rates (inclusive), Hz.
 DRIVE_RATE_RANGE_HZ = (1.0, 100_000.0)
+#: Largest exciter displacement a drive may reach, each way [m] (assumed: the MTS actuator's
+#: +-250 mm stroke, beyond the station's 0-400 mm travel around its static position); the rig
+#: refuses a drive beyond it with ``-222``.
+EXCITER_STROKE_M = 0.25
 #: Errors the queue holds before it reports an overflow.
 ERROR_QUEUE_CAPACITY = 16
 _DRIVE_DTYPE = np.dtype("<f8")
@@ -97,6 +102,49 @@ class Specimen(enum.StrEnum):
 
     SUSPENSION = "SUSP"
     BUFFER = "BUFFER"
+
+
+#: Suspension configurations a test runs in: the SBDS fitted (``CONF:SBDS ON``) or removed.
+CONFIGURATIONS: tuple[str, ...] = ("sbds", "original")
+
+
+@dataclasses.dataclass(frozen=True)
+class RigSetup:
+    """How the rig is built for a test: what the four ``CONF`` commands set.
+
+    The defaults are the rig's after ``*RST``.
+
+    Attributes
+    ----------
+    sbds : bool
+        SBDS fitted (``CONF:SBDS``; plant configuration ``sbds``) or removed (``original``).
+    sprung : SprungMass
+        Sprung mass FIXED to the frame or FREE (``CONF:SPRUNG``).
+    torsion_bar : bool
+        Torsion bar connected (``CONF:TBAR``).
+    specimen : Specimen
+        The road-wheel station or the SBDS buffer alone (``CONF:SPEC``).
+    """
+
+    sbds: bool = True
+    sprung: SprungMass = SprungMass.FREE
+    torsion_bar: bool = True
+    specimen: Specimen = Specimen.SUSPENSION
+
+    @property
+    def configuration(self) -> str:
+        """Suspension configuration, one of :data:`CONFIGURATIONS`."""
+        return CONFIGURATIONS[0] if self.sbds else CONFIGURATIONS[1]
+
+    @property
+    def sprung_fixed(self) -> bool:
+        """True when the sprung mass is clamped to the frame."""
+        return self.sprung is SprungMass.FIXED
+
+    def as_dict(self) -> dict[str, Any]:
+        """The set-up as plain values, keyed as :meth:`RigClient.configure` takes them (recordings, logs)."""
+        return {"sbds": self.sbds, "sprung": str(self.sprung), "tbar": self.torsion_bar,
+                "specimen": str(self.specimen)}
 
 
 class ScpiCode(enum.IntEnum):
@@ -648,6 +696,16 @@ class RigClient:
             self.write(RigHeader.SPRUNG, sprung_value)
         if tbar is not None:
             self.write(RigHeader.TBAR, tbar)
+
+    def set_up(self, setup: RigSetup) -> None:
+        """Send every ``CONF`` command of ``setup``.
+
+        Raises
+        ------
+        StreamError
+            The transport failed.
+        """
+        self.configure(**setup.as_dict())
 
     def upload_drive(self, displacement_m: Any, rate_hz: float) -> None:
         """Send the drive file and its rate.

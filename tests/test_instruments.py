@@ -25,15 +25,16 @@ import pytest
 from bench.drivers import DaqDriver, RigDriver, RigError
 from firmware_sim.actuator.circuit import Actuator
 from firmware_sim.actuator.datasheet import load_datasheet
-from firmware_sim.daq import SUSPENSION_CHANNELS, Acquisition, DaqRequestError
-from firmware_sim.exciter import BufferBench, Exciter, RigSetup, Specimen, resample_drive
+from firmware_sim.daq import Acquisition, DaqRequestError
+from firmware_sim.exciter import BufferBench, Exciter, resample_drive
 from firmware_sim.instruments import FaultInjection, ListenError, RigStation
 from firmware_sim.physics.buffer import BufferSpecimen, load_buffer
 from firmware_sim.physics.parameters import load_parameters
 from firmware_sim.simulator import FirmwareSim
+from protocols.daq_channels import SUSPENSION_CHANNELS
 from protocols.daq_wire import SampleBlock, encode_frame
 from protocols.errors import StreamError
-from protocols.rig_wire import RigState, ScpiCode
+from protocols.rig_wire import RigSetup, RigState, ScpiCode, Specimen
 from protocols.value_tables import Mode
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -3,6 +3,7 @@ small server over a socket pair and over pyserial socket:// on 127.0.0.1."""
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import threading
 from collections.abc import Iterator
@@ -16,8 +17,8 @@ from hypothesis import strategies as st
 
 from protocols.errors import StreamError
 from protocols.rig_wire import (MAX_LINE_BYTES, NO_ERROR, ErrorQueue, RigClient, RigCommandParser, RigHeader,
-                                RigState, ScpiCode, ScpiErrorEntry, Specimen, SprungMass, encode_drive, format_block,
-                                format_command, format_reply)
+                                RigSetup, RigState, ScpiCode, ScpiErrorEntry, Specimen, SprungMass, encode_drive,
+                                format_block, format_command, format_reply)
 
 
 def parse(data: bytes, **kwargs: Any) -> tuple[list[tuple[str, Any]], list[int]]:
@@ -338,6 +339,19 @@ def test_client_drives_a_rig_over_a_socket_file(socketpair_client: tuple[RigClie
     assert rig.settings == {RigHeader.SBDS: False, RigHeader.SPRUNG: SprungMass.FREE, RigHeader.TBAR: True,
                             RigHeader.SPEC: Specimen.BUFFER, RigHeader.RATE: 10_000.0}
     np.testing.assert_array_equal(rig.drive_m, drive_m)
+
+
+def test_a_rig_setup_is_sent_whole_and_reads_back(socketpair_client: tuple[RigClient, FakeRig]) -> None:
+    client, rig = socketpair_client
+    setup = RigSetup(sbds=False, sprung=SprungMass.FIXED, torsion_bar=False, specimen=Specimen.BUFFER)
+    client.set_up(setup)
+    client.identify()  # a query: every command before it has been taken
+    assert rig.settings == {RigHeader.SBDS: False, RigHeader.SPRUNG: SprungMass.FIXED, RigHeader.TBAR: False,
+                            RigHeader.SPEC: Specimen.BUFFER}
+    assert (setup.configuration, setup.sprung_fixed) == ("original", True)
+    assert dataclasses.replace(setup, sbds=True).configuration == "sbds"
+    # The recorded form names what each CONF command carried.
+    assert setup.as_dict() == {"sbds": False, "sprung": "FIXED", "tbar": False, "specimen": "BUFFER"}
 
 
 def test_client_over_pyserial_socket_url() -> None:
