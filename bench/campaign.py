@@ -12,23 +12,23 @@ A campaign is one TOML file::
     clock = "lockstep"                  # "lockstep" | "realtime"
     rate_hz = 10000.0                   # DAQ and plant rate [Hz]
     loop_rate_hz = 500.0                # controller loop rate [Hz]
-    seed = 0                            # default of every protocol's ``seed``
+    seed = 0                            # default of every procedure's ``seed``
     # damping_n_s_per_m = 7300.0        # fixed law's damping; left out: the suspension's cs
 
     [[test]]
-    protocol = "random_road"            # a name of bench.protocols.PROTOCOLS
-    road = "E"                          # ... then that protocol's parameters
+    protocol = "random_road"            # a procedure of bench.procedures.REGISTRY
+    road = "E"                          # ... then that procedure's parameters
     speed_kmh = 40.0
-    configurations = ["sbds", "original"]   # one test run each (default: the protocol's)
-    # name = "..."                      # replaces the protocol name in the test names
+    configurations = ["sbds", "original"]   # one test run each (default: the procedure's)
+    # name = "..."                      # replaces the procedure name in the test names
     # control_law = "..."               # per-test override of the default
 
-A parameter listed in the protocol's ``sweep_keys`` may be a list (``frequency_hz = [1, 5]``):
-one test per value; left out, it takes the protocol's sweep defaults (the paper's points).
+A parameter listed in the procedure's ``sweep_keys`` may be a list (``frequency_hz = [1, 5]``):
+one test per value; left out, it takes the procedure's sweep defaults (the paper's points).
 Each run gets a unique name, ``<label>_<configuration>`` (``random_road_E40_sbds``).
 
 Everything is validated before anything is written: unknown keys, wrong types, unknown
-road classes or protocols, negative durations, missing replay files, duplicate test names
+road classes or procedures, negative durations, missing replay files, duplicate test names
 and drives the rig cannot play all end in one ConfigError naming the file, the line and
 the key (``paper.toml:31: test[4].duration_s: ...``). Relative replay paths are relative to
 the campaign file's folder; the ``out`` directory is relative to the working directory.
@@ -45,16 +45,16 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
-from bench.protocols import DAQ_RATE_HZ, PROTOCOL_NAMES, PROTOCOLS, Drive, Protocol, RandomRoad, Replay, protocol_class
+from bench.procedures import PROCEDURE_NAMES, procedure_class, procedure_classes
+from bench.procedures.base import DAQ_RATE_HZ, Drive, Procedure
 from controller.config import CLOCKS
 from controller.laws import LAW_NAMES
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
-from firmware_sim.physics.roads import load_time_history
 from protocols.errors import ConfigError
 from runtime.cli import ArgumentParser, add_debug_argument, run_main
 from runtime.config import bounded, from_mapping, line_of, load_toml
 
-#: Keys of a ``[[test]]`` table that are not protocol parameters.
+#: Keys of a ``[[test]]`` table that are not procedure parameters.
 TEST_KEYS: tuple[str, ...] = ("protocol", "name", "configurations", "control_law", "damping_n_s_per_m")
 
 #: Fields the ``out`` template may use.
@@ -81,7 +81,7 @@ class CampaignDefaults:
     loop_rate_hz : float
         Controller loop rate [Hz] (SYSTEM.md: default 500 Hz, up to 1 kHz).
     seed : int
-        Default of every protocol's ``seed`` (assumed 0).
+        Default of every procedure's ``seed`` (assumed 0).
     damping_n_s_per_m : float, optional
         Damping the ``fixed`` law holds [N*s/m]; None: the suspension parameters' ``cs``
         (the damping the theory assumes).
@@ -118,14 +118,14 @@ class CampaignHeader:
 
 @dataclasses.dataclass(frozen=True)
 class TestSpec:
-    """One test run: a protocol with its parameters in one configuration.
+    """One test run: a procedure with its parameters in one configuration.
 
     Attributes
     ----------
     name : str
         Unique within the campaign (``random_road_E40_sbds``).
-    protocol : Protocol
-        The protocol instance with its parameters.
+    procedure : Procedure
+        The procedure with its parameters.
     configuration : str
         ``sbds`` or ``original``.
     control_law, clock : str
@@ -140,7 +140,7 @@ class TestSpec:
     __test__: ClassVar[bool] = False  # not a pytest test class
 
     name: str
-    protocol: Protocol
+    procedure: Procedure
     configuration: str
     control_law: str
     clock: str
@@ -151,23 +151,23 @@ class TestSpec:
     line: int | None = None
 
     @property
-    def protocol_name(self) -> str:
-        """The protocol's registry name."""
-        return type(self.protocol).name
+    def procedure_name(self) -> str:
+        """The procedure's registry name (the campaign's ``protocol``)."""
+        return type(self.procedure).name
 
     def drive(self, params: SuspensionParameters) -> Drive:
-        """What the rig plays for this run (see :meth:`Protocol.drive`)."""
-        return self.protocol.drive(params, configuration=self.configuration, rate_hz=self.rate_hz)
+        """What the rig plays for this run (see :meth:`Procedure.drive`)."""
+        return self.procedure.drive(params, configuration=self.configuration, rate_hz=self.rate_hz)
 
     def meta(self, drive: Drive | None = None) -> dict[str, Any]:
-        """What the runner records as ``TestData.meta``: protocol parameters plus the run's settings.
+        """What the runner records as ``TestData.meta``: procedure parameters plus the run's settings.
 
         Parameters
         ----------
         drive : Drive, optional
             The drive played; adds ``settle_s`` and ``duration_s``.
         """
-        out = self.protocol.meta()
+        out = self.procedure.meta()
         out.update(configuration=self.configuration, control_law=self.control_law, clock=self.clock,
                    rate_hz=self.rate_hz, loop_rate_hz=self.loop_rate_hz)
         if self.damping_n_s_per_m is not None:
@@ -308,7 +308,7 @@ def _header(data: Mapping[str, Any], file: str, text: str, lines: _Lines) -> Cam
     return head
 
 
-def _configurations(raw: Any, cls: type[Protocol], err: Any) -> tuple[str, ...]:
+def _configurations(raw: Any, cls: type[Procedure], err: Any) -> tuple[str, ...]:
     if raw is None:
         return cls.default_configurations
     if not isinstance(raw, list) or not raw or not all(isinstance(c, str) for c in raw):
@@ -324,7 +324,7 @@ def _configurations(raw: Any, cls: type[Protocol], err: Any) -> tuple[str, ...]:
     return tuple(raw)
 
 
-def _expand(table: Mapping[str, Any], cls: type[Protocol]) -> list[dict[str, Any]]:
+def _expand(table: Mapping[str, Any], cls: type[Procedure]) -> list[dict[str, Any]]:
     """Parameter sets of one table: the cartesian product of its swept keys (in file order)."""
     sets: list[dict[str, Any]] = [{}]
     params = {k: v for k, v in table.items() if k not in TEST_KEYS}
@@ -354,10 +354,10 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
             return ConfigError(msg, file=file, key=f"{_p}.{key}", line=lines.key("test", _i, key))
 
         if "protocol" not in table:
-            raise ConfigError(f"missing key 'protocol'; allowed: {', '.join(PROTOCOL_NAMES)}", file=file,
+            raise ConfigError(f"missing key 'protocol'; allowed: {', '.join(PROCEDURE_NAMES)}", file=file,
                               key=f"{prefix}.protocol", line=lines.header("test", i))
         try:
-            cls = protocol_class(table["protocol"])
+            cls = procedure_class(table["protocol"])
         except ConfigError as exc:
             raise err("protocol", exc.message) from None
         configurations = _configurations(table.get("configurations"), cls, err)
@@ -375,19 +375,12 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
         for values in _expand(table, cls):
             if "seed" in fields and "seed" not in values:
                 values["seed"] = d.seed
-            if cls is Replay and isinstance(values.get("path"), str):
-                values["path"] = _replay_path(values["path"], base, err)
             try:
-                proto = from_mapping(cls, values, file=file, text=text, prefix=prefix)
-                if isinstance(proto, RandomRoad):
-                    proto.road_spec(d.rate_hz)
-                if isinstance(proto, Replay):
-                    load_time_history(proto.path, d.rate_hz, file_rate_hz=proto.file_rate_hz)
+                proc = from_mapping(cls, values, file=file, text=text, prefix=prefix).resolve_paths(base)
+                proc.check(d.rate_hz)
             except ConfigError as exc:
-                if exc.file not in (None, file):  # a problem inside the replayed file: keep its name
-                    raise err("path", str(exc)) from None
                 raise _relocate(exc, file, lines, "test", i, prefix) from None
-            label = proto.label()
+            label = proc.label()
             stem = stem_name + label[len(cls.name):] if stem_name else label
             for conf in configurations:
                 name = f"{stem}_{conf}"
@@ -396,19 +389,9 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
                                       "tables different parameters or names", file=file, key=f"{prefix}.name",
                                       line=lines.key("test", i, "name"))
                 seen[name] = i
-                out.append(TestSpec(name, proto, conf, law, d.clock, d.rate_hz, d.loop_rate_hz,
+                out.append(TestSpec(name, proc, conf, law, d.clock, d.rate_hz, d.loop_rate_hz,
                                     None if damping is None else float(damping), i, lines.header("test", i)))
     return tuple(out)
-
-
-def _replay_path(path: str, base: Path, err: Any) -> str:
-    p = Path(path).expanduser()
-    if not p.is_absolute():
-        p = base / p
-    if not p.is_file():
-        raise err("path", f"file not found: {p} (relative paths are relative to the campaign file's folder); "
-                          "allowed: an existing .csv or .npy time history")
-    return str(p)
 
 
 def parse_campaign(data: Mapping[str, Any], *, file: str = "<campaign>", text: str = "",
@@ -451,9 +434,6 @@ def check_drives(campaign: Campaign, params: SuspensionParameters) -> None:
         try:
             t.drive(params)
         except ConfigError as exc:
-            if exc.file not in (None, campaign.file):
-                raise ConfigError(str(exc), file=campaign.file, key=f"test[{t.index}].path",
-                                  line=_Lines(campaign.text).key("test", t.index, "path")) from None
             raise _relocate(exc, campaign.file or "<campaign>", _Lines(campaign.text), "test", t.index,
                             f"test[{t.index}]") from None
 
@@ -505,11 +485,11 @@ def create_run_dir(campaign: Campaign, *, now: datetime.datetime | None = None) 
 # -- command line ------------------------------------------------------------------------------
 
 
-def describe_protocols() -> str:
-    """Every protocol with its parameters, defaults and units (``sbds-bench list``)."""
+def describe_procedures() -> str:
+    """Every procedure with its parameters, defaults and units (``sbds-bench list``)."""
     out = []
-    for name, cls in PROTOCOLS.items():
-        out.append(f"{name}: {(cls.__doc__ or '').strip().splitlines()[0]}")
+    for cls in procedure_classes():
+        out.append(f"{cls.name}: {(cls.__doc__ or '').strip().splitlines()[0]}")
         out.append(f"  configurations: {', '.join(cls.allowed_configurations)} "
                    f"(default {', '.join(cls.default_configurations)})")
         for f in dataclasses.fields(cls):  # type: ignore[arg-type]
@@ -522,23 +502,23 @@ def describe_protocols() -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """Parser of ``python -m bench.campaign``: ``check FILE`` and ``list``."""
-    parser = ArgumentParser(prog="python -m bench.campaign", description="Validate campaign files, list protocols.")
+    parser = ArgumentParser(prog="python -m bench.campaign", description="Validate campaign files, list procedures.")
     add_debug_argument(parser)
     sub = parser.add_subparsers(dest="command", required=True)
     check = sub.add_parser("check", help="validate a campaign file and list its test runs")
     check.add_argument("campaign", help="campaign TOML")
-    sub.add_parser("list", help="list the protocols and their parameters")
+    sub.add_parser("list", help="list the procedures and their parameters")
     return parser
 
 
 def _body(args: argparse.Namespace) -> int:
     if args.command == "list":
-        print(describe_protocols())
+        print(describe_procedures())
         return 0
     campaign = load_campaign(args.campaign)
     print(f"{campaign.name}: {len(campaign.tests)} test runs -> {campaign.run_dir()}")
     for t in campaign.tests:
-        print(f"  {t.name}  ({t.protocol_name}, {t.configuration}, {t.control_law})")
+        print(f"  {t.name}  ({t.procedure_name}, {t.configuration}, {t.control_law})")
     return 0
 
 
@@ -548,7 +528,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 __all__ = ["Campaign", "CampaignDefaults", "CampaignHeader", "OUT_FIELDS", "TEST_KEYS",
-           "TestSpec", "check_drives", "create_run_dir", "describe_protocols", "load_campaign", "main",
+           "TestSpec", "check_drives", "create_run_dir", "describe_procedures", "load_campaign", "main",
            "parse_campaign"]
 
 if __name__ == "__main__":

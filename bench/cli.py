@@ -1,11 +1,11 @@
-"""``sbds-bench``: run campaigns on the HIL, re-make reports, list protocols, replay, export.
+"""``sbds-bench``: run campaigns on the HIL, re-make reports, list the procedures, replay, export.
 
 - ``sbds-bench run CAMPAIGN.toml [--out DIR]``: validate the campaign (nothing is written
   when it is wrong), bring up the HIL, run every test with progress, write report.md,
   report.html and results.json, and print where the report is. Ctrl-C stops; running the
   same command again with the same ``--out`` resumes (finished tests are kept and skipped).
 - ``sbds-bench report RUN_DIR``: analyse the recordings again and rewrite the report.
-- ``sbds-bench list``: the protocols and their parameters.
+- ``sbds-bench list``: the test procedures (a campaign's ``protocol`` values) and their parameters.
 - ``sbds-bench replay FILE``: a time history (CSV t_s,zr_m or .npy) with and without SBDS.
 - ``sbds-bench export RUN_DIR --csv``: every test's recording as CSV.
 """
@@ -20,11 +20,11 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from bench.analysis import analyse_all
-from bench.campaign import Campaign, describe_protocols, load_campaign, parse_campaign
+from bench.campaign import Campaign, describe_procedures, load_campaign, parse_campaign
 from bench.launch import BusChoice
 from bench.recorder import to_csv
 from bench.report import write_report
+from bench.results import analyse_all
 from bench.runner import CampaignRunner, hil_faults, load_run_tests
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
 from protocols.errors import ConfigError
@@ -109,7 +109,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    print(describe_protocols())
+    print(describe_procedures())
     return 0
 
 
@@ -169,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("run_dir", metavar="RUN_DIR")
     add_debug_argument(sp)
     sp.set_defaults(func=cmd_report)
-    sp = sub.add_parser("list", help="the test protocols and their parameters")
+    sp = sub.add_parser("list", help="the test procedures (protocol values) and their parameters")
     add_debug_argument(sp)
     sp.set_defaults(func=cmd_list)
     sp = sub.add_parser("replay", help="replay a displacement time history with and without SBDS")

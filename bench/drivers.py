@@ -26,7 +26,7 @@ import serial
 from protocols.daq_wire import (AssembledSamples, BlockChecker, ControlMessage, Frame, FrameDecoder, SampleBlock,
                                 StreamEventKind, StreamReport, assemble_blocks, encode_frame, read_available)
 from protocols.errors import StreamError
-from protocols.rig_wire import RigClient, RigState, ScpiErrorEntry, Specimen, SprungMass
+from protocols.rig_wire import RigClient, RigSetup, RigState, ScpiErrorEntry, Specimen, SprungMass
 
 #: Longest wait for one rig reply [s] (a query is answered within one simulation period).
 RIG_REPLY_TIMEOUT_S = 5.0
@@ -185,6 +185,17 @@ class RigDriver(_Link):
             The rig refused (e.g. ``-221`` while RUNNING or DONE: STOP first).
         """
         self.client.configure(sbds=sbds, sprung=sprung, tbar=tbar, specimen=specimen)
+        self.check()
+
+    def set_up(self, setup: RigSetup) -> None:
+        """Build the rig as ``setup`` says (every ``CONF`` command); only while IDLE.
+
+        Raises
+        ------
+        RigError
+            The rig refused (e.g. ``-221`` while RUNNING or DONE: STOP first).
+        """
+        self.client.set_up(setup)
         self.check()
 
     def upload_drive(self, displacement_m: Any, rate_hz: float) -> None:

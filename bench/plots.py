@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -55,31 +56,41 @@ def curves(path: Path, freq_hz: np.ndarray, series: Mapping[str, np.ndarray], *,
         ax.axvline(f, color="0.5", ls=":", lw=1)
         ax.annotate(f"{f:.2f} Hz", (f, 0.02), xycoords=("data", "axes fraction"), xytext=(2, 0),
                     textcoords="offset points", fontsize=7, color="0.3", rotation=90)
-    ax.set_xscale("log")
-    if logy:
-        ax.set_yscale("log")
-    ax.set_xlabel("frequency [Hz]")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, title=title, xlabel="frequency [Hz]", ylabel=ylabel, logx=True, logy=logy)
 
 
 def xy(path: Path, series: Mapping[str, tuple[np.ndarray, np.ndarray]], *, title: str, xlabel: str,
-       ylabel: str, styles: Mapping[str, str] | None = None) -> Path:
-    """Plain x-y figure (force-displacement loops, damping against duty, time traces)."""
+       ylabel: str, styles: Mapping[str, str] | None = None, logx: bool = False, logy: bool = False) -> Path:
+    """Plain x-y figure (force-displacement loops, damping against duty, frequency points, time traces).
+
+    Parameters
+    ----------
+    path : Path
+        PNG to write.
+    series : mapping
+        Label -> (x, y) (labels whose first word names a suspension get its colour).
+    styles : mapping, optional
+        Label -> matplotlib format (``"o"``, ``"--"``; default a line).
+    logx, logy : bool
+        Logarithmic axes.
+    """
     fig, ax = plt.subplots(figsize=(7.0, 4.5))
     for label, (x, y) in series.items():
         ax.plot(x, y, (styles or {}).get(label, "-"), label=label, color=COLOURS.get(label.split(" ")[0]), lw=1.3)
+    return _finish(fig, ax, path, title=title, xlabel=xlabel, ylabel=ylabel, logx=logx, logy=logy)
+
+
+def _finish(fig: Any, ax: Any, path: Path, *, title: str, xlabel: str, ylabel: str, logx: bool,
+            logy: bool) -> Path:
+    """Axes, labels, grid and legend of every figure here; the PNG written and the figure closed."""
+    if logx:
+        ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
-    ax.grid(True, alpha=0.3)
+    ax.grid(True, which="both" if logx or logy else "major", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

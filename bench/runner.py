@@ -25,16 +25,15 @@ from typing import Any
 
 import numpy as np
 
-from bench.analysis import TestData
 from bench.campaign import Campaign, TestSpec
 from bench.drivers import DaqDriver, RigDriver
 from bench.launch import BusChoice, Hil
-from bench.protocols import Drive
+from bench.procedures.base import Drive
 from bench.recorder import CanLogger, Recorder, can_log_to_blf, git_revision, read_test_recording
+from bench.testdata import TestData
 from controller.damping import load_actuator_model
-from firmware_sim.daq import SUSPENSION_CHANNELS
-from firmware_sim.exciter import BufferBench
 from firmware_sim.physics.parameters import SuspensionParameters, write_parameters
+from protocols.daq_channels import CHANNELS, SPECIMEN_CHANNELS
 from protocols.errors import SbdsError, StreamError
 from protocols.value_tables import Mode
 
@@ -57,16 +56,6 @@ class RunSummary:
 
 def _say(msg: str) -> None:
     print(f"[sbds-bench] {msg}", flush=True)
-
-
-def _rig_args(spec: TestSpec, drive: Drive) -> dict[str, Any]:
-    rig = drive.rig
-    return {"sbds": rig.sbds_fitted, "sprung": "FIXED" if rig.sprung_fixed else "FREE", "tbar": rig.torsion_bar,
-            "specimen": "BUFFER" if rig.specimen == "buffer" else "SUSP"}
-
-
-def _channels(drive: Drive) -> tuple[str, ...]:
-    return BufferBench.daq_channels if drive.rig.specimen == "buffer" else SUSPENSION_CHANNELS
 
 
 class CampaignRunner:
@@ -163,19 +152,20 @@ class CampaignRunner:
     def play(self, hil: Hil, rig: RigDriver, daq: DaqDriver, spec: TestSpec, drive: Drive, zr_m: np.ndarray,
              path: Path, label: str) -> None:
         """Play one drive and record it to ``path`` (a complete recording or an exception)."""
-        channels = _channels(drive)
+        channels = SPECIMEN_CHANNELS[drive.rig.specimen]
         tmp = path.with_suffix(".partial")
         if tmp.exists():
             tmp.unlink()
         can_tmp = path.with_suffix(".can.partial")
         if can_tmp.exists():
             can_tmp.unlink()
-        rig.configure(**_rig_args(spec, drive))
+        rig.set_up(drive.rig)
         rig.upload_drive(zr_m, drive.rate_hz)
         meta = spec.meta(drive)
         duration = len(zr_m) / drive.rate_hz
-        with Recorder(tmp, test=spec.name, protocol=spec.protocol_name, configuration=_rig_args(spec, drive),
-                      channels=channels, rate_hz=drive.rate_hz, meta=meta) as rec, \
+        with Recorder(tmp, test=spec.name, protocol=spec.procedure_name, configuration=drive.rig.as_dict(),
+                      channels=channels, rate_hz=drive.rate_hz, meta=meta,
+                      units={c: CHANNELS[c].unit for c in channels}) as rec, \
                 CanLogger(hil.monitor, can_tmp) as canlog:
             canlog.start()
             daq.on_block = rec.add_block
@@ -302,7 +292,7 @@ def _test_data(spec: TestSpec, recordings: list[Path], params: SuspensionParamet
     channels = {ch: np.concatenate(v) for ch, v in arrays.items()}
     if "exciter_disp" not in channels and "buffer_disp" in channels:
         channels["exciter_disp"] = channels["buffer_disp"]
-    return TestData(spec.name, spec.protocol_name, spec.configuration, meta or spec.meta(spec.drive(params)),
+    return TestData(spec.name, spec.procedure_name, spec.configuration, meta or spec.meta(spec.drive(params)),
                     float(rate or spec.rate_hz), channels, gaps, faults)
 
 

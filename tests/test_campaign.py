@@ -1,4 +1,4 @@
-"""Campaign files and protocol definitions: validation, expansion, shipped campaigns, drives."""
+"""Campaign files and procedure definitions: validation, expansion, shipped campaigns, drives."""
 
 from __future__ import annotations
 
@@ -10,12 +10,20 @@ import numpy as np
 import pytest
 
 from bench import campaign as cp
-from bench import protocols as pr
+from bench import procedures
+from bench.procedures import base
+from bench.procedures.duty_sweep import DutySweep
+from bench.procedures.force_displacement import ForceDisplacement
+from bench.procedures.frequency_point import PAPER_FREQUENCIES_HZ, FrequencyPoint
+from bench.procedures.random_road import RandomRoad
+from bench.procedures.replay import REPLAY_EXAMPLE_PATH, write_replay_example
+from bench.procedures.sbds_characterisation import SbdsCharacterisation
 from firmware_sim.physics.buffer import default_buffer_path, load_buffer
 from firmware_sim.physics.parameters import load_parameters
 from protocols.errors import ConfigError
+from protocols.rig_wire import EXCITER_STROKE_M, RigSetup, Specimen, SprungMass
 
-CAMPAIGNS = Path(pr.__file__).with_name("campaigns")
+CAMPAIGNS = Path(cp.__file__).with_name("campaigns")
 
 BASE = """\
 [campaign]
@@ -56,40 +64,40 @@ def _line(path: Path, marker: str) -> int:
 # -- shipped campaigns -----------------------------------------------------------------------------
 
 
-def test_paper_campaign_runs_every_protocol_with_and_without_sbds():
+def test_paper_campaign_runs_every_procedure_with_and_without_sbds():
     c = cp.load_campaign(CAMPAIGNS / "paper.toml")
     names = [t.name for t in c.tests]
     assert len(names) == len(set(names))
-    protocols = {t.protocol_name for t in c.tests}
-    assert protocols == set(pr.PROTOCOL_NAMES)
-    for name in pr.PROTOCOL_NAMES:
-        confs = {t.configuration for t in c.tests if t.protocol_name == name}
+    names_run = {t.procedure_name for t in c.tests}
+    assert names_run == set(procedures.PROCEDURE_NAMES)
+    for name in procedures.PROCEDURE_NAMES:
+        confs = {t.configuration for t in c.tests if t.procedure_name == name}
         # The buffer specimen is the SBDS itself; every other protocol runs both ways.
         assert confs == ({"sbds"} if name == "sbds_characterisation" else {"sbds", "original"})
-    roads = {(t.protocol.road, t.protocol.speed_kmh, t.protocol.duration_s) for t in c.tests
-             if isinstance(t.protocol, pr.RandomRoad)}
+    roads = {(t.procedure.road, t.procedure.speed_kmh, t.procedure.duration_s) for t in c.tests
+             if isinstance(t.procedure, RandomRoad)}
     assert roads == {("D", 60.0, 20.0), ("E", 40.0, 20.0), ("F", 20.0, 20.0)}
-    freqs = sorted({t.protocol.frequency_hz for t in c.tests if isinstance(t.protocol, pr.FrequencyPoint)})
-    assert freqs == list(pr.PAPER_FREQUENCIES_HZ)
+    freqs = sorted({t.procedure.frequency_hz for t in c.tests if isinstance(t.procedure, FrequencyPoint)})
+    assert freqs == list(PAPER_FREQUENCIES_HZ)
     assert "random_road_E40_sbds" in names and "frequency_point_30Hz_original" in names
-    replay = c.test("replay_example_sbds").protocol
+    replay = c.test("replay_example_sbds").procedure
     assert Path(replay.path).is_file() and Path(replay.path).is_absolute()
     assert c.header.defaults.clock == "lockstep"
 
 
 def test_quick_campaign_is_small(params):
     c = cp.load_campaign(CAMPAIGNS / "quick.toml")
-    assert {t.protocol_name for t in c.tests} == {"random_road", "frequency_point", "sbds_characterisation",
-                                                  "duty_sweep"}
+    assert {t.procedure_name for t in c.tests} == {"random_road", "frequency_point", "sbds_characterisation",
+                                                   "duty_sweep"}
     plant_time_s = sum(t.drive(params).duration_s for t in c.tests)
     assert plant_time_s < 30.0
-    duty = next(t for t in c.tests if t.protocol_name == "duty_sweep")
-    assert duty.protocol.points == 5
+    duty = next(t for t in c.tests if t.procedure_name == "duty_sweep")
+    assert duty.procedure.points == 5
 
 
 def test_shipped_replay_example_is_regenerated_exactly(tmp_path):
-    fresh = pr.write_replay_example(tmp_path / "r.csv")
-    assert fresh.read_bytes() == pr.REPLAY_EXAMPLE_PATH.read_bytes()
+    fresh = write_replay_example(tmp_path / "r.csv")
+    assert fresh.read_bytes() == REPLAY_EXAMPLE_PATH.read_bytes()
 
 
 # -- expansion and naming -------------------------------------------------------------------------
@@ -102,7 +110,7 @@ def test_sweeps_and_configurations_expand_to_unique_names(tmp_path):
         "frequency_point_5Hz_sbds", "frequency_point_5Hz_original",
         "frequency_point_10Hz_sbds", "frequency_point_10Hz_original"]
     road = c.tests[0]
-    assert road.protocol.seed == 3  # the campaign default reaches the protocol
+    assert road.procedure.seed == 3  # the campaign default reaches the procedure
     assert road.control_law == "fixed" and road.clock == "lockstep" and road.rate_hz == 10_000.0
     assert road.line == _line(tmp_path / "camp.toml", "[[test]]")
 
@@ -111,10 +119,10 @@ def test_frequency_point_without_frequency_takes_the_paper_points(tmp_path, para
     c = cp.load_campaign(_write(tmp_path, BASE + '\n[[test]]\nprotocol = "frequency_point"\nname = "fp"\n'
                                                   'configurations = ["original"]\n'), params=params)
     fp = [t.name for t in c.tests if t.name.startswith("fp_")]
-    assert fp == [f"fp_{f:g}Hz_original" for f in pr.PAPER_FREQUENCIES_HZ]
+    assert fp == [f"fp_{f:g}Hz_original" for f in PAPER_FREQUENCIES_HZ]
 
 
-def test_meta_carries_protocol_parameters_and_settling(tmp_path, params):
+def test_meta_carries_procedure_parameters_and_settling(tmp_path, params):
     t = cp.load_campaign(_write(tmp_path, BASE)).tests[2]
     drive = t.drive(params)
     meta = t.meta(drive)
@@ -221,45 +229,47 @@ def test_missing_campaign_table_and_file(tmp_path):
         cp.load_campaign(tmp_path / "none.toml")
 
 
-# -- protocols --------------------------------------------------------------------------------------
+# -- procedures -------------------------------------------------------------------------------------
 
 
-def test_registry_is_read_only():
+def test_registry_is_read_only_and_names_its_procedures():
     with pytest.raises(TypeError):
-        pr.PROTOCOLS["x"] = pr.RandomRoad  # type: ignore[index]
+        procedures.REGISTRY["x"] = ("bench.procedures.random_road", "RandomRoad")  # type: ignore[index]
     with pytest.raises(ConfigError, match="unknown protocol 'nope'; allowed: sbds_characterisation"):
-        pr.protocol_class("nope")
+        procedures.procedure_class("nope")
+    for name, cls in zip(procedures.PROCEDURE_NAMES, procedures.procedure_classes()):
+        assert cls.name == name and issubclass(cls, base.Procedure)
 
 
 def test_frequency_point_amplitude_rule():
     w = 2 * math.pi
-    assert pr.FrequencyPoint(frequency_hz=1.0).played_amplitude_m == pytest.approx(0.1 / w)
-    assert pr.FrequencyPoint(frequency_hz=30.0).played_amplitude_m == pytest.approx(0.1 / (30 * w))
+    assert FrequencyPoint(frequency_hz=1.0).played_amplitude_m == pytest.approx(0.1 / w)
+    assert FrequencyPoint(frequency_hz=30.0).played_amplitude_m == pytest.approx(0.1 / (30 * w))
     # Displacement limited at low frequency, acceleration limited at high frequency.
-    assert pr.FrequencyPoint(frequency_hz=0.1).played_amplitude_m == pytest.approx(0.05)
-    fast = pr.FrequencyPoint(frequency_hz=30.0, velocity_amplitude_mps=1.0)
+    assert FrequencyPoint(frequency_hz=0.1).played_amplitude_m == pytest.approx(0.05)
+    fast = FrequencyPoint(frequency_hz=30.0, velocity_amplitude_mps=1.0)
     assert fast.played_amplitude_m == pytest.approx(30.0 / (30 * w) ** 2)
-    assert pr.FrequencyPoint(frequency_hz=5.0, amplitude_m=0.002).played_amplitude_m == 0.002
+    assert FrequencyPoint(frequency_hz=5.0, amplitude_m=0.002).played_amplitude_m == 0.002
 
 
 def test_drives_set_up_the_rig(params):
-    fd = pr.ForceDisplacement().drive(params, configuration="original")
-    assert fd.rig == pr.RigSetup("suspension", False, sprung_fixed=True, torsion_bar=False)
+    fd = ForceDisplacement().drive(params, configuration="original")
+    assert fd.rig == RigSetup(sbds=False, sprung=SprungMass.FIXED, torsion_bar=False)
     assert np.max(np.abs(fd.zr_m)) == pytest.approx(0.08, rel=1e-6)
-    road = pr.RandomRoad(road="D", speed_kmh=60.0).drive(params)
-    assert road.rig.sbds_fitted and not road.rig.sprung_fixed and len(road.zr_m) == 200_000
+    road = RandomRoad(road="D", speed_kmh=60.0).drive(params)
+    assert road.rig.sbds and not road.rig.sprung_fixed and len(road.zr_m) == 200_000
     # Derived settling: three time constants of the slowest mode (original: 1.29 1/s).
-    orig = pr.RandomRoad().drive(params, configuration="original")
-    assert orig.settle_s == pytest.approx(3.0 / pr.slowest_decay_rate_per_s(params, "original"))
+    orig = RandomRoad().drive(params, configuration="original")
+    assert orig.settle_s == pytest.approx(3.0 / base.slowest_decay_rate_per_s(params, "original"))
     assert 2.0 < orig.settle_s < 2.6
-    ch = pr.SbdsCharacterisation().drive(params)
-    assert ch.rig.specimen == "buffer" and ch.settle_s == 1.0 and ch.duration_s == pytest.approx(6.0, abs=1e-3)
+    ch = SbdsCharacterisation().drive(params)
+    assert ch.rig.specimen is Specimen.BUFFER and ch.settle_s == 1.0 and ch.duration_s == pytest.approx(6.0, abs=1e-3)
     with pytest.raises(ConfigError, match="not allowed for sbds_characterisation"):
-        pr.SbdsCharacterisation().drive(params, configuration="original")
+        SbdsCharacterisation().drive(params, configuration="original")
 
 
 def test_duty_sweep_schedule_covers_the_drive(params):
-    proto = pr.DutySweep(points=3, frequency_hz=2.0, cycles=2, settle_cycles=1)
+    proto = DutySweep(points=3, frequency_hz=2.0, cycles=2, settle_cycles=1)
     drive = proto.drive(params)
     sched = drive.duty_schedule
     assert [s.duty for s in sched] == [0.0, 0.5, 1.0]
@@ -284,13 +294,10 @@ def test_buffer_parameters_with_provenance(tmp_path):
 
 
 def test_drives_are_prepared_for_the_exciter_stroke():
-    from bench.protocols import DRIVE_HIGHPASS_HZ, EXCITER_STROKE_M, RandomRoad
-    from firmware_sim.physics.parameters import load_parameters
-
     p = load_parameters()
     drive = RandomRoad(road="F", speed_kmh=20.0, duration_s=20.0).drive(p)
     assert np.max(np.abs(drive.zr_m)) <= EXCITER_STROKE_M
     assert drive.zr_m[0] == 0.0 and drive.zr_m[-1] == 0.0
-    assert str(DRIVE_HIGHPASS_HZ) in drive.source
+    assert str(base.DRIVE_HIGHPASS_HZ) in drive.source
     with pytest.raises(ConfigError, match="exciter stroke"):
         RandomRoad(road="H", speed_kmh=20.0, duration_s=20.0).drive(p)

@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench import analysis as an
 from bench import report as rp
 from bench.campaign import load_campaign
+from bench.results import analyse_all
 from firmware_sim.physics.parameters import load_parameters
+from tests.synthetic import synthesize_test_data
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -23,14 +24,14 @@ def recordings():
     p = load_parameters()
     tests = []
     for conf in ("sbds", "original"):
-        tests.append(an.synthesize_test_data("random_road", conf, road="E", speed_kmh=40.0, duration_s=6.0,
+        tests.append(synthesize_test_data("random_road", conf, road="E", speed_kmh=40.0, duration_s=6.0,
                                              params=p))
-        tests.append(an.synthesize_test_data("frequency_point", conf, frequency_hz=10.0, settle_s=0.5, params=p))
-        tests.append(an.synthesize_test_data("force_displacement", conf, cycles=2, params=p))
-    tests.append(an.synthesize_test_data("sbds_characterisation", "sbds", cycles=2, params=p))
-    tests.append(an.synthesize_test_data("duty_sweep", "sbds", points=3, cycles=2, settle_cycles=1,
+        tests.append(synthesize_test_data("frequency_point", conf, frequency_hz=10.0, settle_s=0.5, params=p))
+        tests.append(synthesize_test_data("force_displacement", conf, cycles=2, params=p))
+    tests.append(synthesize_test_data("sbds_characterisation", "sbds", cycles=2, params=p))
+    tests.append(synthesize_test_data("duty_sweep", "sbds", points=3, cycles=2, settle_cycles=1,
                                          frequency_hz=4.0, params=p))
-    return tests, an.analyse_all(tests, p)
+    return tests, analyse_all(tests, p)
 
 
 @pytest.fixture(scope="module")
@@ -98,9 +99,14 @@ def test_markdown_links_the_figures_and_compares_configurations(written):
     by = {a.name: a for a in analyses}
     s, o = by["random_road_E40_sbds"].rms["sprung_acc"], by["random_road_E40_original"].rms["sprung_acc"]
     assert f"{100 * (s / o - 1):+.2f}" in text  # the percent change of the comparison table
-    for heading in ("With against without SBDS", "Key frequencies", "Force-displacement loops",
-                    "SBDS buffer characterisation", "Damping against duty", "Loop timing", "Faults and DAQ gaps"):
-        assert f"## {heading}" in text
+    for heading in ("## With against without SBDS", "## Random roads: key frequencies and spectra",
+                    "### Key frequencies", "## Force-displacement loops", "## SBDS buffer characterisation",
+                    "## Damping against duty", "## Loop timing", "## Faults and DAQ gaps"):
+        assert f"{heading}" in text
+    # Each procedure's section, in registry order.
+    order = [text.index(h) for h in ("## SBDS buffer", "## Force-displacement", "## Frequency points",
+                                     "## Random roads", "## Damping against duty")]
+    assert order == sorted(order)
     assert "period_error_us.p99 | 48" in text and "overruns | 2" in text
     assert "run: bus-off at 4.0 s" in text and "random_road_E40_sbds: fault: SENSOR_TIMEOUT at 2.5 s" in text
     assert "DAQ gap 2.5000 s .. 2.5200 s (20.0 ms)" in text
@@ -124,6 +130,6 @@ def test_report_analyses_when_not_given(recordings, tmp_path):
     _, _, js = rp.write_report(tmp_path, tests[-2:])
     res = json.loads(js.read_text())
     ident = res["tests"][0]["identified"]
-    want = next(a for a in analyses if a.name == tests[-2].name).identified
+    want = next(a for a in analyses if a.name == tests[-2].name).result
     assert ident["k_n_per_m"] == pytest.approx(want.k_n_per_m, rel=1e-12)
     assert np.isfinite(res["tests"][1]["duty_sweep"]["measured_n_s_per_m"]).all()
