@@ -7,7 +7,6 @@ with ``--json``, prints machine-readable results to stdout instead of the table.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 import time
@@ -18,16 +17,15 @@ from typing import Any
 import numpy as np
 
 from bench import plots
+from bench.theory_report import write_theory_report
+from bench.theory_results import (SUSPENSIONS, SWEEP_PARAMS, UNITS, freq_payload, simulate_payload, swept,
+                                  write_csv, write_freq_figures)
 from firmware_sim.physics import calibration as cal
 from firmware_sim.physics import frequency as fr
 from firmware_sim.physics.parameters import PUBLIC_KEYS, SuspensionParameters, load_parameters
 from protocols.errors import ConfigError
 from runtime.cli import ArgumentParser, add_debug_argument, run_main
 
-SUSPENSIONS = ("ideal", "original", "sbds")
-SWEEP_PARAMS = ("kh_ratio", "ch_ratio", "mh_ratio", "Mh")
-UNITS = {"sprung_acc": "(m/s^2)/(m/s)", "dynamic_load": "1/(m/s)", "deflection": "m/(m/s)",
-         "inertial_acc": "(m/s^2)/(m/s)"}
 
 
 # -- helpers ---------------------------------------------------------------------------------
@@ -47,14 +45,6 @@ def _out(args: argparse.Namespace) -> Path:
         raise ConfigError("--out must be a directory", file=str(out))
     out.mkdir(parents=True, exist_ok=True)
     return out
-
-
-def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> Path:
-    with path.open("w", newline="", encoding="utf-8") as fh:
-        w = csv.writer(fh)
-        w.writerow(header)
-        w.writerows(rows)
-    return path
 
 
 def _table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
@@ -98,41 +88,6 @@ def cmd_params(args: argparse.Namespace) -> int:
     return 0
 
 
-def freq_payload(p: SuspensionParameters, v: float, n: int = 1000) -> dict[str, Any]:
-    """Amplitude-frequency curves, main frequencies and crossings (JSON-ready)."""
-    f = fr.log_grid(n)
-    resp = fr.amplitude_response(p, f, v)
-    mains = {s: fr.main_frequencies(p, s) for s in SUSPENSIONS}
-    crossings = {out: {"ideal_original": fr.crossing_frequencies(f, resp.amplitude["ideal"][out],
-                                                                 resp.amplitude["original"][out]),
-                       "original_sbds": fr.crossing_frequencies(f, resp.amplitude["original"][out],
-                                                                resp.amplitude["sbds"][out])}
-                 for out in fr.TABLE_OUTPUTS}
-    payload: dict[str, Any] = {"freq_hz": f.tolist()}
-    for s in SUSPENSIONS:
-        payload[s] = {out: resp.amplitude[s][out].tolist() for out in fr.TABLE_OUTPUTS}
-    payload["main_frequencies_hz"] = mains
-    payload["crossings_hz"] = crossings
-    payload["velocity_amplitude_mps"] = v
-    return payload
-
-
-def write_freq_figures(out: Path, payload: Mapping[str, Any], suffix: str = "") -> list[Path]:
-    f = np.asarray(payload["freq_hz"])
-    paths = []
-    for name in fr.TABLE_OUTPUTS:
-        series = {s: np.asarray(payload[s][name]) for s in SUSPENSIONS}
-        cross = payload["crossings_hz"][name]["ideal_original"] + payload["crossings_hz"][name]["original_sbds"]
-        marks = {s: payload["main_frequencies_hz"][s] for s in SUSPENSIONS} if name == "sprung_acc" else None
-        paths.append(plots.curves(out / f"freq_{name}{suffix}.png", f, series,
-                                  title=f"{plots.LABELS[name]} per unit road velocity "
-                                        f"(V = {payload['velocity_amplitude_mps']:.3g} m/s)",
-                                  ylabel=f"|H| [{UNITS[name]}]", marks=marks, crossings=cross))
-        _write_csv(out / f"freq_{name}{suffix}.csv", ["freq_hz", *SUSPENSIONS],
-                   [(fi, *(payload[s][name][i] for s in SUSPENSIONS)) for i, fi in enumerate(f)])
-    return paths
-
-
 def cmd_freq(args: argparse.Namespace) -> int:
     p, v = _params(args), _velocity(args)
     payload = freq_payload(p, v)
@@ -158,7 +113,7 @@ def cmd_table(args: argparse.Namespace) -> int:
     p, v = _params(args), _velocity(args)
     table = fr.mean_amplitude_table(p, v)
     out = _out(args)
-    _write_csv(out / "table.csv", ("output", "sbds_vs_original_pct", "sbds_vs_ideal_pct"),
+    write_csv(out / "table.csv", ("output", "sbds_vs_original_pct", "sbds_vs_ideal_pct"),
                [(k, t["sbds_vs_original_pct"], t["sbds_vs_ideal_pct"]) for k, t in table.items()])
     text = (f"mean amplitude over a uniform 0.1-100 Hz grid, V = {v:.4g} m/s\n"
             + _table(_table_rows(table), TABLE_HEADER))
@@ -174,19 +129,6 @@ def _parse_values(text: str) -> list[float]:
     if not vals or any(not np.isfinite(x) or x <= 0 for x in vals):
         raise argparse.ArgumentTypeError(f"--values must be positive finite numbers, got {text!r}")
     return vals
-
-
-def swept(p: SuspensionParameters, param: str, value: float) -> SuspensionParameters:
-    """``p`` with one sweep parameter set (ratios refer to ks, cu and mu)."""
-    if param == "kh_ratio":
-        return p.replace(kh=value * p.ks)
-    if param == "ch_ratio":
-        return p.replace(ch=value * p.cu)
-    if param == "mh_ratio":
-        return p.replace(mh=value * p.mu)
-    if param == "Mh":
-        return p.replace(Mh=value)
-    raise ConfigError(f"unknown sweep parameter {param!r}; allowed: {', '.join(SWEEP_PARAMS)}")
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -209,40 +151,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     for name, series in overlay.items():
         plots.curves(out / f"sweep_{args.param}_{name}.png", f, series,
                      title=f"{plots.LABELS[name]}: sweep of {args.param}", ylabel=f"|H| [{UNITS[name]}]")
-    _write_csv(out / f"sweep_{args.param}.csv", ("value", "output", "sbds_vs_original_pct", "sbds_vs_ideal_pct"),
+    write_csv(out / f"sweep_{args.param}.csv", ("value", "output", "sbds_vs_original_pct", "sbds_vs_ideal_pct"),
                text_rows)
     _emit(args, {"param": args.param, "rows": rows},
           _table(text_rows, (args.param, "output", "vs original [%]", "vs ideal [%]")))
     return 0
-
-
-def simulate_payload(p: SuspensionParameters, road: str, speed_kmh: float, duration_s: float, seed: int,
-                     out: Path | None = None) -> dict[str, Any]:
-    """Time-domain runs of the three suspensions on one ISO road (RMS + PSD figures)."""
-    from scipy.signal import welch
-
-    from firmware_sim.physics.roads import RoadSpec, generate_road
-    from firmware_sim.physics.timedomain import Plant, simulate
-
-    profile = generate_road(RoadSpec(road_class=road, speed_kmh=speed_kmh, duration_s=duration_s, seed=seed))
-    rms, psd = {}, {}
-    names = ("inertial_force", "sprung_acc", "dynamic_load", "deflection")
-    for s in SUSPENSIONS:
-        res = simulate(Plant.from_parameters(p, s), profile.zr_m)
-        rms[s] = res.rms(names)
-        for ch in ("sprung_acc", "inertial_force"):
-            fpsd, pxx = welch(res.channels[ch], fs=res.rate_hz, nperseg=min(len(res.t_s), int(res.rate_hz * 4)))
-            psd.setdefault(ch, {})[s] = pxx
-    if out is not None:
-        band = (fpsd > 0.2) & (fpsd <= 100)
-        for ch, series in psd.items():
-            plots.curves(out / f"psd_{ch}.png", fpsd[band], {s: v[band] for s, v in series.items()},
-                         title=f"PSD of {plots.LABELS[ch]}, road {road} {speed_kmh:g} km/h {duration_s:g} s",
-                         ylabel="PSD [unit^2/Hz]")
-            _write_csv(out / f"psd_{ch}.csv", ["freq_hz", *SUSPENSIONS],
-                       [(fi, *(series[s][i] for s in SUSPENSIONS)) for i, fi in enumerate(fpsd) if band[i]])
-        _write_csv(out / "rms.csv", ["suspension", *names], [(s, *(rms[s][n] for n in names)) for s in SUSPENSIONS])
-    return {"rms": rms, "road": {"class": road, "speed_kmh": speed_kmh, "duration_s": duration_s, "seed": seed}}
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -297,8 +210,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from bench.theory_report import write_theory_report
-
     path = write_theory_report(_params(args), _velocity(args), _out(args), road=args.road,
                                speed_kmh=args.speed_kmh, duration_s=args.duration_s, seed=args.seed,
                                params_file=args.params)

@@ -6,7 +6,7 @@ import datetime
 import json
 from pathlib import Path
 
-from bench import theory
+from bench import theory_results
 from firmware_sim.physics import calibration as cal
 from firmware_sim.physics import frequency as fr
 from firmware_sim.physics.parameters import PUBLIC_KEYS, SuspensionParameters
@@ -43,12 +43,12 @@ def write_theory_report(p: SuspensionParameters, velocity_amplitude_mps: float, 
         [[k, f"{q[k].value:.6g}", q[k].unit, q[k].source, q[k].note] for k in PUBLIC_KEYS]))
 
     say("frequency response")
-    payload = theory.freq_payload(p, v)
-    figs = theory.write_freq_figures(out, payload)
+    payload = theory_results.freq_payload(p, v)
+    figs = theory_results.write_freq_figures(out, payload)
     mains = payload["main_frequencies_hz"]
     sections.append("## Frequency response (per unit road velocity)\n\n" + _md_table(
         ["suspension", "first main frequency [Hz]", "second main frequency [Hz]"],
-        [[s, *(f"{x:.3f}" for x in mains[s])] for s in theory.SUSPENSIONS]) + "\n\n"
+        [[s, *(f"{x:.3f}" for x in mains[s])] for s in theory_results.SUSPENSIONS]) + "\n\n"
         + f"Turning frequency fz (original crosses ideal, sprung mass acceleration): "
           f"{fr.turning_frequency(p):.3f} Hz (paper {cal.TURNING_FREQUENCY_HZ} Hz).\n\n"
         + "\n\n".join(f"![{f.stem}]({f.name})" for f in figs))
@@ -63,18 +63,18 @@ def write_theory_report(p: SuspensionParameters, velocity_amplitude_mps: float, 
     say("sweep of the SBDS stiffness ratio")
     rows = []
     for ratio in (0.5, 1.0, 1.5, 3.0, 6.0):
-        t = fr.mean_amplitude_table(theory.swept(p, "kh_ratio", ratio), v, step_hz=0.05)
+        t = fr.mean_amplitude_table(theory_results.swept(p, "kh_ratio", ratio), v, step_hz=0.05)
         rows.append([f"{ratio:g}", *(f"{t[k]['sbds_vs_original_pct']:+.1f}" for k in fr.TABLE_OUTPUTS)])
     sections.append("## Sweep: SBDS stiffness kh/ks (SBDS vs original, %)\n\n"
                     + _md_table(["kh/ks", *fr.TABLE_OUTPUTS], rows))
 
     say(f"time domain: road {road} {speed_kmh:g} km/h {duration_s:g} s")
-    sim = theory.simulate_payload(p, road, speed_kmh, duration_s, seed, out)
+    sim = theory_results.simulate_payload(p, road, speed_kmh, duration_s, seed, out)
     names = ("inertial_force", "sprung_acc", "dynamic_load", "deflection")
     sections.append(f"## Time domain: ISO 8608 road {road}, {speed_kmh:g} km/h, {duration_s:g} s (seed {seed})\n\n"
                     + _md_table(["suspension", "inertial force [N]", "sprung acc [m/s^2]", "dynamic load [-]",
                                  "deflection [m]"],
-                                [[s, *(f"{sim['rms'][s][n]:.4g}" for n in names)] for s in theory.SUSPENSIONS])
+                                [[s, *(f"{sim['rms'][s][n]:.4g}" for n in names)] for s in theory_results.SUSPENSIONS])
                     + f"\n\nPaper: RMS inertial force of the original suspension on E 30 km/h 20 s: "
                       f"{cal.RMS_INERTIAL_FORCE_N:,.0f} N.\n\n![psd](psd_sprung_acc.png)\n\n![psd](psd_inertial_force.png)")
 

@@ -37,6 +37,7 @@ BENCH_FIRMWARE_SIM: dict[str, str] = {
     "bench/reference_loop.py": "the one-process reference the lockstep HIL over CAN must equal",
     "bench/theory.py": "sbds-theory: frequency response, sweeps, simulation, calibration",
     "bench/theory_report.py": "sbds-theory report",
+    "bench/theory_results.py": "what sbds-theory computes, shared by its subcommands and its report",
     "bench/duty.py": "sbds-theory duty-sweep: the controller's duty model against the circuit's truth",
     "bench/procedures/": "drives from the road and network models, analyses against theory",
 }
