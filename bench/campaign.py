@@ -52,7 +52,7 @@ from controller.laws import LAW_NAMES
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
 from protocols.errors import ConfigError
 from runtime.cli import ArgumentParser, add_debug_argument, run_main
-from runtime.config import bounded, from_mapping, line_of, load_toml
+from runtime.config import TomlLines, bounded, from_mapping, load_toml
 
 #: Keys of a ``[[test]]`` table that are not procedure parameters.
 TEST_KEYS: tuple[str, ...] = ("protocol", "name", "configurations", "control_law", "damping_n_s_per_m")
@@ -226,63 +226,20 @@ class Campaign:
         return Path(self.header.out.format(name=self.header.name, timestamp=stamp))
 
 
-# -- line numbers in the TOML text -------------------------------------------------------------
-
-_HEADER = re.compile(r"^\s*\[(\[)?\s*([A-Za-z0-9_.\"' -]+?)\s*\]\]?\s*(#.*)?$")
-
-
-class _Lines:
-    """Lines of keys inside the tables of one TOML text (``line_of`` only knows the first hit)."""
-
-    def __init__(self, text: str) -> None:
-        self.lines = text.splitlines()
-        # (table name, occurrence index for arrays of tables, first line, last line), 1-based.
-        self.tables: list[tuple[str, int, int, int]] = []
-        counts: dict[str, int] = {}
-        for i, line in enumerate(self.lines, start=1):
-            m = _HEADER.match(line)
-            if m:
-                name = m.group(2).replace('"', "").replace("'", "").replace(" ", "")
-                occ = counts.get(name, 0)
-                counts[name] = occ + 1
-                if self.tables:
-                    t = self.tables[-1]
-                    self.tables[-1] = (t[0], t[1], t[2], i - 1)
-                self.tables.append((name, occ, i, len(self.lines)))
-
-    def header(self, table: str, occurrence: int = 0) -> int | None:
-        """Line of the header of ``[table]`` (or its ``occurrence``-th ``[[table]]``)."""
-        for name, occ, first, _ in self.tables:
-            if name == table and occ == occurrence:
-                return first
-        return None
-
-    def key(self, table: str, occurrence: int, key: str) -> int | None:
-        """Line of ``key`` inside one table; the table header when the key is not written there."""
-        pat = re.compile(rf"^\s*[\"']?{re.escape(key)}[\"']?\s*=")
-        for name, occ, first, last in self.tables:
-            if name == table and occ == occurrence:
-                for i in range(first, last + 1):
-                    if pat.match(self.lines[i - 1]):
-                        return i
-                return first
-        return None
-
-
-def _relocate(exc: ConfigError, file: str, lines: _Lines, table: str, occurrence: int, prefix: str) -> ConfigError:
+def _relocate(exc: ConfigError, file: str, lines: TomlLines, table: str, occurrence: int, prefix: str) -> ConfigError:
     """Give an error from inside one table its file, its dotted key and the right line."""
     leaf = (exc.key or "").split(".")[-1].split("[")[0]
     if not (exc.key or "").startswith(prefix):
         exc.key = f"{prefix}.{exc.key}" if exc.key else prefix
     exc.file = file
-    exc.line = lines.key(table, occurrence, leaf) if leaf else lines.header(table, occurrence)
+    exc.line = lines.in_table(table, leaf, occurrence) if leaf else lines.header(table, occurrence)
     return exc
 
 
 # -- loading -----------------------------------------------------------------------------------
 
 
-def _header(data: Mapping[str, Any], file: str, text: str, lines: _Lines) -> CampaignHeader:
+def _header(data: Mapping[str, Any], file: str, text: str, lines: TomlLines) -> CampaignHeader:
     if "campaign" not in data:
         raise ConfigError("missing table [campaign]; it needs at least name = \"...\"", file=file, key="campaign")
     raw = data["campaign"]
@@ -295,16 +252,16 @@ def _header(data: Mapping[str, Any], file: str, text: str, lines: _Lines) -> Cam
         raise _relocate(exc, file, lines, table, 0, "campaign") from None
     if not _SAFE_NAME.match(head.name):
         raise ConfigError(f"{head.name!r} is not allowed; allowed: letters, digits, '_', '-', '.'", file=file,
-                          key="campaign.name", line=lines.key("campaign", 0, "name"))
+                          key="campaign.name", line=lines.in_table("campaign", "name"))
     try:
         fields = {f for _, f, _, _ in string.Formatter().parse(head.out) if f is not None}
     except ValueError as exc:
         raise ConfigError(f"bad template ({exc}); allowed fields: {', '.join(OUT_FIELDS)}", file=file,
-                          key="campaign.out", line=lines.key("campaign", 0, "out")) from None
+                          key="campaign.out", line=lines.in_table("campaign", "out")) from None
     unknown = sorted(fields - set(OUT_FIELDS))
     if unknown:
         raise ConfigError(f"unknown field {{{unknown[0]}}}; allowed: {', '.join('{' + f + '}' for f in OUT_FIELDS)}",
-                          file=file, key="campaign.out", line=lines.key("campaign", 0, "out"))
+                          file=file, key="campaign.out", line=lines.in_table("campaign", "out"))
     return head
 
 
@@ -337,13 +294,13 @@ def _expand(table: Mapping[str, Any], cls: type[Procedure]) -> list[dict[str, An
     return sets
 
 
-def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, lines: _Lines,
+def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, lines: TomlLines,
            base: Path) -> tuple[TestSpec, ...]:
     raw_tests = data.get("test")
     if raw_tests is None:
         raise ConfigError("no [[test]] table; a campaign needs at least one", file=file, key="test")
     if not isinstance(raw_tests, list) or not all(isinstance(t, Mapping) for t in raw_tests):
-        raise ConfigError("expected [[test]] tables", file=file, key="test", line=line_of(text, "test"))
+        raise ConfigError("expected [[test]] tables", file=file, key="test", line=lines.of("test"))
     d = head.defaults
     out: list[TestSpec] = []
     seen: dict[str, int] = {}
@@ -351,7 +308,7 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
         prefix = f"test[{i}]"
 
         def err(key: str, msg: str, _i: int = i, _p: str = prefix) -> ConfigError:
-            return ConfigError(msg, file=file, key=f"{_p}.{key}", line=lines.key("test", _i, key))
+            return ConfigError(msg, file=file, key=f"{_p}.{key}", line=lines.in_table("test", key, _i))
 
         if "protocol" not in table:
             raise ConfigError(f"missing key 'protocol'; allowed: {', '.join(PROCEDURE_NAMES)}", file=file,
@@ -387,7 +344,7 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
                 if name in seen:
                     raise ConfigError(f"duplicate test name {name!r} (also from test[{seen[name]}]); give the "
                                       "tables different parameters or names", file=file, key=f"{prefix}.name",
-                                      line=lines.key("test", i, "name"))
+                                      line=lines.in_table("test", "name", i))
                 seen[name] = i
                 out.append(TestSpec(name, proc, conf, law, d.clock, d.rate_hz, d.loop_rate_hz,
                                     None if damping is None else float(damping), i, lines.header("test", i)))
@@ -412,11 +369,11 @@ def parse_campaign(data: Mapping[str, Any], *, file: str = "<campaign>", text: s
     ConfigError
         Any invalid value (one line naming file, line and key).
     """
-    lines = _Lines(text)
+    lines = TomlLines(text)
     unknown = [k for k in data if k not in ("campaign", "test")]
     if unknown:
         raise ConfigError("unknown key; allowed: campaign, test", file=file, key=unknown[0],
-                          line=line_of(text, unknown[0]))
+                          line=lines.of(unknown[0]))
     head = _header(data, file, text, lines)
     return Campaign(head, _tests(data, head, file, text, lines, Path(base_dir)), file, text)
 
@@ -434,7 +391,7 @@ def check_drives(campaign: Campaign, params: SuspensionParameters) -> None:
         try:
             t.drive(params)
         except ConfigError as exc:
-            raise _relocate(exc, campaign.file or "<campaign>", _Lines(campaign.text), "test", t.index,
+            raise _relocate(exc, campaign.file or "<campaign>", TomlLines(campaign.text), "test", t.index,
                             f"test[{t.index}]") from None
 
 

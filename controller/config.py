@@ -25,7 +25,7 @@ from typing import Any
 from controller import laws as _laws
 from controller.estimator import DEFAULT_RELATIVE_VELOCITY_BANDWIDTH_HZ, DEFAULT_SPRUNG_VELOCITY_CORNER_HZ
 from protocols.errors import ConfigError
-from runtime.config import bounded, from_mapping, line_of, load_toml
+from runtime.config import TomlLines, bounded, from_mapping, load_toml
 
 #: Prefix of the controller's environment variables.
 ENV_PREFIX = "SBDS_CONTROLLER_"
@@ -194,16 +194,16 @@ def _check_layer(data: Mapping[str, Any], *, file: str | None, text: str | None)
         for name, params in tables.items():
             if name not in _laws.LAWS:
                 raise ConfigError(f"unknown law table; allowed: {', '.join(_laws.LAW_NAMES)}", file=file,
-                                  key=f"laws.{name}", line=_laws.header_line(text, f"laws.{name}"))
+                                  key=f"laws.{name}", line=TomlLines(text).header(f"laws.{name}"))
             if not isinstance(params, Mapping):
                 raise ConfigError(f"wrong type {type(params).__name__}, expected a table", file=file,
-                                  key=f"laws.{name}", line=line_of(text, name))
+                                  key=f"laws.{name}", line=TomlLines(text).of(name))
             _laws.parse_law(name, params, file=file, text=text, prefix=f"laws.{name}")
     try:
         from_mapping(ControllerConfig, data, file=file, text=text)
     except ConfigError as exc:
         if exc.line is None and exc.key:
-            exc.line = line_of(text, exc.key)
+            exc.line = TomlLines(text).of(exc.key)
         exc.args = (str(exc),)
         raise
 

@@ -40,7 +40,7 @@ from typing import Any, ClassVar
 
 from controller.estimator import Estimate
 from protocols.errors import ConfigError
-from runtime.config import bounded, from_mapping, line_of
+from runtime.config import TomlLines, bounded, from_mapping
 
 #: Largest damping any law may ask for [N*s/m] (the DBC's TargetDamping range).
 C_LIMIT_N_S_PER_M = 100_000.0
@@ -247,33 +247,6 @@ LAWS: Mapping[str, type[Law]] = {cls.name: cls for cls in (
 LAW_NAMES: tuple[str, ...] = tuple(LAWS)
 
 
-def header_line(text: str | None, table: str) -> int | None:
-    """Line of the TOML table header ``[table]``, or None."""
-    header = f"[{table}]"
-    for i, ln in enumerate((text or "").splitlines(), start=1):
-        if ln.split("#")[0].strip().replace(" ", "") == header:
-            return i
-    return None
-
-
-def table_line(text: str | None, table: str, key: str) -> int | None:
-    """Line of ``key`` inside TOML table ``[table]`` (the header's line if ``key`` is
-    not found there); the generic lookup would find the first ``key`` in any table."""
-    if not text:
-        return None
-    start = header_line(text, table)
-    if start is None:
-        return line_of(text, key)
-    lines = text.splitlines()
-    for i in range(start, len(lines)):
-        stripped = lines[i].lstrip()
-        if stripped.startswith("["):
-            break
-        if "=" in stripped and stripped.split("=")[0].strip().strip("\"'") == key:
-            return i + 1
-    return start
-
-
 def parse_law(name: str, params: Mapping[str, Any] | None = None, *, file: str | None = None,
               text: str | None = None, prefix: str = "") -> Law:
     """Build law ``name`` from ``params``, bounds possibly unset (validation only).
@@ -287,14 +260,14 @@ def parse_law(name: str, params: Mapping[str, Any] | None = None, *, file: str |
     cls = LAWS.get(name)
     if cls is None:
         raise ConfigError(f"unknown law {name!r}; allowed: {', '.join(LAW_NAMES)}", file=file,
-                          key=prefix or None, line=line_of(text, prefix) if prefix else None)
+                          key=prefix or None, line=TomlLines(text).of(prefix) if prefix else None)
     try:
         return from_mapping(cls, params or {}, file=file, text=text, prefix=prefix)
     except ConfigError as exc:
         if exc.key and prefix and not exc.key.startswith(prefix + "."):
             exc.key = f"{prefix}.{exc.key}"  # raised by __post_init__, which has no prefix
         if exc.key and prefix and exc.key.startswith(prefix + "."):
-            exc.line = table_line(text, prefix, exc.key[len(prefix) + 1:])
+            exc.line = TomlLines(text).in_table(prefix, exc.key[len(prefix) + 1:])
         exc.file = exc.file or file
         exc.args = (str(exc),)
         raise

@@ -73,16 +73,52 @@ def load_toml(path: str | Path) -> tuple[dict[str, Any], str]:
                           line=int(m.group(1)) if m else None) from exc
 
 
-def line_of(text: str | None, key: str) -> int | None:
-    """Best-effort line number of a dotted key in TOML text (the last component)."""
-    if not text:
-        return None
-    leaf = key.split(".")[-1].split("[")[0]
-    pat = re.compile(rf"^\s*(\[+\s*)?[\"']?{re.escape(leaf)}[\"']?\s*(=|\]|\.)")
-    for i, line in enumerate(text.splitlines(), start=1):
-        if pat.match(line):
-            return i
-    return None
+_TABLE_HEADER = re.compile(r"^\s*\[(\[)?\s*([A-Za-z0-9_.\"' -]+?)\s*\]\]?\s*(#.*)?$")
+
+
+class TomlLines:
+    """Where keys and tables stand in one TOML text, for error messages that name a line.
+
+    Parameters
+    ----------
+    text : str or None
+        The TOML text (None or empty: every lookup gives None).
+    """
+
+    def __init__(self, text: str | None) -> None:
+        self.lines = (text or "").splitlines()
+        # (table name, occurrence for arrays of tables, first line, last line), 1-based.
+        self.tables: list[tuple[str, int, int, int]] = []
+        counts: dict[str, int] = {}
+        for i, line in enumerate(self.lines, start=1):
+            m = _TABLE_HEADER.match(line)
+            if m:
+                name = m.group(2).replace('"', "").replace("'", "").replace(" ", "")
+                occurrence = counts.get(name, 0)
+                counts[name] = occurrence + 1
+                if self.tables:
+                    t = self.tables[-1]
+                    self.tables[-1] = (t[0], t[1], t[2], i - 1)
+                self.tables.append((name, occurrence, i, len(self.lines)))
+
+    def of(self, key: str) -> int | None:
+        """First line naming the last component of dotted ``key`` (as a key or a table); best effort."""
+        leaf = key.split(".")[-1].split("[")[0]
+        pat = re.compile(rf"^\s*(\[+\s*)?[\"']?{re.escape(leaf)}[\"']?\s*(=|\]|\.)")
+        return next((i for i, line in enumerate(self.lines, start=1) if pat.match(line)), None)
+
+    def header(self, table: str, occurrence: int = 0) -> int | None:
+        """Line of the header ``[table]`` (or of the ``occurrence``-th ``[[table]]``); None if absent."""
+        return next((first for name, occ, first, _ in self.tables if name == table and occ == occurrence), None)
+
+    def in_table(self, table: str, key: str, occurrence: int = 0) -> int | None:
+        """Line of ``key`` inside one table: the table's header where the key is not written there,
+        :meth:`of` where the table has no header (an inline table, or none)."""
+        pat = re.compile(rf"^\s*[\"']?{re.escape(key)}[\"']?\s*=")
+        for name, occ, first, last in self.tables:
+            if name == table and occ == occurrence:
+                return next((i for i in range(first, last + 1) if pat.match(self.lines[i - 1])), first)
+        return self.of(key)
 
 
 def _type_name(tp: Any) -> str:
@@ -187,13 +223,13 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], *, file: str | None = No
         if key not in fields:
             full = f"{prefix}.{key}" if prefix else key
             raise ConfigError(f"unknown key; allowed: {', '.join(sorted(fields))}", file=file,
-                              key=full, line=line_of(text, full))
+                              key=full, line=TomlLines(text).of(full))
     kwargs: dict[str, Any] = {}
     for name, f in fields.items():
         full = f"{prefix}.{name}" if prefix else name
 
         def err(msg: str, _full: str = full) -> ConfigError:
-            return ConfigError(msg, file=file, key=_full, line=line_of(text, _full))
+            return ConfigError(msg, file=file, key=_full, line=TomlLines(text).of(_full))
 
         err.builder = lambda tp, v, w: from_mapping(tp, v, file=file, text=text, prefix=w)  # type: ignore[attr-defined]
         if name not in data:
@@ -303,8 +339,9 @@ def parse_quantities(data: Mapping[str, Any], specs: Mapping[str, QuantitySpec],
         Unknown or missing key, wrong unit, unknown source, NaN or out-of-range value.
     """
     out: dict[str, Quantity] = {}
+    lines = TomlLines(text)
     for key, entry in data.items():
-        line = line_of(text, key)
+        line = lines.of(key)
         if key not in specs:
             raise ConfigError(f"unknown parameter; allowed: {', '.join(specs)}", file=file, key=key, line=line)
         spec = specs[key]
