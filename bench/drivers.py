@@ -23,8 +23,9 @@ from typing import Any, Self
 
 import serial
 
-from protocols.daq_wire import (AssembledSamples, BlockChecker, ControlMessage, Frame, FrameDecoder, SampleBlock,
-                                StreamEventKind, StreamReport, assemble_blocks, encode_frame, read_available)
+from protocols.daq_wire import (READ_BYTES, AssembledSamples, BlockChecker, ControlMessage, Frame, FrameDecoder,
+                                SampleBlock, StreamEventKind, StreamReport, assemble_blocks, encode_frame,
+                                read_available)
 from protocols.errors import StreamError
 from protocols.rig_wire import RigClient, RigSetup, RigState, ScpiErrorEntry, Specimen, SprungMass
 
@@ -38,8 +39,6 @@ DAQ_READ_TIMEOUT_S = 0.05
 DAQ_REPLY_TIMEOUT_S = 5.0
 #: Longest a write may block on a peer that does not read [s] (pyserial ``write_timeout``).
 WRITE_TIMEOUT_S = 5.0
-#: Bytes asked of the DAQ link per read.
-DAQ_READ_BYTES = 1024 * 1024
 
 
 class RigError(StreamError):
@@ -311,7 +310,7 @@ class DaqDriver(_Link):
     """
 
     def __init__(self, url: str, *, read_timeout_s: float = DAQ_READ_TIMEOUT_S,
-                 reply_timeout_s: float = DAQ_REPLY_TIMEOUT_S, read_bytes: int = DAQ_READ_BYTES,
+                 reply_timeout_s: float = DAQ_REPLY_TIMEOUT_S, read_bytes: int = READ_BYTES,
                  on_block: Callable[[SampleBlock], None] | None = None) -> None:
         super().__init__(url, read_timeout_s, "DAQ")
         self.read_timeout_s = read_timeout_s

@@ -17,7 +17,8 @@ finds missing, repeated and out-of-order sequence numbers, and :func:`assemble_b
 lays accepted blocks on one sample grid with NaN where blocks are missing.
 
 Any byte stream works: a pyserial port (``serial_for_url``: a real port, ``socket://``,
-``loop://``) or a socket file; see :class:`FrameLink`.
+``loop://``) or a socket file, read with :func:`read_available`. The bench's client of the
+link is ``bench.drivers.DaqDriver``; the rig's server is ``firmware_sim.instruments``.
 """
 
 from __future__ import annotations
@@ -27,8 +28,7 @@ import dataclasses
 import enum
 import math
 import numbers
-import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -46,7 +46,7 @@ MAX_CHANNEL_NAME_CHARS = 64
 MAX_RATE_HZ = 1.0e6
 #: Events kept in a report (counts are never capped).
 MAX_EVENTS = 1000
-#: Most bytes one read of a link takes (:func:`read_available`, :class:`FrameLink`).
+#: Most bytes a client asks of the link per read (:func:`read_available`'s ``max_bytes``).
 READ_BYTES = 1024 * 1024
 #: Longest assembled recording, in samples per channel (1 h at 10 kHz).
 MAX_ASSEMBLED_SAMPLES = 36_000_000
@@ -565,12 +565,6 @@ def assemble_blocks(blocks: Iterable[SampleBlock], *,
     return AssembledSamples(first.t0_s, first.rate_hz, first.channels, data, valid, gaps)
 
 
-def _flush(port: Any) -> None:
-    flush = getattr(port, "flush", None)
-    if flush is not None:
-        flush()
-
-
 def read_available(port: Any, max_bytes: int, timeout_s: float | None = None) -> bytes:
     """Read what a port has, waiting only for the first byte.
 
@@ -631,66 +625,3 @@ def _read_burst(port: Any, max_bytes: int, timeout_s: float | None) -> bytes:
     finally:
         if port.timeout != own_timeout_s:
             port.timeout = own_timeout_s
-
-
-class FrameLink:
-    """Send and receive DAQ frames over a byte stream.
-
-    Parameters
-    ----------
-    port : pyserial port or binary socket file
-        Opened by the caller (e.g. ``serial.serial_for_url(url, timeout=0.05)``); its timeout
-        bounds the wait of each read (see :func:`read_available`).
-    decoder : FrameDecoder, optional
-        A new one (with its own report) by default.
-    read_size : int
-        Most bytes read at once.
-    clock : callable
-        Monotonic seconds, for :meth:`recv` deadlines.
-    """
-
-    def __init__(self, port: Any, *, decoder: FrameDecoder | None = None, read_size: int = READ_BYTES,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        self.port = port
-        self.decoder = decoder if decoder is not None else FrameDecoder()
-        self.read_size = read_size
-        self._clock = clock
-        self._pending: collections.deque[Frame] = collections.deque()
-
-    def send(self, frame: Frame | Mapping[str, Any]) -> None:
-        """Encode and write one frame.
-
-        Raises
-        ------
-        StreamError
-            The frame is too large or the transport failed.
-        """
-        data = encode_frame(frame)
-        try:
-            self.port.write(data)
-            _flush(self.port)
-        except OSError as exc:
-            raise StreamError(f"DAQ link write failed: {exc}") from exc
-
-    def poll(self) -> list[Frame]:
-        """One read from the port; the frames it completed (plus any held from before)."""
-        frames = list(self._pending)
-        self._pending.clear()
-        frames += self.decoder.feed(read_available(self.port, self.read_size))
-        return frames
-
-    def recv(self, timeout_s: float) -> Frame:
-        """The next valid frame, waiting up to ``timeout_s``.
-
-        Raises
-        ------
-        StreamError
-            Nothing valid arrived within ``timeout_s``, or the transport failed.
-        """
-        deadline = self._clock() + timeout_s
-        while not self._pending:
-            self._pending.extend(self.decoder.feed(read_available(self.port, self.read_size)))
-            if not self._pending and self._clock() >= deadline:
-                raise StreamError(f"no valid DAQ frame within {timeout_s:g} s "
-                                  f"({self.decoder.report.summary()})")
-        return self._pending.popleft()

@@ -1,5 +1,6 @@
 """DAQ wire: frame round trips, resynchronisation after damage, gap/duplicate reporting,
-assembly with gaps, and the link over loop:// and a real 127.0.0.1 TCP socket."""
+assembly with gaps, and the link over loop:// and a real 127.0.0.1 TCP socket (read by the
+bench's DAQ driver, the one client of the link)."""
 
 from __future__ import annotations
 
@@ -16,9 +17,10 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from bench.drivers import DaqDriver
 from protocols.daq_wire import (FRAME_OVERHEAD_BYTES, MAX_FRAME_BYTES, SYNC_MARKER, BlockChecker,
-                                ControlMessage, FrameDecoder, FrameLink, SampleBlock, StreamEventKind,
-                                StreamReport, assemble_blocks, encode_frame)
+                                ControlMessage, FrameDecoder, SampleBlock, StreamEventKind, StreamReport,
+                                assemble_blocks, encode_frame)
 from protocols.errors import StreamError
 from protocols.records import frame_payload
 
@@ -257,88 +259,69 @@ def test_assembly_refuses_inconsistent_input() -> None:
         assemble_blocks([make_block(0), make_block(1, start_sample=10**9)], max_samples=10**6)
 
 
-# --- over real byte streams --------------------------------------------------------------
+# --- over real byte streams, read by the bench's DAQ driver --------------------------------
 
-@pytest.fixture
-def loop_port() -> Iterator[serial.SerialBase]:
+def poll_until(daq: DaqDriver, last_seq: int, polls: int = 400) -> list[SampleBlock]:
+    """The blocks the driver accepts until ``last_seq`` arrives (bounded by a count of reads)."""
+    got: list[SampleBlock] = []
+    for _ in range(polls):
+        got += daq.poll()
+        if got and got[-1].seq == last_seq:
+            return got
+    raise AssertionError(f"block {last_seq} not received in {polls} reads; got {[b.seq for b in got]}")
+
+
+def test_link_over_loop_url_with_injected_gap_and_corruption() -> None:
     # loop:// holds 4096 bytes; the write timeout turns a full loop into an error, not a hang.
-    port = serial.serial_for_url("loop://", timeout=0.01, write_timeout=5.0)
-    yield port
-    port.close()
-
-
-def test_link_over_loop_url_with_injected_gap_and_corruption(loop_port: serial.SerialBase) -> None:
-    link = FrameLink(loop_port)
-    checker = BlockChecker(link.decoder.report)
-    link.send(ControlMessage("configure", {"channels": list(CHANNELS), "rate_hz": RATE_HZ}))
-    assert link.recv(timeout_s=5.0) == ControlMessage("configure", {"channels": list(CHANNELS), "rate_hz": RATE_HZ})
-    got = []
-    for seq in range(8):
-        frame = encode_frame(make_block(seq))
-        if seq == 3:
-            continue  # lost on the way
-        if seq == 5:
-            frame = frame[:30] + bytes([frame[30] ^ 0xFF]) + frame[31:]
-        loop_port.write(frame)
-        got += link.poll()
-    link.send(ControlMessage("stop"))
-    while not got or got[-1] != ControlMessage("stop"):
-        got.append(link.recv(timeout_s=5.0))
-    blocks = checker.accept(got)
-    assert [b.seq for b in blocks] == [0, 1, 2, 4, 6, 7]
-    report = link.decoder.report
-    assert report.counts[StreamEventKind.CRC_ERROR] == 1 and report.counts["missing_blocks"] == 2
-    out = assemble_blocks(blocks)
-    assert out.gaps == [(150, 50), (250, 50)] and np.isnan(out.data[CHANNELS[0]][250:300]).all()
-
-
-def test_recv_times_out_on_the_injected_clock(loop_port: serial.SerialBase) -> None:
-    loop_port.timeout = 0
-    ticks = iter(range(100))
-    link = FrameLink(loop_port, clock=lambda: float(next(ticks)))
-    loop_port.write(b"garbage without any frame")
-    with pytest.raises(StreamError, match="no valid DAQ frame within 3 s"):
-        link.recv(timeout_s=3.0)
+    with DaqDriver("loop://", read_timeout_s=0.01) as daq:
+        got: list[SampleBlock] = []
+        for seq in range(8):
+            frame = encode_frame(make_block(seq))
+            if seq == 3:
+                continue  # lost on the way
+            if seq == 5:
+                frame = frame[:30] + bytes([frame[30] ^ 0xFF]) + frame[31:]
+            daq.port.write(frame)
+            got += daq.poll()
+        if not got or got[-1].seq != 7:
+            got += poll_until(daq, 7)
+        assert [b.seq for b in got] == [0, 1, 2, 4, 6, 7]
+        assert daq.report.counts[StreamEventKind.CRC_ERROR] == 1 and daq.report.counts["missing_blocks"] == 2
+        out = assemble_blocks(got)
+        assert out.gaps == [(150, 50), (250, 50)] and np.isnan(out.data[CHANNELS[0]][250:300]).all()
 
 
 @pytest.fixture
-def tcp_pair() -> Iterator[tuple[serial.SerialBase, socket.socket]]:
-    """A pyserial socket:// client and the accepted server socket, both on 127.0.0.1."""
+def tcp_daq() -> Iterator[tuple[DaqDriver, socket.socket]]:
+    """The bench's DAQ driver on socket:// and the accepted server socket, both on 127.0.0.1."""
     with socket.create_server(("127.0.0.1", 0)) as listener:
-        port = serial.serial_for_url(f"socket://127.0.0.1:{listener.getsockname()[1]}", timeout=0.05)
+        daq = DaqDriver(f"socket://127.0.0.1:{listener.getsockname()[1]}")
         server, _ = listener.accept()
     server.settimeout(5.0)
     try:
-        yield port, server
+        yield daq, server
     finally:
-        port.close()
+        daq.close()
         server.close()
 
 
-def test_link_over_tcp_socket(tcp_pair: tuple[serial.SerialBase, socket.socket]) -> None:
-    client_port, server = tcp_pair
-    client = FrameLink(client_port)
-    with server.makefile("rwb", buffering=0) as server_file:
-        device = FrameLink(server_file)  # the socket-file side of the same link
-        client.send(ControlMessage("start"))
-        assert device.recv(timeout_s=5.0) == ControlMessage("start")
-        device.send(ControlMessage("ack", {"of": "start"}))
-        frames_out = {s: bytearray(encode_frame(make_block(s))) for s in range(20) if s != 7}
-        frames_out[12][-40:-36] = b"\x00\x00\x00\x00"  # inside the sample data
-        server.sendall(b"".join(frames_out.values()))
-        frames = [client.recv(timeout_s=5.0)]
-        checker = BlockChecker(client.decoder.report)
-        while getattr(frames[-1], "seq", None) != 19:
-            frames.append(client.recv(timeout_s=5.0))
-        assert [b.seq for b in checker.accept(frames)] == [s for s in range(20) if s not in (7, 12)]
-        assert frames[0] == ControlMessage("ack", {"of": "start"})
-        report = client.decoder.report
-        assert report.counts["missing_blocks"] == 2 and report.counts[StreamEventKind.GAP] == 2
-        assert report.counts[StreamEventKind.CRC_ERROR] + report.counts[StreamEventKind.HEADER_ERROR] == 1
-        assert 12 not in [f.seq for f in frames[1:]]
-        server.shutdown(socket.SHUT_WR)
-        with pytest.raises(StreamError):  # the peer went away: a clear error, not a hang
-            client.recv(timeout_s=5.0)
+def test_link_over_tcp_socket(tcp_daq: tuple[DaqDriver, socket.socket]) -> None:
+    daq, server = tcp_daq
+    server.sendall(encode_frame(ControlMessage("ack", {"of": "start"})))  # the device answers at once
+    daq.start()
+    device = FrameDecoder()
+    assert device.feed(server.recv(4096)) == [ControlMessage("start")]
+    frames_out = {s: bytearray(encode_frame(make_block(s))) for s in range(20) if s != 7}
+    frames_out[12][-40:-36] = b"\x00\x00\x00\x00"  # inside the sample data
+    server.sendall(b"".join(frames_out.values()))
+    got = poll_until(daq, 19)
+    assert [b.seq for b in got] == [s for s in range(20) if s not in (7, 12)]
+    report = daq.report
+    assert report.counts["missing_blocks"] == 2 and report.counts[StreamEventKind.GAP] == 2
+    assert report.counts[StreamEventKind.CRC_ERROR] + report.counts[StreamEventKind.HEADER_ERROR] == 1
+    server.shutdown(socket.SHUT_WR)
+    with pytest.raises(StreamError):  # the peer went away: a clear error, not a hang
+        poll_until(daq, 20)
 
 
 class CountingPort:
@@ -365,17 +348,16 @@ class CountingPort:
 
 
 def test_a_burst_over_tcp_is_read_in_few_reads_and_nothing_before_the_end_is_lost(
-        tcp_pair: tuple[serial.SerialBase, socket.socket]) -> None:
-    client_port, server = tcp_pair
-    port = CountingPort(client_port)
-    link = FrameLink(port)
+        tcp_daq: tuple[DaqDriver, socket.socket]) -> None:
+    daq, server = tcp_daq
+    port = daq.port = CountingPort(daq.port)
     n_blocks = 80  # 0.4 s at 10 kHz, ~55 kB: fits the socket buffers, so sendall cannot stall
     server.sendall(b"".join(encode_frame(make_block(s)) for s in range(n_blocks)))
     server.shutdown(socket.SHUT_WR)  # the end of the stream right behind the burst
-    frames = [link.recv(timeout_s=5.0) for _ in range(n_blocks)]
-    assert [f.seq for f in frames] == list(range(n_blocks)) and link.decoder.report.clean
-    with pytest.raises(StreamError, match="link read failed"):
-        link.recv(timeout_s=5.0)
+    got = poll_until(daq, n_blocks - 1)
+    assert [b.seq for b in got] == list(range(n_blocks)) and daq.report.clean
+    with pytest.raises(StreamError, match="DAQ link"):
+        daq.poll()
     # pyserial's socket:// says at most 1 byte is waiting; read by that, this took ~55,000 reads.
     assert port.reads <= 10
-    assert client_port.timeout == 0.05  # the port's own timeout is restored after each read
+    assert port.timeout == daq.read_timeout_s  # the port's own timeout is restored after each read
