@@ -1,4 +1,4 @@
-"""A fake monotonic clock for the loop tests: time moves only when slept on, worked on or read."""
+"""The tests' one fake monotonic clock: time moves only when slept on, worked on, read or set."""
 
 from __future__ import annotations
 

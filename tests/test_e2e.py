@@ -25,6 +25,7 @@ from protocols.e2e import (
 from protocols.errors import ConfigError
 from protocols.ratelog import RateLimitedLog
 from protocols.value_tables import Mode
+from tests.clocks import FakeClock
 from runtime.config import from_mapping
 
 DATA_ID = 0x5B01
@@ -264,25 +265,25 @@ def test_codec_counts_and_drops_every_kind_of_bad_frame():
 
 
 def test_codec_poll_reports_silent_streams():
-    now = [0.0]
-    codec = Codec(receives=["SensorFrame"], clock=lambda: now[0])
-    now[0] = 1.0
+    clock = FakeClock(0.0)
+    codec = Codec(receives=["SensorFrame"], clock=clock)
+    clock.now_s = 1.0
     # A stream that never started stays INIT: nothing to report yet.
     assert codec.poll() == {} and codec.state("SensorFrame") is E2EState.INIT
     frame = Codec().encode("SensorFrame", {"Travel": 0.0, "SprungAcc": 0.0, "AccClipped": 0, "TravelClipped": 0,
                                            "SensorFault": 0, "PlantStep": 0})
     codec.decode(frame)
-    now[0] = 2.0
+    clock.now_s = 2.0
     assert set(codec.poll()) == {"SensorFrame"}
     assert codec.counters["no_new_data"] == 1
 
 
 def test_rate_limited_log_suppresses_and_reports_counts(caplog):
-    now = [0.0]
-    log = RateLimitedLog(logging.getLogger("test.ratelog"), interval_s=1.0, clock=lambda: now[0])
+    clock = FakeClock(0.0)
+    log = RateLimitedLog(logging.getLogger("test.ratelog"), interval_s=1.0, clock=clock)
     with caplog.at_level(logging.WARNING, logger="test.ratelog"):
         emitted = [log("k", logging.WARNING, "bad frame %d", i) for i in range(5)]
-        now[0] = 1.5
+        clock.now_s = 1.5
         emitted.append(log("k", logging.WARNING, "bad frame %d", 5))
         emitted.append(log("other", logging.WARNING, "other"))
     assert emitted == [True, False, False, False, False, True, True]

@@ -8,19 +8,12 @@ import pytest
 from firmware_sim.simulator import FirmwareSim
 from protocols.can_codec import Codec
 from protocols.value_tables import Mode
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
+from tests.clocks import FakeClock
 
 
 @pytest.fixture
 def rig():
-    clock = Clock()
+    clock = FakeClock(0.0)
     sim = FirmwareSim(np.zeros(1000), log=False, ecu_clock=clock)
     tx = Codec()  # the controller's side
     rx = Codec(receives=("ControllerCommand",), clock=clock)
@@ -33,7 +26,7 @@ def command(tx: Codec, mode=Mode.ENERGY, duty=0.5, step=0, fault=0):
 
 
 def feed(sim, rx, clock, msg, dt=0.002):
-    clock.t += dt
+    clock.work(dt)
     frame = rx.decode(msg)
     applied = frame is not None and sim.ecu.on_command(frame)
     sim.ecu.tick()
@@ -55,7 +48,7 @@ def test_timeout_falls_to_passive_and_latches_until_fresh_counters(rig):
     for msg in recorded:
         feed(sim, rx, clock, msg)
     assert sim.ecu.mode is Mode.ENERGY
-    clock.t += 0.051
+    clock.work(0.051)
     rx.poll()
     assert sim.ecu.tick() is True
     assert sim.ecu.mode is Mode.PASSIVE and sim.ecu.latched
@@ -73,9 +66,9 @@ def test_timeout_falls_to_passive_and_latches_until_fresh_counters(rig):
 def feed_answering(sim, rx, clock, msg, sample_age_s=None, dt=0.002, answered_s=None):
     """Real time: ``msg`` arrives ``dt`` later and answers a sample sent ``sample_age_s``
     before that (or at ``answered_s``)."""
-    clock.t += dt
+    clock.work(dt)
     frame = rx.decode(msg)
-    answered = clock.t - sample_age_s if answered_s is None else answered_s
+    answered = clock.now_s - sample_age_s if answered_s is None else answered_s
     applied = frame is not None and sim.ecu.on_command(frame, answered_s=answered)
     sim.ecu.tick()
     return applied
@@ -89,9 +82,9 @@ def test_real_time_watchdog_times_the_answered_sample_not_the_arrival(rig):
     # A command delayed 30 ms on the way (computed from a 30 ms old sample) is applied, but
     # the watchdog counts from its sample: 21 ms later with nothing newer, PASSIVE.
     assert feed_answering(sim, rx, clock, command(tx), sample_age_s=0.030) is True
-    clock.t += 0.019
+    clock.work(0.019)
     assert sim.ecu.tick() is False
-    clock.t += 0.002
+    clock.work(0.002)
     assert sim.ecu.tick() is True and sim.ecu.latched and sim.ecu.mode is Mode.PASSIVE
 
 
@@ -103,9 +96,9 @@ def test_stale_commands_are_not_applied_and_do_not_unlatch(rig):
     # Older than the timeout: counter-fresh, time-stale; never applied.
     assert feed_answering(sim, rx, clock, command(tx, duty=0.9), sample_age_s=0.051) is False
     assert sim.actuator.duty == pytest.approx(0.5, abs=1e-4) and sim.ecu.counters.stale == 1
-    clock.t += 0.06
+    clock.work(0.06)
     assert sim.ecu.tick() is True
-    trip = clock.t
+    trip = clock.now_s
     # A burst of queued commands of a controller that died before the trip, arriving just
     # after it: counters consecutive and samples under 50 ms old, but from before the trip.
     burst = [feed_answering(sim, rx, clock, command(tx), answered_s=trip - 0.002 + 0.0002 * i, dt=0.0005)

@@ -45,6 +45,7 @@ from protocols.can_codec import Codec
 from protocols.value_tables import ActuatorFaultBits, ControllerFaultBits, ControllerState, Mode
 from tests import faultkit as fk
 from tests.buses import BusSpec, bus_spec, remote_bridge  # noqa: F401  (fixtures)
+from tests.clocks import FakeClock
 
 REALTIME = ["--clock", "realtime"]
 #: CI trial counts (the 100-trial figures are scripts/bench_failsafe.py's).
@@ -238,21 +239,13 @@ def test_lost_plant_faults_the_controller_within_five_periods(bus_spec, clock, t
 
 # --- 5: error frames ------------------------------------------------------------------------------
 
-class FakeClock:
-    def __init__(self) -> None:
-        self.t = 100.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
 _virtual_channels = itertools.count()
 
 
 def test_error_frame_degrades_the_next_step():
     config = load_config(None, environ={}, flags={"clock": "realtime"})
     core = ControlCore.from_config(config)
-    clock = FakeClock()
+    clock = FakeClock(100.0)
     channel = f"faults-{next(_virtual_channels)}"
     plant = Codec()
     with can.Bus(interface="virtual", channel=channel) as ctrl_bus, \
@@ -271,9 +264,9 @@ def test_error_frame_degrades_the_next_step():
                                                                "StorageSoc": 0.5}))
             if error:
                 plant_bus.send(can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8)))  # BUSOFF
-            clock.t += config.period_s
+            clock.work(config.period_s)
             link.drain(0.0)
-            return core.step(link.inputs(clock.t), clock.t)
+            return core.step(link.inputs(clock.now_s), clock.now_s)
 
         k = 0
         for k in range(config.warmup_periods + 20):

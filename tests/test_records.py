@@ -27,6 +27,7 @@ from protocols.errors import RecordError
 from protocols.records import (EXT_NDARRAY, FILE_MAGIC, FORMAT_VERSION, MAX_NESTING_DEPTH, MAX_RECORD_BYTES,
                                CorruptRecordError, RecordReader, RecordReadResult, RecordWriter, TornTailError, UnpackLimits,
                                frame_payload, read_records, unpack_payload)
+from tests.clocks import FakeClock
 
 HEADER = FILE_MAGIC + struct.pack("<I", FORMAT_VERSION)
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,14 +48,6 @@ def assert_same(a: Any, b: Any) -> None:
             assert_same(x, y)
     else:
         assert type(a) is type(b) and a == b
-
-
-class FrozenClock:
-    def __init__(self) -> None:
-        self.now_s = 0.0
-
-    def __call__(self) -> float:
-        return self.now_s
 
 
 def write_file(path: Path, records: list[Any]) -> bytes:
@@ -169,7 +162,7 @@ def test_new_file_is_readable_before_first_record(tmp_path: Path) -> None:
 
 
 def test_append_flushes_when_interval_is_due(tmp_path: Path) -> None:
-    clock = FrozenClock()
+    clock = FakeClock(0.0)
     path = tmp_path / "a.rec"
     with RecordWriter(path, flush_interval_s=0.1, clock=clock, background_flush=False) as w:
         w.append(0)
@@ -194,7 +187,7 @@ def test_append_flushes_when_interval_is_due(tmp_path: Path) -> None:
 def test_background_thread_flushes_without_appends(tmp_path: Path) -> None:
     path = tmp_path / "a.rec"
     done = threading.Event()
-    with RecordWriter(path, flush_interval_s=0.01, clock=FrozenClock()) as w:
+    with RecordWriter(path, flush_interval_s=0.01, clock=FakeClock(0.0)) as w:
         w.append("lonely")  # the frozen clock never makes an append-time flush due
         for _ in range(500):  # bounded wait for the thread, not a timed assertion
             if read_records(path).records == ["lonely"]:
@@ -205,7 +198,7 @@ def test_background_thread_flushes_without_appends(tmp_path: Path) -> None:
 
 
 def test_flush_failure_surfaces_on_close(tmp_path: Path) -> None:
-    w = RecordWriter(tmp_path / "a.rec", clock=FrozenClock(), background_flush=False)
+    w = RecordWriter(tmp_path / "a.rec", clock=FakeClock(0.0), background_flush=False)
     w.append("x")
     full = os.open("/dev/full", os.O_WRONLY)
     try:
