@@ -184,6 +184,7 @@ class Campaign:
     Attributes
     ----------
     header : CampaignHeader
+        The ``[campaign]`` table.
     tests : tuple of TestSpec
         In file order, sweeps and configurations expanded.
     file : str or None

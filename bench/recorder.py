@@ -21,7 +21,6 @@ to ``.blf`` or ``.asc`` afterwards.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import subprocess
@@ -375,8 +374,7 @@ class CanLogger(can.Listener):
             raise error
 
 
-@dataclasses.dataclass(frozen=True)
-class CanLogConversion:
+class CanLogConversion(NamedTuple):
     """What :func:`can_log_to_blf` did.
 
     Attributes

@@ -43,6 +43,7 @@ class Spectra:
     Attributes
     ----------
     freq_hz : ndarray
+        Frequency grid [Hz].
     psd : dict
         Channel -> PSD [unit^2/Hz].
     resolution_hz : float
@@ -52,6 +53,7 @@ class Spectra:
     segments : int
         Segments averaged.
     window : str
+        Window of each segment.
     overlap : float
         Segment overlap (fraction).
     """

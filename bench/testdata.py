@@ -21,8 +21,8 @@ FloatArray = npt.NDArray[np.float64]
 
 
 @dataclasses.dataclass
-class TestData:
-    """One test's recording, as the HIL runner and the DAQ recorder produce it.
+class TestIdentity:
+    """What names one test run, in its recording and in its analysis.
 
     Attributes
     ----------
@@ -32,10 +32,27 @@ class TestData:
         The registry name of its procedure (the campaign's ``protocol``); checked when it
         is analysed.
     configuration : {'sbds', 'original'}
+        SBDS fitted or removed.
     meta : dict
         Procedure parameters and run settings (``frequency_hz``, ``amplitude_m``, ``road``,
         ``speed_kmh``, ``duration_s``, ``seed``, ``duty``, ``damping_n_s_per_m``,
         ``control_law``, ``settle_s`` ...).
+    """
+
+    __test__: ClassVar[bool] = False  # not a pytest test class
+
+    name: str
+    protocol: str
+    configuration: str
+    meta: dict[str, Any]
+
+
+@dataclasses.dataclass
+class TestData(TestIdentity):
+    """One test's recording, as the HIL runner and the DAQ recorder produce it.
+
+    Attributes
+    ----------
     rate_hz : float
         Sample rate of every channel [Hz].
     channels : dict
@@ -52,12 +69,6 @@ class TestData:
         Unknown configuration, non-positive rate, channels of unequal length.
     """
 
-    __test__: ClassVar[bool] = False  # not a pytest test class
-
-    name: str
-    protocol: str
-    configuration: str
-    meta: dict[str, Any]
     rate_hz: float
     channels: dict[str, FloatArray]
     gaps: list[tuple[float, float]] = dataclasses.field(default_factory=list)
@@ -106,14 +117,11 @@ class TestData:
 
 
 @dataclasses.dataclass
-class TestAnalysis:
+class TestAnalysis(TestIdentity):
     """Everything measured in one test.
 
     Attributes
     ----------
-    name, protocol, configuration : str
-    meta : dict
-        The recording's meta.
     settle_s : float
         Time skipped [s].
     rms : dict
@@ -122,17 +130,13 @@ class TestAnalysis:
         The procedure's own result (``RoadResult``, ``ForceLoop``, ``FrequencyPointResult``,
         ``BufferIdentification``, ``DutySweepResult``; see each procedure's module).
     gaps : list of (float, float)
+        The recording's DAQ gaps, ``(t_start_s, t_end_s)``.
     faults : list of str
+        The recording's faults.
     notes : list of str
         What the analysis had to assume or could not do.
     """
 
-    __test__: ClassVar[bool] = False  # not a pytest test class
-
-    name: str
-    protocol: str
-    configuration: str
-    meta: dict[str, Any]
     settle_s: float
     rms: dict[str, float] = dataclasses.field(default_factory=dict)
     result: Any = None
@@ -141,4 +145,4 @@ class TestAnalysis:
     notes: list[str] = dataclasses.field(default_factory=list)
 
 
-__all__ = ["FloatArray", "TestAnalysis", "TestData"]
+__all__ = ["FloatArray", "TestAnalysis", "TestData", "TestIdentity"]

@@ -80,6 +80,7 @@ class StreamEvent:
     Attributes
     ----------
     kind : StreamEventKind
+        What went wrong.
     detail : str
         Human-readable specifics.
     offset : int or None

@@ -18,6 +18,7 @@ back as lists.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -259,7 +260,7 @@ def payload_crc_ok(payload: bytes | bytearray | memoryview, crc_bytes: bytes | b
     return zlib.crc32(payload) == _CRC.unpack(crc_bytes)[0]
 
 
-class RecordWriter:
+class RecordWriter(contextlib.AbstractContextManager["RecordWriter"]):
     """Append records to a new file; flushed at least every ``flush_interval_s``.
 
     A record is handed to the OS when an append finds a flush due, and a background thread
@@ -320,9 +321,6 @@ class RecordWriter:
             self._thread = threading.Thread(target=self._flush_loop, daemon=True,
                                             name=f"RecordWriter-flush:{self.path.name}")
             self._thread.start()
-
-    def __enter__(self) -> RecordWriter:
-        return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
@@ -448,7 +446,7 @@ class RecordReadResult:
     valid_bytes: int
 
 
-class RecordReader:
+class RecordReader(contextlib.AbstractContextManager["RecordReader"]):
     """Iterate over the records of a file; stops at the first damage.
 
     After iteration, :attr:`error` holds the damage (or None) and :attr:`valid_bytes` the
@@ -486,9 +484,6 @@ class RecordReader:
         self.limits = limits
         self.error: RecordError | None = None
         self.valid_bytes = 0
-
-    def __enter__(self) -> RecordReader:
-        return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:

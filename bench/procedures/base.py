@@ -8,7 +8,8 @@ methods do what every procedure does the same way and call the hooks a subclass 
   plays (:class:`Drive`: the exciter displacement, the rig set-up, the settling time);
 - :meth:`Procedure.analyse` skips the settling, takes the RMS of ``rms_outputs``, then
   ``_measure`` computes the procedure's own result;
-- :meth:`Procedure.result_entry` writes one ``results.json`` entry around ``_result_fields``;
+- :meth:`Procedure.result_entry` writes one ``results.json`` entry around the result's
+  ``json_fields()``;
 - :meth:`Procedure.report_section` is the procedure's part of the run report.
 
 Settling: unless a procedure's ``settle_s`` is given, it is derived from the rig's own
@@ -311,7 +312,8 @@ class Procedure:
 
     @classmethod
     def _measure(cls, test: TestData, params: SuspensionParameters, settle_s: float, notes: list[str]) -> Any:
-        """The procedure's own result (None: RMS only); may append to ``notes``."""
+        """The procedure's own result (None: RMS only), with a ``json_fields()`` method giving its
+        ``results.json`` fields; may append to ``notes``."""
         return None
 
     # -- results.json ----------------------------------------------------------------------------
@@ -323,7 +325,7 @@ class Procedure:
         if a.rms:
             entry["rms"] = {k: json_number(a.rms.get(k)) for k in cls.rms_outputs}
         if a.result is not None:
-            entry.update(cls._result_fields(a.result))
+            entry.update(a.result.json_fields())
         entry["settle_s"] = json_number(a.settle_s)
         entry["gaps"] = [[json_number(g0), json_number(g1)] for g0, g1 in a.gaps]
         entry["faults"] = list(a.faults)
@@ -333,11 +335,6 @@ class Procedure:
     def _identity_fields(cls, meta: Mapping[str, Any]) -> dict[str, Any]:
         """What tells the entry apart from others of its procedure: ``frequency_hz`` where the meta has one."""
         return {"frequency_hz": json_number(meta["frequency_hz"])} if "frequency_hz" in meta else {}
-
-    @classmethod
-    def _result_fields(cls, result: Any) -> dict[str, Any]:
-        """The result of :meth:`_measure` as ``results.json`` fields."""
-        return {}
 
     # -- the report ------------------------------------------------------------------------------
     @classmethod

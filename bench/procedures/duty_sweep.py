@@ -46,6 +46,13 @@ class DutySweepResult:
     velocity_amplitude_mps: FloatArray
     mode: str = "ENERGY"
 
+    def json_fields(self) -> dict[str, Any]:
+        """This result as ``results.json`` fields."""
+        return {"duty_sweep": {"duty": [json_number(x) for x in self.duty],
+                               "measured_n_s_per_m": [json_number(x) for x in self.measured_n_s_per_m],
+                               "model_n_s_per_m": [json_number(x) for x in self.model_n_s_per_m],
+                               "error_pct": [json_number(x) for x in self.error_pct], "mode": self.mode}}
+
 
 def _duty_segments(test: TestData, settle_s: float) -> list[tuple[float, float, float]]:
     """(analyse_from_s, t_end_s, duty) of each constant-duty stretch."""
@@ -186,14 +193,6 @@ class DutySweep(Procedure):
     def _measure(cls, test: TestData, params: SuspensionParameters, settle_s: float,
                  notes: list[str]) -> DutySweepResult:
         return duty_sweep(test, None, settle_s)
-
-    @classmethod
-    def _result_fields(cls, result: DutySweepResult) -> dict[str, Any]:
-        ds = result
-        return {"duty_sweep": {"duty": [json_number(x) for x in ds.duty],
-                               "measured_n_s_per_m": [json_number(x) for x in ds.measured_n_s_per_m],
-                               "model_n_s_per_m": [json_number(x) for x in ds.model_n_s_per_m],
-                               "error_pct": [json_number(x) for x in ds.error_pct], "mode": ds.mode}}
 
     @classmethod
     def report_section(cls, section: SectionInput) -> list[Block]:

@@ -20,10 +20,6 @@ from protocols.errors import RecordError
 from protocols.rig_wire import RigSetup, SprungMass
 from runtime.config import bounded
 
-#: Whole cycles a loop is drawn and integrated over, at most (assumed: the last 3 are settled).
-LOOP_CYCLES = 3
-
-
 @dataclasses.dataclass(frozen=True)
 class ForceLoop:
     """Absorber force against suspension travel over the last full cycles.
@@ -51,6 +47,17 @@ class ForceLoop:
     force_amplitude_n: float
     energy_per_cycle_j: float
     equivalent_damping_n_s_per_m: float
+
+    def json_fields(self) -> dict[str, Any]:
+        """This result as ``results.json`` fields."""
+        return {"force_loop": {"energy_per_cycle_j": json_number(self.energy_per_cycle_j),
+                               "equivalent_damping_n_s_per_m": json_number(self.equivalent_damping_n_s_per_m),
+                               "travel_amplitude_m": json_number(self.travel_amplitude_m),
+                               "force_amplitude_n": json_number(self.force_amplitude_n), "cycles": self.cycles}}
+
+
+#: Whole cycles a loop is drawn and integrated over, at most (assumed: the last 3 are settled).
+LOOP_CYCLES = 3
 
 
 def force_loop(test: TestData, settle_s: float | None = None, max_cycles: int = LOOP_CYCLES) -> ForceLoop:
@@ -122,14 +129,6 @@ class ForceDisplacement(Procedure):
     @classmethod
     def _measure(cls, test: TestData, params: SuspensionParameters, settle_s: float, notes: list[str]) -> ForceLoop:
         return force_loop(test, settle_s)
-
-    @classmethod
-    def _result_fields(cls, result: ForceLoop) -> dict[str, Any]:
-        lp = result
-        return {"force_loop": {"energy_per_cycle_j": json_number(lp.energy_per_cycle_j),
-                               "equivalent_damping_n_s_per_m": json_number(lp.equivalent_damping_n_s_per_m),
-                               "travel_amplitude_m": json_number(lp.travel_amplitude_m),
-                               "force_amplitude_n": json_number(lp.force_amplitude_n), "cycles": lp.cycles}}
 
     @classmethod
     def report_section(cls, section: SectionInput) -> list[Block]:

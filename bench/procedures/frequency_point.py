@@ -36,6 +36,7 @@ class FrequencyPointResult:
     Attributes
     ----------
     frequency_hz : float
+        The sine's frequency [Hz].
     exciter_velocity_amplitude_mps : float
         Measured V (fundamental of the exciter displacement times 2 pi f).
     amplitude : dict
@@ -62,6 +63,15 @@ class FrequencyPointResult:
     transmissibility_error_pct: float
     stroke_probability: float
     cycles: float
+
+    def json_fields(self) -> dict[str, Any]:
+        """This result as ``results.json`` fields."""
+        return {"frequency_point": {"amplitude": {k: json_number(v) for k, v in self.amplitude.items()},
+                                    "theory": {k: json_number(v) for k, v in self.theory.items()},
+                                    "error_pct": {k: json_number(v) for k, v in self.error_pct.items()},
+                                    "transmissibility": json_number(self.transmissibility),
+                                    "transmissibility_theory": json_number(self.transmissibility_theory),
+                                    "stroke_probability": json_number(self.stroke_probability)}}
 
 
 def frequency_point(test: TestData, params: SuspensionParameters | None = None, settle_s: float | None = None
@@ -187,16 +197,6 @@ class FrequencyPoint(Procedure):
     def _measure(cls, test: TestData, params: SuspensionParameters, settle_s: float,
                  notes: list[str]) -> FrequencyPointResult:
         return frequency_point(test, params, settle_s)
-
-    @classmethod
-    def _result_fields(cls, result: FrequencyPointResult) -> dict[str, Any]:
-        fp = result
-        return {"frequency_point": {"amplitude": {k: json_number(v) for k, v in fp.amplitude.items()},
-                                    "theory": {k: json_number(v) for k, v in fp.theory.items()},
-                                    "error_pct": {k: json_number(v) for k, v in fp.error_pct.items()},
-                                    "transmissibility": json_number(fp.transmissibility),
-                                    "transmissibility_theory": json_number(fp.transmissibility_theory),
-                                    "stroke_probability": json_number(fp.stroke_probability)}}
 
     @classmethod
     def report_section(cls, section: SectionInput) -> list[Block]:

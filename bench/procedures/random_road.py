@@ -103,6 +103,15 @@ class RoadResult:
     spectra: Spectra
     key_frequencies: KeyFrequencies
 
+    def json_fields(self) -> dict[str, Any]:
+        """This result as ``results.json`` fields (the key frequencies; the spectra stay out)."""
+        kf = self.key_frequencies
+        return {"key_frequencies_hz": {"test": [json_number(f) for f in kf.test_hz],
+                                       "theory": [json_number(f) for f in kf.theory_hz]},
+                "key_frequencies_error_pct": [json_number(e) for e in kf.error_pct],
+                "key_frequencies_psd_hz": [json_number(f) for f in kf.psd_paired_hz],
+                "psd_resolution_hz": json_number(kf.resolution_hz)}
+
 
 def _log_smooth(freq_hz: FloatArray, values: FloatArray, band_hz: tuple[float, float]
                 ) -> tuple[FloatArray, FloatArray]:
@@ -205,15 +214,6 @@ class RoadProcedure(Procedure):
             notes.append(f"{test.name}: record after settling shorter than two {WELCH_SEGMENT_S:g} s segments; "
                          f"PSD resolution {result.spectra.resolution_hz:.3g} Hz, one segment (no averaging)")
         return result
-
-    @classmethod
-    def _result_fields(cls, result: RoadResult) -> dict[str, Any]:
-        kf = result.key_frequencies
-        return {"key_frequencies_hz": {"test": [json_number(f) for f in kf.test_hz],
-                                       "theory": [json_number(f) for f in kf.theory_hz]},
-                "key_frequencies_error_pct": [json_number(e) for e in kf.error_pct],
-                "key_frequencies_psd_hz": [json_number(f) for f in kf.psd_paired_hz],
-                "psd_resolution_hz": json_number(kf.resolution_hz)}
 
     @classmethod
     def report_section(cls, section: SectionInput) -> list[Block]:

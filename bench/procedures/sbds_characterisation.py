@@ -74,6 +74,15 @@ class BufferIdentification:
     residual_rms_n: float
     cycles: float
 
+    def json_fields(self) -> dict[str, Any]:
+        """This result as ``results.json`` fields."""
+        return {"identified": {"k_n_per_m": json_number(self.k_n_per_m), "c_ns_per_m": json_number(self.c_ns_per_m)},
+                "identified_suspension": {"hb": json_number(self.hb),
+                                          "k_n_per_m": json_number(self.k_suspension_n_per_m),
+                                          "c_ns_per_m": json_number(self.c_suspension_ns_per_m),
+                                          "k_error_pct": json_number(self.k_error_pct),
+                                          "c_error_pct": json_number(self.c_error_pct)}}
+
 
 def identify_buffer(test: TestData, buffer: BufferSpecimen | None = None,
                     params: SuspensionParameters | None = None, settle_s: float | None = None
@@ -153,15 +162,6 @@ class SbdsCharacterisation(Procedure):
     def _measure(cls, test: TestData, params: SuspensionParameters, settle_s: float,
                  notes: list[str]) -> BufferIdentification:
         return identify_buffer(test, None, params, settle_s)
-
-    @classmethod
-    def _result_fields(cls, result: BufferIdentification) -> dict[str, Any]:
-        ib = result
-        return {"identified": {"k_n_per_m": json_number(ib.k_n_per_m), "c_ns_per_m": json_number(ib.c_ns_per_m)},
-                "identified_suspension": {"hb": json_number(ib.hb), "k_n_per_m": json_number(ib.k_suspension_n_per_m),
-                                          "c_ns_per_m": json_number(ib.c_suspension_ns_per_m),
-                                          "k_error_pct": json_number(ib.k_error_pct),
-                                          "c_error_pct": json_number(ib.c_error_pct)}}
 
     @classmethod
     def report_section(cls, section: SectionInput) -> list[Block]:
