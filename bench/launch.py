@@ -184,8 +184,10 @@ class Hil:
         args = list(args)
         if self.realtime_setup and _realtime(args) and "--realtime-setup" not in args:
             args.append("--realtime-setup")
-        proc = subprocess.Popen([sys.executable, "-m", module, *self.bus_args, *args], stdin=subprocess.DEVNULL,
-                                stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=self.workdir)
+        # A pipe on stdin that nobody writes: if this process dies, the child sees its end of
+        # file and stops (--exit-with-parent) instead of running on as an orphan.
+        proc = subprocess.Popen([sys.executable, "-m", module, *self.bus_args, *args, "--exit-with-parent"],
+                                stdin=subprocess.PIPE, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=self.workdir)
         child = Child(name, proc, log_path, fh)
         self.children[name] = child
         return child
@@ -294,6 +296,8 @@ class Hil:
             except subprocess.TimeoutExpired:
                 child.proc.kill()
                 child.proc.wait(timeout=timeout_s)
+        if child.proc.stdin is not None:
+            child.proc.stdin.close()
         child._fh.close()
         return int(child.proc.returncode)
 

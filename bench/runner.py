@@ -43,6 +43,10 @@ DRIVE_TIMEOUT_PER_S = 20.0
 DRIVE_TIMEOUT_MARGIN_S = 60.0
 
 
+class TestInterrupted(SbdsError):
+    """A test was stopped before its end because the campaign was cancelled."""
+
+
 @dataclasses.dataclass
 class RunSummary:
     """What a campaign run did."""
@@ -84,6 +88,8 @@ class CampaignRunner:
         self.tests_dir = self.run_dir / "tests"
         self.model = load_actuator_model()
         self._controller_key: tuple[Any, ...] | None = None
+        #: Asked during each drive; True stops the test (a cancelled distributed campaign).
+        self.interrupt: Callable[[], bool] | None = None
 
     # -- files ---------------------------------------------------------------------------------
     def recording_path(self, name: str) -> Path:
@@ -138,9 +144,10 @@ class CampaignRunner:
             with (self.run_dir / "hil" / "restarts.jsonl").open("a", encoding="utf-8") as fh:
                 fh.write(json.dumps({"from_mono": t0, "to_mono": time.monotonic(), "args": args}) + "\n")
 
-    def start_hil(self) -> Hil:
-        """Firmware in rig mode (lockstep unless the campaign says otherwise), no controller yet."""
-        first = self.campaign.tests[0]
+    def start_hil(self, first: TestSpec | None = None) -> Hil:
+        """Firmware in rig mode with the clock and loop rate of ``first`` (default: the
+        campaign's first test), no controller yet."""
+        first = first or self.campaign.tests[0]
         fw_args = ["--clock", first.clock, "--rate-hz", f"{first.loop_rate_hz:g}", "--rig-port", "0",
                    "--daq-port", "0", "--params", str(self.run_dir / "parameters.toml"), "--seed",
                    str(self.campaign.header.defaults.seed)]
@@ -177,6 +184,8 @@ class CampaignRunner:
             def progress(state: Any, waited: float) -> None:
                 daq.poll()
                 hil.check_children()
+                if self.interrupt is not None and self.interrupt():
+                    raise TestInterrupted(f"{label}: stopped, the campaign was cancelled")
                 if waited - last[0] >= 5.0:
                     last[0] = waited
                     self.say(f"  {label}: {state.name.lower()} after {waited:.0f} s")
@@ -216,13 +225,25 @@ class CampaignRunner:
         return names
 
     # -- the campaign --------------------------------------------------------------------------
-    def run(self, *, resume: bool = True, only: Sequence[str] | None = None) -> RunSummary:
-        """Run every test not yet done (all of them with ``resume=False``)."""
-        start = time.monotonic()
-        self.write_run_files()
+    def pending(self, *, resume: bool = True, only: Sequence[str] | None = None) -> tuple[list[TestSpec], list[str]]:
+        """The tests still to run and the names of those skipped as done (``resume``)."""
         todo = [t for t in self.campaign.tests if only is None or t.name in only]
         skipped = [t.name for t in todo if resume and self.is_done(t.name)]
-        todo = [t for t in todo if t.name not in skipped]
+        return [t for t in todo if t.name not in skipped], skipped
+
+    def mark_done(self, name: str, recordings: Sequence[str], wall_s: float) -> None:
+        """Write the test's done marker (atomically: a marker names complete recordings only)."""
+        marker = {"test": name, "recordings": list(recordings), "wall_s": wall_s}
+        tmp = self.done_path(name).with_suffix(".tmp")
+        tmp.write_text(json.dumps(marker))
+        os.replace(tmp, self.done_path(name))
+
+    def run(self, *, resume: bool = True, only: Sequence[str] | None = None) -> RunSummary:
+        """Run every test not yet done (all of them with ``resume=False``), one after the
+        other on one HIL."""
+        start = time.monotonic()
+        self.write_run_files()
+        todo, skipped = self.pending(resume=resume, only=only)
         for name in skipped:
             self.say(f"skip {name} (done)")
         ran, failed = [], {}
@@ -245,10 +266,7 @@ class CampaignRunner:
                             except SbdsError:
                                 pass
                             continue
-                        marker = {"test": spec.name, "recordings": names, "wall_s": time.monotonic() - t0}
-                        tmp = self.done_path(spec.name).with_suffix(".tmp")
-                        tmp.write_text(json.dumps(marker))
-                        os.replace(tmp, self.done_path(spec.name))
+                        self.mark_done(spec.name, names, time.monotonic() - t0)
                         ran.append(spec.name)
                         self.say(f"  done in {time.monotonic() - t0:.1f} s")
             finally:
@@ -257,6 +275,42 @@ class CampaignRunner:
                     fh.write(json.dumps({"from_mono": time.monotonic(), "to_mono": float("inf"),
                                          "args": ["teardown"]}) + "\n")
                 hil.stop()
+        return RunSummary(self.run_dir, ran, skipped, failed, time.monotonic() - start)
+
+    def run_distributed(self, cluster: Any, *, resume: bool = True, only: Sequence[str] | None = None,
+                        bus: BusChoice | None = None) -> RunSummary:
+        """Run every test not yet done on a Dask cluster (:mod:`bench.executor`): each
+        outcome's files are written here, read back, and only then marked done."""
+        from bench.executor import run_on_cluster
+
+        start = time.monotonic()
+        self.write_run_files()
+        todo, skipped = self.pending(resume=resume, only=only)
+        for name in skipped:
+            self.say(f"skip {name} (done)")
+        ran: list[str] = []
+        faults_path = self.run_dir / "hil" / "worker_faults.txt"
+        faults_path.parent.mkdir(parents=True, exist_ok=True)
+
+        def accept(outcome: Any) -> str | None:
+            for name, data in outcome.files.items():
+                tmp = self.tests_dir / f"{name}.arriving"
+                tmp.write_bytes(data)
+                os.replace(tmp, self.tests_dir / name)
+            for name in outcome.recordings:
+                rec = read_test_recording(self.tests_dir / name)
+                if rec.error is not None or rec.report is None:
+                    return f"{name} did not read back: {rec.error or 'incomplete'}"
+            if outcome.faults:
+                with faults_path.open("a", encoding="utf-8") as fh:
+                    fh.writelines(f"{outcome.test} on {outcome.worker}: {f}\n" for f in outcome.faults)
+            self.mark_done(outcome.test, outcome.recordings, outcome.wall_s)
+            ran.append(outcome.test)
+            return None
+
+        choice = bus or self.bus
+        failed = run_on_cluster(cluster, self.campaign, self.params, todo, interface=choice.interface,
+                                channel=choice.channel, accept=accept, say=self.say) if todo else {}
         return RunSummary(self.run_dir, ran, skipped, failed, time.monotonic() - start)
 
 
@@ -328,4 +382,7 @@ def hil_faults(run_dir: Path) -> list[str]:
             if any(r["from_mono"] <= mono <= r["to_mono"] + 1.0 for r in planned):
                 continue
             out.append(f"{log.stem}: watchdog tripped to PASSIVE at plant time {ev.get('plant_time_s')} s")
+    worker_faults = hil_dir / "worker_faults.txt"  # the same, reported by Dask workers (bench.executor)
+    if worker_faults.is_file():
+        out += [line for line in worker_faults.read_text(errors="replace").splitlines() if line]
     return out

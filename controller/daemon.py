@@ -36,7 +36,8 @@ from protocols.can_codec import Codec
 from protocols.e2e import E2EConfig, E2EState
 from protocols.errors import ConfigError
 from runtime.bus import add_bus_arguments, open_bus
-from runtime.cli import ArgumentParser, StopFlag, add_debug_argument, run_main, stop_on_signals
+from runtime.cli import (ArgumentParser, StopFlag, add_debug_argument, add_parent_watch_argument, run_main,
+                         stop_on_signals, watch_parent)
 from runtime.logfmt import get_logger, install_logging
 from runtime.realtime import realtime_setup
 
@@ -433,6 +434,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: wall-clock silence before stepping on its own clock [s]")
     p.add_argument("--no-data-timeout-s", type=float, default=E2EConfig().no_data_timeout_s,
                    help="E2E: silence after which a receive stream counts NO_NEW_DATA [s]")
+    add_parent_watch_argument(p)
     add_debug_argument(p)
     return p
 
@@ -469,6 +471,8 @@ def _body(args: argparse.Namespace) -> int:
     config = load_config(args.config, flags=_flags(args))
     core = ControlCore.from_config(config)
     with stop_on_signals() as stop:
+        if args.exit_with_parent:
+            watch_parent(stop)
         if args.realtime_setup:
             for line in realtime_setup().lines():
                 log.info("realtime_setup", detail=line)

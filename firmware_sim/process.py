@@ -47,7 +47,8 @@ from protocols.e2e import E2EConfig, E2EState
 from protocols.errors import ConfigError
 from protocols.value_tables import Mode
 from runtime.bus import add_bus_arguments, open_bus
-from runtime.cli import ArgumentParser, StopFlag, add_debug_argument, run_main, stop_on_signals
+from runtime.cli import (ArgumentParser, StopFlag, add_debug_argument, add_parent_watch_argument, run_main,
+                         stop_on_signals, watch_parent)
 from runtime.logfmt import get_logger, install_logging
 from runtime.realtime import FIRMWARE_FIFO_PRIORITY, realtime_setup
 
@@ -316,6 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     rig.add_argument("--buffer-noise", action="store_true", help="sensor noise on the buffer bench's channels")
     p.add_argument("--load-box", type=float, metavar="DUTY",
                    help="no controller: ENERGY at this fixed duty in [0, 1] (load-resistance box)")
+    add_parent_watch_argument(p)
     add_debug_argument(p)
     return p
 
@@ -356,6 +358,8 @@ def _body(args: argparse.Namespace) -> int:
     if args.load_box is not None:
         apply_load_box(sim, args.load_box)
     with stop_on_signals() as stop:
+        if args.exit_with_parent:
+            watch_parent(stop)
         if args.realtime_setup and args.clock == "realtime":
             # No mlockall: the per-step log may grow for the whole run.
             for line in realtime_setup(fifo_priority=FIRMWARE_FIFO_PRIORITY, lock_memory=False).lines():

@@ -7,6 +7,7 @@ import argparse
 import contextlib
 import signal
 import sys
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -84,3 +85,32 @@ def stop_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)) ->
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def add_parent_watch_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--exit-with-parent``: stop when standard input closes (see :func:`watch_parent`)."""
+    parser.add_argument("--exit-with-parent", action="store_true",
+                        help="stop (as on SIGTERM) when standard input closes: the parent that "
+                             "started this process with a pipe on stdin has gone")
+
+
+def watch_parent(stop: StopFlag) -> threading.Thread:
+    """Set ``stop`` once standard input reaches end of file.
+
+    A launcher that starts a daemon with a pipe on its stdin and never writes to it holds
+    the write end; when the launcher dies (SIGKILL included: a Dask worker killed mid-test)
+    the kernel closes it and the daemon stops as on SIGTERM, commanding PASSIVE on its way
+    out, instead of being left behind as an orphan.
+    """
+
+    def wait_for_eof() -> None:
+        try:
+            while sys.stdin.buffer.read(4096):
+                pass
+        except (OSError, ValueError):
+            pass
+        stop()
+
+    thread = threading.Thread(target=wait_for_eof, name="parent-watch", daemon=True)
+    thread.start()
+    return thread
