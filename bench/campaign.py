@@ -27,6 +27,19 @@ A parameter listed in the procedure's ``sweep_keys`` may be a list (``frequency_
 one test per value; left out, it takes the procedure's sweep defaults (the paper's points).
 Each run gets a unique name, ``<label>_<configuration>`` (``random_road_E40_sbds``).
 
+A ``[test.matrix]`` table expands its test into every combination of its keys' values::
+
+    [test.matrix]
+    roads = [{road = "D", speed_kmh = 60.0}, {road = "E", speed_kmh = 40.0}]  # tables: set together
+    kh = {factors = [0.5, 0.75, 1.25, 1.5]}   # a suspension parameter: factors of the run's value
+    Mh = [0.03, 0.05]                          # ... or its values [SI]
+    seed = [1, 2, 3]                           # a procedure parameter: its values
+    control_law = ["fixed", "skyhook"]         # and control_law, damping_n_s_per_m
+
+A key whose values are tables sets every key of each table together (its own name is only
+a label). Test names get a suffix per matrix key that the procedure's label does not show
+(``random_road_E40_kh0.5x_sbds``, ``..._seed2_...``, ``..._skyhook_...``).
+
 Everything is validated before anything is written: unknown keys, wrong types, unknown
 road classes or procedures, negative durations, missing replay files, duplicate test names
 and drives the rig cannot play all end in one ConfigError naming the file, the line and
@@ -39,6 +52,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import itertools
 import re
 import string
 from collections.abc import Mapping, Sequence
@@ -49,13 +63,15 @@ from bench.procedures import PROCEDURE_NAMES, procedure_class, procedure_classes
 from bench.procedures.base import DAQ_RATE_HZ, Drive, Procedure
 from controller.config import CLOCKS
 from controller.laws import LAW_NAMES
-from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
+from firmware_sim.physics.parameters import PUBLIC_KEYS, SuspensionParameters, load_parameters
 from protocols.errors import ConfigError
 from runtime.cli import ArgumentParser, add_debug_argument, run_main
 from runtime.config import TomlLines, bounded, from_mapping, load_toml
 
 #: Keys of a ``[[test]]`` table that are not procedure parameters.
-TEST_KEYS: tuple[str, ...] = ("protocol", "name", "configurations", "control_law", "damping_n_s_per_m")
+TEST_KEYS: tuple[str, ...] = ("protocol", "name", "configurations", "control_law", "damping_n_s_per_m", "matrix")
+#: Keys of a ``[test.matrix]`` besides procedure and suspension parameters.
+MATRIX_RUN_KEYS: tuple[str, ...] = ("control_law", "damping_n_s_per_m")
 
 #: Fields the ``out`` template may use.
 OUT_FIELDS: tuple[str, ...] = ("name", "timestamp")
@@ -149,6 +165,21 @@ class TestSpec:
     damping_n_s_per_m: float | None = None
     index: int = 0
     line: int | None = None
+    parameters: tuple[tuple[str, str, float], ...] = ()
+
+    def suspension(self, params: SuspensionParameters) -> SuspensionParameters:
+        """``params`` with this test's suspension parameters from its matrix applied:
+        ``(name, "factor", f)`` scales the value, ``(name, "value", v)`` sets it.
+
+        Raises
+        ------
+        ConfigError
+            A resulting value out of the parameter's range.
+        """
+        if not self.parameters:
+            return params
+        changes = {name: getattr(params, name) * x if kind == "factor" else x for name, kind, x in self.parameters}
+        return params.replace(**changes)
 
     @property
     def procedure_name(self) -> str:
@@ -156,22 +187,31 @@ class TestSpec:
         return type(self.procedure).name
 
     def drive(self, params: SuspensionParameters) -> Drive:
-        """What the rig plays for this run (see :meth:`Procedure.drive`)."""
-        return self.procedure.drive(params, configuration=self.configuration, rate_hz=self.rate_hz)
+        """What the rig plays for this run (see :meth:`Procedure.drive`), for the run's
+        ``params`` with this test's own (:meth:`suspension`) applied."""
+        return self.procedure.drive(self.suspension(params), configuration=self.configuration,
+                                    rate_hz=self.rate_hz)
 
-    def meta(self, drive: Drive | None = None) -> dict[str, Any]:
+    def meta(self, drive: Drive | None = None, params: SuspensionParameters | None = None) -> dict[str, Any]:
         """What the runner records as ``TestData.meta``: procedure parameters plus the run's settings.
 
         Parameters
         ----------
         drive : Drive, optional
             The drive played; adds ``settle_s`` and ``duration_s``.
+        params : SuspensionParameters, optional
+            The run's parameters: the matrix's suspension parameters are recorded with the
+            values they took (``parameters: {name: {"factor"|"value": x, "value": v}}``).
         """
         out = self.procedure.meta()
         out.update(configuration=self.configuration, control_law=self.control_law, clock=self.clock,
                    rate_hz=self.rate_hz, loop_rate_hz=self.loop_rate_hz)
         if self.damping_n_s_per_m is not None:
             out["damping_n_s_per_m"] = self.damping_n_s_per_m
+        if self.parameters:
+            own = self.suspension(params) if params is not None else None
+            out["parameters"] = {name: {kind: x, **({"value": getattr(own, name)} if own is not None else {})}
+                                 for name, kind, x in self.parameters}
         if drive is not None:
             out.update(settle_s=drive.settle_s, duration_s=drive.duration_s)
         return out
@@ -295,6 +335,77 @@ def _expand(table: Mapping[str, Any], cls: type[Procedure]) -> list[dict[str, An
     return sets
 
 
+@dataclasses.dataclass(frozen=True)
+class MatrixPoint:
+    """One combination of a ``[test.matrix]``: what it sets, and the name suffix it adds."""
+
+    values: Mapping[str, Any]
+    parameters: tuple[tuple[str, str, float], ...] = ()
+    suffix: str = ""
+
+
+def _number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _matrix_points(raw: Any, cls: type[Procedure], err: Any) -> list[MatrixPoint]:
+    """Every combination of a ``[test.matrix]`` table (module docstring), in file order.
+
+    Raises
+    ------
+    ConfigError
+        (through ``err``) Not a table, an empty value list, an unknown key, a value of the
+        wrong kind.
+    """
+    if raw is None:
+        return [MatrixPoint({})]
+    if not isinstance(raw, Mapping) or not raw:
+        raise err("matrix", "expected a table of keys, each with a list of values")
+    fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    allowed = (f"{cls.name}'s parameters ({', '.join(sorted(fields))}), {', '.join(MATRIX_RUN_KEYS)}, "
+               f"suspension parameters ({', '.join(PUBLIC_KEYS)}), or a label whose values are tables")
+    axes: list[list[MatrixPoint]] = []
+    for key, value in raw.items():
+        where = f"matrix.{key}"
+        factors = isinstance(value, Mapping)
+        if factors:
+            if key not in PUBLIC_KEYS or set(value) != {"factors"}:
+                raise err(where, "a table here must be {factors = [...]} of a suspension parameter "
+                          f"({', '.join(PUBLIC_KEYS)})")
+            value = value["factors"]
+        if not isinstance(value, list) or not value:
+            raise err(where, "an empty or missing value list; allowed: a list of at least one value")
+        points: list[MatrixPoint] = []
+        if all(isinstance(v, Mapping) for v in value):  # a label: each table sets its keys together
+            for table in value:
+                bad = [k for k in table if k not in fields and k not in MATRIX_RUN_KEYS]
+                if bad or not table:
+                    raise err(where, f"{bad[0] if bad else 'an empty table'} is not allowed in its tables; allowed: "
+                              f"{cls.name}'s parameters ({', '.join(sorted(fields))}), {', '.join(MATRIX_RUN_KEYS)}")
+                points.append(MatrixPoint(dict(table)))
+        elif key in PUBLIC_KEYS and key not in fields:
+            if not all(_number(v) and v > 0 for v in value):
+                raise err(where, f"{'factors' if factors else 'values'} must be numbers > 0")
+            kind = "factor" if factors else "value"
+            points = [MatrixPoint({}, ((key, kind, float(v)),), f"_{key}{v:g}" + ("x" if factors else ""))
+                      for v in value]
+        elif key in fields or key in MATRIX_RUN_KEYS:
+            shown = key in cls.label_keys
+            points = [MatrixPoint({key: v}, (), "" if shown else (f"_{v}" if key == "control_law" else f"_{key}{v}"))
+                      for v in value]
+        else:
+            raise err(where, f"unknown key; allowed: {allowed}")
+        axes.append(points)
+    out = []
+    for combo in itertools.product(*axes):
+        values: dict[str, Any] = {}
+        for point in combo:
+            values.update(point.values)
+        out.append(MatrixPoint(values, tuple(x for point in combo for x in point.parameters),
+                               "".join(point.suffix for point in combo)))
+    return out
+
+
 def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, lines: TomlLines,
            base: Path) -> tuple[TestSpec, ...]:
     raw_tests = data.get("test")
@@ -322,33 +433,36 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
         stem_name = table.get("name")
         if stem_name is not None and (not isinstance(stem_name, str) or not _SAFE_NAME.match(stem_name)):
             raise err("name", f"{stem_name!r} is not allowed; allowed: a string of letters, digits, '_', '-', '.'")
-        law = table.get("control_law", d.control_law)
-        if law not in LAW_NAMES:
-            raise err("control_law", f"{law!r} is not allowed; allowed: {', '.join(LAW_NAMES)}")
-        damping = table.get("damping_n_s_per_m", d.damping_n_s_per_m)
-        if damping is not None and (isinstance(damping, bool) or not isinstance(damping, (int, float))
-                                    or not 0.0 <= damping <= 1e6):
-            raise err("damping_n_s_per_m", f"{damping!r} is not allowed; allowed: a number in [0, 1e6] N*s/m")
         fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-        for values in _expand(table, cls):
-            if "seed" in fields and "seed" not in values:
-                values["seed"] = d.seed
-            try:
-                proc = from_mapping(cls, values, file=file, text=text, prefix=prefix).resolve_paths(base)
-                proc.check(d.rate_hz)
-            except ConfigError as exc:
-                raise _relocate(exc, file, lines, "test", i, prefix) from None
-            label = proc.label()
-            stem = stem_name + label[len(cls.name):] if stem_name else label
-            for conf in configurations:
-                name = f"{stem}_{conf}"
-                if name in seen:
-                    raise ConfigError(f"duplicate test name {name!r} (also from test[{seen[name]}]); give the "
-                                      "tables different parameters or names", file=file, key=f"{prefix}.name",
-                                      line=lines.in_table("test", "name", i))
-                seen[name] = i
-                out.append(TestSpec(name, proc, conf, law, d.clock, d.rate_hz, d.loop_rate_hz,
-                                    None if damping is None else float(damping), i, lines.header("test", i)))
+        for point in _matrix_points(table.get("matrix"), cls, err):
+            run = {**table, **point.values}
+            law = run.get("control_law", d.control_law)
+            if law not in LAW_NAMES:
+                raise err("control_law", f"{law!r} is not allowed; allowed: {', '.join(LAW_NAMES)}")
+            damping = run.get("damping_n_s_per_m", d.damping_n_s_per_m)
+            if damping is not None and (isinstance(damping, bool) or not isinstance(damping, (int, float))
+                                        or not 0.0 <= damping <= 1e6):
+                raise err("damping_n_s_per_m", f"{damping!r} is not allowed; allowed: a number in [0, 1e6] N*s/m")
+            for values in _expand(run, cls):
+                if "seed" in fields and "seed" not in values:
+                    values["seed"] = d.seed
+                try:
+                    proc = from_mapping(cls, values, file=file, text=text, prefix=prefix).resolve_paths(base)
+                    proc.check(d.rate_hz)
+                except ConfigError as exc:
+                    raise _relocate(exc, file, lines, "test", i, prefix) from None
+                label = proc.label()
+                stem = (stem_name + label[len(cls.name):] if stem_name else label) + point.suffix
+                for conf in configurations:
+                    name = f"{stem}_{conf}"
+                    if name in seen:
+                        raise ConfigError(f"duplicate test name {name!r} (also from test[{seen[name]}]); give the "
+                                          "tables different parameters or names", file=file, key=f"{prefix}.name",
+                                          line=lines.in_table("test", "name", i))
+                    seen[name] = i
+                    out.append(TestSpec(name, proc, conf, law, d.clock, d.rate_hz, d.loop_rate_hz,
+                                        None if damping is None else float(damping), i, lines.header("test", i),
+                                        point.parameters))
     return tuple(out)
 
 

@@ -34,8 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.campaign import Campaign, TestSpec
-from bench.drivers import DaqDriver, RigDriver
-from bench.launch import BusChoice, Hil
+from bench.launch import BusChoice
 from protocols.errors import ConfigError, SbdsError
 
 #: How long the client waits for an existing scheduler to answer [s] (the issue: one line
@@ -108,34 +107,27 @@ class TestOutcome:
 
 
 class _Session:
-    """A worker's HIL with its rig and DAQ clients, and the runner that drives them."""
+    """A worker's HIL (:class:`bench.runner.HilSession`) over a run directory of its own."""
 
     def __init__(self, job: TestJob, spec: TestSpec, root: Path, channel: str | None) -> None:
-        from bench.runner import CampaignRunner
+        from bench.runner import CampaignRunner, HilSession
 
-        self.key = _session_key(job, spec)
         self.run_dir = root / f"session-{uuid.uuid4().hex[:8]}"
         self.runner = CampaignRunner(job.campaign, self.run_dir, job.params,
                                      bus=BusChoice(job.interface, channel), progress=lambda line: None)
+        self.key = (job.interface, job.channel, self.runner.session_key(spec))
         self.runner.write_run_files()
-        self.hil: Hil | None = None
-        self.rig: RigDriver | None = None
-        self.daq: DaqDriver | None = None
         self.seen_faults: set[str] = set()
         try:
-            self.hil = self.runner.start_hil(spec)
-            ports = self.hil.firmware_ports()
-            self.rig = RigDriver(f"socket://{ports['rig']}").__enter__()
-            self.daq = DaqDriver(f"socket://{ports['daq']}").__enter__()
+            self.hil = HilSession(self.runner, spec)
         except BaseException:
-            self.close()
+            shutil.rmtree(self.run_dir, ignore_errors=True)
             raise
 
     def run(self, spec: TestSpec) -> tuple[list[str], dict[str, bytes], list[str]]:
         from bench.runner import hil_faults
 
-        assert self.hil is not None and self.rig is not None and self.daq is not None
-        names = self.runner.run_test(self.hil, self.rig, self.daq, spec)
+        names = self.hil.run(spec)
         files: dict[str, bytes] = {}
         for name in names:
             for path in (self.runner.tests_dir / name, (self.runner.tests_dir / name).with_suffix(".blf")):
@@ -147,22 +139,14 @@ class _Session:
         return names, files, faults
 
     def close(self) -> None:
-        for client in (self.daq, self.rig):
-            if client is not None:
-                try:
-                    client.__exit__(None, None, None)
-                except (SbdsError, OSError):
-                    pass
-        self.daq = self.rig = None
-        if self.hil is not None:
-            self.hil.stop()
-            self.hil = None
+        self.hil.close()
         shutil.rmtree(self.run_dir, ignore_errors=True)
 
 
 def _session_key(job: TestJob, spec: TestSpec) -> tuple[Any, ...]:
-    # What start_hil fixes for the HIL's lifetime (the law and damping change per test).
-    return (job.campaign.text, repr(job.params), job.interface, job.channel, spec.clock, spec.loop_rate_hz)
+    from bench.runner import CampaignRunner
+
+    return (job.interface, job.channel, CampaignRunner.session_key_of(job.params, spec))
 
 
 #: The worker process's HIL session (one test at a time per worker: threads_per_worker=1).

@@ -97,3 +97,32 @@ def _finish(fig: Any, ax: Any, path: Path, *, title: str, xlabel: str, ylabel: s
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def panels(path: Path, panels: Sequence[tuple[str, Mapping[str, tuple[np.ndarray, np.ndarray]], Mapping[str, float]]],
+           *, title: str, xlabel: str) -> Path:
+    """Side-by-side x-y panels sharing an x axis (a sensitivity sweep: one output each).
+
+    Parameters
+    ----------
+    panels : sequence
+        Per panel: its y label, its series (label -> (x, y), drawn with markers) and its
+        references (label -> y, drawn as dashed horizontal lines in the series' colours).
+    """
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8), squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, (ylabel, series, refs) in zip(axes[0], panels, strict=True):
+        for i, (label, (x, y)) in enumerate(series.items()):
+            ax.plot(x, y, "o-", label=label, color=colours[i % len(colours)], lw=1.3, ms=4)
+        for i, (label, y) in enumerate(refs.items()):
+            ax.axhline(y, ls="--", lw=1.0, color=colours[i % len(colours)], label=label)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -15,7 +15,9 @@ inverts it back to the duty), and the stretches are joined in order.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import math
 import os
 import sys
 import time
@@ -144,14 +146,40 @@ class CampaignRunner:
             with (self.run_dir / "hil" / "restarts.jsonl").open("a", encoding="utf-8") as fh:
                 fh.write(json.dumps({"from_mono": t0, "to_mono": time.monotonic(), "args": args}) + "\n")
 
+    def session_key(self, spec: TestSpec) -> tuple[Any, ...]:
+        """What one HIL fixes for its lifetime: the clock, the loop rate and the suspension
+        (the law and the damping change per test with a controller restart)."""
+        return self.session_key_of(self.params, spec)
+
+    @staticmethod
+    def session_key_of(params: SuspensionParameters, spec: TestSpec) -> tuple[Any, ...]:
+        """:meth:`session_key` for the run parameters ``params``."""
+        return (spec.clock, spec.loop_rate_hz, spec.suspension(params))
+
+    def parameters_file(self, spec: TestSpec) -> Path:
+        """The parameter file the firmware runs ``spec`` with (its matrix applied)."""
+        if not spec.parameters:
+            return self.run_dir / "parameters.toml"
+        own = spec.suspension(self.params)
+        path = self.run_dir / "hil" / f"parameters-{hashlib.sha256(repr(own).encode()).hexdigest()[:12]}.toml"
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_parameters(own, path, header=f"parameters of {spec.name} (campaign matrix)")
+        return path
+
     def start_hil(self, first: TestSpec | None = None) -> Hil:
-        """Firmware in rig mode with the clock and loop rate of ``first`` (default: the
-        campaign's first test), no controller yet."""
+        """Firmware in rig mode with the clock, loop rate and suspension of ``first``
+        (default: the campaign's first test), no controller yet."""
         first = first or self.campaign.tests[0]
         fw_args = ["--clock", first.clock, "--rate-hz", f"{first.loop_rate_hz:g}", "--rig-port", "0",
-                   "--daq-port", "0", "--params", str(self.run_dir / "parameters.toml"), "--seed",
+                   "--daq-port", "0", "--params", str(self.parameters_file(first)), "--seed",
                    str(self.campaign.header.defaults.seed)]
-        hil = Hil(self.run_dir / "hil", bus=self.bus, firmware_args=fw_args, controller=False)
+        hil_dir = self.run_dir / "hil"
+        if (hil_dir / "firmware.log").exists():  # an earlier HIL of this run: keep its log
+            n = len(list(hil_dir.glob("firmware-*.log"))) + 1
+            (hil_dir / "firmware.log").replace(hil_dir / f"firmware-{n}.log")
+        hil = Hil(hil_dir, bus=self.bus, firmware_args=fw_args, controller=False)
+        self._controller_key = None
         hil.start()
         return hil
 
@@ -168,7 +196,7 @@ class CampaignRunner:
             can_tmp.unlink()
         rig.set_up(drive.rig)
         rig.upload_drive(zr_m, drive.rate_hz)
-        meta = spec.meta(drive)
+        meta = spec.meta(drive, self.params)
         duration = len(zr_m) / drive.rate_hz
         with Recorder(tmp, test=spec.name, protocol=spec.procedure_name, configuration=drive.rig.as_dict(),
                       channels=channels, rate_hz=drive.rate_hz, meta=meta,
@@ -247,34 +275,35 @@ class CampaignRunner:
         for name in skipped:
             self.say(f"skip {name} (done)")
         ran, failed = [], {}
-        if todo:
-            hil = self.start_hil()
-            try:
-                ports = hil.firmware_ports()
-                with RigDriver(f"socket://{ports['rig']}") as rig, DaqDriver(f"socket://{ports['daq']}") as daq:
-                    self.say(f"rig {rig.identify()} on {ports['rig']}, DAQ on {ports['daq']}")
-                    for n, spec in enumerate(todo, 1):
-                        t0 = time.monotonic()
-                        self.say(f"[{n}/{len(todo)}] {spec.name}")
-                        try:
-                            names = self.run_test(hil, rig, daq, spec)
-                        except (StreamError, SbdsError) as exc:
-                            failed[spec.name] = str(exc).splitlines()[0]
-                            self.say(f"  FAILED {spec.name}: {failed[spec.name]}")
-                            try:
-                                rig.stop()
-                            except SbdsError:
-                                pass
-                            continue
-                        self.mark_done(spec.name, names, time.monotonic() - t0)
-                        ran.append(spec.name)
-                        self.say(f"  done in {time.monotonic() - t0:.1f} s")
-            finally:
-                # Planned too: the watchdog trips when the controller goes first at teardown.
-                with (self.run_dir / "hil" / "restarts.jsonl").open("a", encoding="utf-8") as fh:
-                    fh.write(json.dumps({"from_mono": time.monotonic(), "to_mono": float("inf"),
-                                         "args": ["teardown"]}) + "\n")
-                hil.stop()
+        # Tests that share a HIL's settings run one after the other (results do not depend
+        # on the order: each drive starts the plant, the actuator and the ECU afresh).
+        order = {}
+        for spec in todo:
+            order.setdefault(self.session_key(spec), len(order))
+        todo = sorted(todo, key=lambda s: order[self.session_key(s)])
+        session: HilSession | None = None
+        try:
+            for n, spec in enumerate(todo, 1):
+                if session is None or session.key != self.session_key(spec):
+                    if session is not None:
+                        session.close(planned_restart=True)
+                    session = HilSession(self, spec)
+                    self.say(f"rig {session.identity} on {session.ports['rig']}, DAQ on {session.ports['daq']}")
+                t0 = time.monotonic()
+                self.say(f"[{n}/{len(todo)}] {spec.name}")
+                try:
+                    names = session.run(spec)
+                except (StreamError, SbdsError) as exc:
+                    failed[spec.name] = str(exc).splitlines()[0]
+                    self.say(f"  FAILED {spec.name}: {failed[spec.name]}")
+                    session.stop_drive()
+                    continue
+                self.mark_done(spec.name, names, time.monotonic() - t0)
+                ran.append(spec.name)
+                self.say(f"  done in {time.monotonic() - t0:.1f} s")
+        finally:
+            if session is not None:
+                session.close()
         return RunSummary(self.run_dir, ran, skipped, failed, time.monotonic() - start)
 
     def run_distributed(self, cluster: Any, *, resume: bool = True, only: Sequence[str] | None = None,
@@ -314,6 +343,71 @@ class CampaignRunner:
         return RunSummary(self.run_dir, ran, skipped, failed, time.monotonic() - start)
 
 
+class HilSession:
+    """One HIL (firmware in rig mode, the controller) with its rig and DAQ clients, for the
+    tests that share its :meth:`CampaignRunner.session_key`.
+
+    Parameters
+    ----------
+    runner : CampaignRunner
+        Whose run directory, bus and test procedures it uses.
+    first : TestSpec
+        The first test it will run (its settings start the firmware).
+    """
+
+    def __init__(self, runner: CampaignRunner, first: TestSpec) -> None:
+        self.runner = runner
+        self.key = runner.session_key(first)
+        self.hil = runner.start_hil(first)
+        self.rig: RigDriver | None = None
+        self.daq: DaqDriver | None = None
+        try:
+            self.ports = self.hil.firmware_ports()
+            self.rig = RigDriver(f"socket://{self.ports['rig']}").__enter__()
+            self.daq = DaqDriver(f"socket://{self.ports['daq']}").__enter__()
+            self.identity = self.rig.identify()
+        except BaseException:
+            self.close()
+            raise
+
+    def run(self, spec: TestSpec) -> list[str]:
+        """Run one test (:meth:`CampaignRunner.run_test`); returns its recording names."""
+        assert self.rig is not None and self.daq is not None
+        return self.runner.run_test(self.hil, self.rig, self.daq, spec)
+
+    def stop_drive(self) -> None:
+        """After a failed test: stop whatever the rig still plays."""
+        try:
+            if self.rig is not None:
+                self.rig.stop()
+        except SbdsError:
+            pass
+
+    def close(self, *, planned_restart: bool = False) -> None:
+        """Stop the clients and the HIL (idempotent). The watchdog trips of the teardown are
+        planned (the controller goes first), logged so the report does not count them."""
+        for client in (self.daq, self.rig):
+            if client is not None:
+                try:
+                    client.__exit__(None, None, None)
+                except (SbdsError, OSError):
+                    pass
+        self.daq = self.rig = None
+        if self.hil is None:
+            return
+        t0 = time.monotonic()
+        restarts = self.runner.run_dir / "hil" / "restarts.jsonl"
+        restarts.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.hil.stop()
+        finally:
+            self.hil = None
+            with restarts.open("a", encoding="utf-8") as fh:
+                fh.write(json.dumps({"from_mono": t0, "to_mono": time.monotonic() if planned_restart else math.inf,
+                                     "args": ["hil restart" if planned_restart else "teardown"]},
+                                    allow_nan=True) + "\n")
+
+
 # -- reading a run back -----------------------------------------------------------------------------
 
 
@@ -346,7 +440,7 @@ def _test_data(spec: TestSpec, recordings: list[Path], params: SuspensionParamet
     channels = {ch: np.concatenate(v) for ch, v in arrays.items()}
     if "exciter_disp" not in channels and "buffer_disp" in channels:
         channels["exciter_disp"] = channels["buffer_disp"]
-    return TestData(spec.name, spec.procedure_name, spec.configuration, meta or spec.meta(spec.drive(params)),
+    return TestData(spec.name, spec.procedure_name, spec.configuration, meta or spec.meta(spec.drive(params), params),
                     float(rate or spec.rate_hz), channels, gaps, faults)
 
 

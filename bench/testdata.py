@@ -14,6 +14,7 @@ from typing import Any, ClassVar
 import numpy as np
 import numpy.typing as npt
 
+from firmware_sim.physics.parameters import SuspensionParameters
 from protocols.errors import RecordError
 from protocols.rig_wire import CONFIGURATIONS
 
@@ -114,6 +115,12 @@ class TestData(TestIdentity):
     def settle_s(self) -> float:
         """Time the analysis skips: ``meta['settle_s']`` (0 when absent) [s]."""
         return float(self.meta.get("settle_s", 0.0) or 0.0)
+
+    def suspension(self, params: SuspensionParameters) -> SuspensionParameters:
+        """The suspension this test ran: ``params`` with the values the recording says its
+        campaign matrix set (``meta['parameters'][name]['value']``; none: ``params``)."""
+        own = self.meta.get("parameters") or {}
+        return params.replace(**{name: float(v["value"]) for name, v in own.items()}) if own else params
 
 
 @dataclasses.dataclass

@@ -142,6 +142,76 @@ def test_run_directory_is_created_only_on_request(tmp_path):
         cp.create_run_dir(c, now=now)
 
 
+MATRIX = """
+[campaign]
+name = "m"
+
+[[test]]
+protocol = "random_road"
+duration_s = 4.0
+settle_s = 1.0
+configurations = ["sbds"]
+
+[test.matrix]
+roads = [{road = "D", speed_kmh = 60.0}, {road = "E", speed_kmh = 40.0}]
+kh = {factors = [0.5, 2.0]}
+seed = [1, 2]
+control_law = ["fixed", "skyhook"]
+"""
+
+
+def test_matrix_expands_every_combination_with_names_that_tell_them_apart(tmp_path, params):
+    c = cp.load_campaign(_write(tmp_path, MATRIX), params=params)
+    assert len(c.tests) == 2 * 2 * 2 * 2
+    assert c.tests[0].name == "random_road_D60_kh0.5x_seed1_fixed_sbds"
+    assert c.tests[-1].name == "random_road_E40_kh2x_seed2_skyhook_sbds"
+    t = next(t for t in c.tests if t.name == "random_road_E40_kh2x_seed1_skyhook_sbds")
+    assert (t.procedure.road, t.procedure.speed_kmh, t.procedure.seed, t.control_law) == ("E", 40.0, 1, "skyhook")
+    assert t.parameters == (("kh", "factor", 2.0),)
+    # The factor applies to the run's value, and the recording says what the test ran with.
+    assert t.suspension(params).kh == pytest.approx(2.0 * params.kh)
+    assert t.suspension(params).ch == params.ch
+    meta = t.meta(t.drive(params), params)
+    assert meta["parameters"] == {"kh": {"factor": 2.0, "value": pytest.approx(2.0 * params.kh)}}
+
+
+def test_matrix_of_values_sets_a_parameter(tmp_path, params):
+    text = MATRIX.replace('kh = {factors = [0.5, 2.0]}', 'Mh = [0.03]').replace("seed = [1, 2]\n", "")
+    c = cp.load_campaign(_write(tmp_path, text), params=params)
+    assert {t.suspension(params).Mh for t in c.tests} == {0.03}
+    assert c.tests[0].name == "random_road_D60_Mh0.03_fixed_sbds"
+
+
+def test_the_shipped_sensitivity_campaign_sweeps_the_four_sbds_parameters(params):
+    c = cp.load_campaign(Path(cp.__file__).with_name("campaigns") / "sensitivity.toml", params=params)
+    swept = {t.parameters[0][0] for t in c.tests if t.parameters}
+    assert swept == {"kh", "ch", "mh", "Mh"}
+    plain = [t.name for t in c.tests if not t.parameters]
+    assert sorted(plain) == sorted(f"random_road_{r}_{conf}" for r in ("D60", "E40", "F20")
+                                   for conf in ("sbds", "original"))
+
+
+BAD_MATRIX = {
+    "unknown parameter": ("kh = {factors = [0.5, 2.0]}", "kx = [1.0]", "test[0].matrix.kx", "unknown key; allowed:"),
+    "empty list": ("seed = [1, 2]", "seed = []", "test[0].matrix.seed", "an empty or missing value list"),
+    "factors of a procedure field": ("seed = [1, 2]", "seed = {factors = [1]}", "test[0].matrix.seed",
+                                     "must be {factors = [...]} of a suspension parameter"),
+    "negative factor": ("{factors = [0.5, 2.0]}", "{factors = [-0.5]}", "test[0].matrix.kh", "numbers > 0"),
+    "unknown key in a label's table": ('speed_kmh = 60.0}', 'sped = 60.0}', "test[0].matrix.roads",
+                                       "sped is not allowed"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_MATRIX))
+def test_bad_matrix_names_the_key_and_what_is_allowed(tmp_path, case):
+    old, new, key, words = BAD_MATRIX[case]
+    assert old in MATRIX
+    path = _write(tmp_path, MATRIX.replace(old, new, 1))
+    with pytest.raises(ConfigError) as info:
+        cp.load_campaign(path)
+    assert info.value.key == key and words in str(info.value) and "\n" not in str(info.value)
+
+
 # -- bad files: one ConfigError naming file, line and key; nothing written -------------------------
 
 

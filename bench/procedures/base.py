@@ -216,6 +216,8 @@ class Procedure:
         when the campaign leaves the parameter out.
     rms_outputs : tuple of str
         Outputs whose RMS the analysis reports (the procedures on the whole suspension).
+    label_keys : tuple of str
+        Parameters :meth:`label` shows (a campaign matrix over them needs no name suffix).
     """
 
     name: ClassVar[str] = ""
@@ -223,6 +225,7 @@ class Procedure:
     default_configurations: ClassVar[tuple[str, ...]] = CONFIGURATIONS
     sweep_keys: ClassVar[Mapping[str, tuple[Any, ...]]] = types.MappingProxyType({})
     rms_outputs: ClassVar[tuple[str, ...]] = ()
+    label_keys: ClassVar[tuple[str, ...]] = ()
 
     # -- parameters ------------------------------------------------------------------------------
     def label(self) -> str:
@@ -299,7 +302,7 @@ class Procedure:
         RecordError
             A channel the procedure needs is missing, or nothing is left after settling.
         """
-        p = params or load_parameters()
+        p = test.suspension(params or load_parameters())
         s = test.settle_s() if settle_s is None else float(settle_s)
         out = TestAnalysis(test.name, test.protocol, test.configuration, test.meta, s, gaps=list(test.gaps),
                            faults=list(test.faults))
@@ -322,6 +325,8 @@ class Procedure:
         """One entry of ``results.json`` (the schema of ``bench.results.results_json``)."""
         entry: dict[str, Any] = {"name": a.name, "protocol": a.protocol, "configuration": a.configuration}
         entry.update(cls._identity_fields(a.meta))
+        if a.meta.get("parameters"):  # set by a campaign matrix: the values this test ran with
+            entry["parameters"] = {k: json_number(v.get("value")) for k, v in a.meta["parameters"].items()}
         if a.rms:
             entry["rms"] = {k: json_number(a.rms.get(k)) for k in cls.rms_outputs}
         if a.result is not None:

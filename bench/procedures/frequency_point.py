@@ -168,6 +168,8 @@ class FrequencyPoint(Procedure):
     ramp_cycles: float = bounded(3.0, lo=0.0, hi=50.0, unit="cycles", doc="assumed")
     settle_s: float | None = bounded(None, lo=0.0, hi=60.0, unit="s", doc="None: derived")
 
+    label_keys: ClassVar[tuple[str, ...]] = ("frequency_hz",)
+
     def label(self) -> str:
         return f"{self.name}_{self.frequency_hz:g}Hz"
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -24,10 +25,28 @@ from scipy.ndimage import gaussian_filter1d
 
 from bench import plots
 from bench.document import Block, num, on_grid, pairs, signed_pct
-from bench.procedures.base import (DAQ_RATE_HZ, DRIVE_FADE_S, DRIVE_HIGHPASS_HZ, Drive, Procedure, SectionInput,
-                                   derived_settle_s, json_number, prepare_drive)
-from bench.signals import (OUTPUTS, WELCH_OVERLAP, WELCH_SEGMENT_S, Spectra, error_pct, segment_length, spectra,
-                           start_index, welch_runs)
+from bench.procedures.base import (
+    DAQ_RATE_HZ,
+    DRIVE_FADE_S,
+    DRIVE_HIGHPASS_HZ,
+    Drive,
+    Procedure,
+    SectionInput,
+    derived_settle_s,
+    json_number,
+    prepare_drive,
+)
+from bench.signals import (
+    OUTPUTS,
+    WELCH_OVERLAP,
+    WELCH_SEGMENT_S,
+    Spectra,
+    error_pct,
+    segment_length,
+    spectra,
+    start_index,
+    welch_runs,
+)
 from bench.testdata import FloatArray, TestAnalysis, TestData
 from firmware_sim.physics import frequency as fr
 from firmware_sim.physics.network import build_network
@@ -217,8 +236,14 @@ class RoadProcedure(Procedure):
 
     @classmethod
     def report_section(cls, section: SectionInput) -> list[Block]:
-        return ([Block("h2", f"{cls.title}: key frequencies and spectra")] + _key_frequency_table(section.analyses)
-                + _spectra_figures(section))
+        # Tests whose suspension a campaign matrix changed get sensitivity plots, not spectra.
+        plain = [a for a in section.analyses if not a.meta.get("parameters")]
+        blocks = [Block("h2", f"{cls.title}: key frequencies and spectra")] + _key_frequency_table(section.analyses)
+        if plain:
+            blocks += _spectra_figures(dataclasses.replace(section, analyses=plain))
+        if len(plain) < len(section.analyses):
+            blocks += _sensitivity_figures(section)
+        return blocks
 
 
 def _key_frequency_table(analyses: Sequence[TestAnalysis]) -> list[Block]:
@@ -282,6 +307,59 @@ def _spectra_figures(section: SectionInput) -> list[Block]:
     return blocks
 
 
+#: Outputs a sensitivity figure shows (the study's three comfort / handling / stroke figures).
+SENSITIVITY_OUTPUTS = ("sprung_acc", "dynamic_load", "deflection")
+
+
+def _road_group(a: TestAnalysis) -> str:
+    """The road a test played, whatever its matrix changed (``E40``, a replayed file's name)."""
+    m = a.meta
+    return f"{m['road']}{m['speed_kmh']:g}" if "road" in m else Path(str(m.get("path", a.name))).stem
+
+
+def _sensitivity_figures(section: SectionInput) -> list[Block]:
+    """Each output's RMS against each suspension parameter a campaign matrix swept, per road:
+    the swept SBDS tests and the unswept SBDS test at the run's value (markers), the
+    unswept original test as the reference without the SBDS (dashed)."""
+    base = section.params
+    swept: dict[str, list[TestAnalysis]] = {}
+    for a in section.analyses:
+        own = a.meta.get("parameters") or {}
+        if len(own) == 1:
+            swept.setdefault(next(iter(own)), []).append(a)
+    plain = {(_road_group(a), a.configuration): a for a in section.analyses if not a.meta.get("parameters")}
+    rows = []
+    blocks: list[Block] = [Block("h3", "Sensitivity to the SBDS parameters"),
+                           Block("p", "RMS of each output after settling against each parameter the campaign swept, "
+                                      "as a factor of the run's value; markers: with the SBDS (the factor-1 point "
+                                      "is the unswept test), dashed: the original suspension (no SBDS) on the "
+                                      "same road.")]
+    for name, tests in swept.items():
+        ref_value = getattr(base, name)
+        roads = sorted({_road_group(a) for a in tests})
+        panel_data = []
+        for out in SENSITIVITY_OUTPUTS:
+            series, refs = {}, {}
+            for road in roads:
+                points = [(a.meta["parameters"][name]["value"] / ref_value, a.rms[out]) for a in tests
+                          if _road_group(a) == road and a.configuration == "sbds"]
+                if (road, "sbds") in plain:
+                    points.append((1.0, plain[(road, "sbds")].rms[out]))
+                points.sort()
+                if points:
+                    series[f"{road} SBDS"] = (np.array([p[0] for p in points]), np.array([p[1] for p in points]))
+                    rows += [(name, road, out, f"{x:g}", num(y)) for x, y in points]
+                if (road, "original") in plain:
+                    refs[f"{road} original"] = plain[(road, "original")].rms[out]
+            panel_data.append((f"RMS {plots.LABELS[out]} [{CHANNELS[out].unit}]", series, refs))
+        path = plots.panels(section.fig_dir / f"sensitivity_{name}.png", panel_data,
+                            title=f"Sensitivity to {name} (run value {ref_value:g})",
+                            xlabel=f"{name} / {ref_value:g}")
+        blocks.append(Block("img", f"RMS outputs against {name}", path=path))
+    blocks.append(Block("table", header=("parameter", "road", "output", "factor", "RMS"), rows=tuple(rows)))
+    return blocks
+
+
 @dataclasses.dataclass(frozen=True)
 class RandomRoad(RoadProcedure):
     """An ISO 8608 random road played by the exciter (PHYSICS.md: D 60, E 40, F 20 km/h).
@@ -314,6 +392,8 @@ class RandomRoad(RoadProcedure):
 
     def __post_init__(self) -> None:
         self.road_spec()  # validates rate, band and duration together, before any run
+
+    label_keys: ClassVar[tuple[str, ...]] = ("road", "speed_kmh")
 
     def label(self) -> str:
         return f"{self.name}_{self.road}{self.speed_kmh:g}"

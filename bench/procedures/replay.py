@@ -43,6 +43,8 @@ class Replay(RoadProcedure):
     file_rate_hz: float | None = bounded(None, lo=0.0, hi=1e6, lo_open=True, unit="Hz", doc="untimed files")
     settle_s: float | None = bounded(None, lo=0.0, hi=60.0, unit="s", doc="None: derived")
 
+    label_keys: ClassVar[tuple[str, ...]] = ("path",)
+
     def label(self) -> str:
         stem = Path(self.path).stem
         return stem if stem.startswith(self.name) else f"{self.name}_{stem}"
