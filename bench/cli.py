@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from bench.campaign import Campaign, describe_procedures, load_campaign, parse_campaign
-from bench.executor import check_executor_flags, open_cluster
+from bench.executor import add_executor_arguments, cluster_from_args
 from bench.launch import BusChoice
 from bench.recorder import to_csv
 from bench.report import write_report
@@ -72,11 +72,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     params = load_parameters(args.params)
     campaign = load_campaign(args.campaign, params=params)
     run_dir = _run_dir(campaign, args.out)
-    workers, scheduler = getattr(args, "workers", None), getattr(args, "scheduler", None)
-    check_executor_flags(workers, scheduler)
     # Connect (or start the local cluster) before anything is written: a scheduler that
     # does not answer leaves no run directory behind.
-    cluster = open_cluster(workers, scheduler) if workers is not None or scheduler is not None else None
+    cluster = cluster_from_args(args)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         _say(f"campaign {campaign.name}: {len(campaign.tests)} tests -> {run_dir}")
@@ -178,11 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("run", help="run a campaign on the HIL")
     sp.add_argument("campaign", metavar="CAMPAIGN.toml")
     sp.add_argument("--out", metavar="DIR", help="run directory (default: the campaign's out template)")
-    ex = sp.add_argument_group("parallel execution (Dask distributed; neither flag: one test after the other)")
-    ex.add_argument("--workers", type=int, metavar="N",
-                    help="start a local cluster of N worker processes on 127.0.0.1, each with a HIL of its own")
-    ex.add_argument("--scheduler", metavar="tcp://HOST:PORT",
-                    help="submit to a running dask scheduler whose workers have this project installed")
+    add_executor_arguments(sp, "tests (each worker runs a HIL of its own)")
     bus(sp)
     sp.set_defaults(func=cmd_run)
     sp = sub.add_parser("report", help="analyse a run directory again and rewrite its report")

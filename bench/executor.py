@@ -287,6 +287,37 @@ def check_executor_flags(workers: int | None, scheduler: str | None) -> None:
             raise ConfigError(f"--scheduler {scheduler!r}; allowed: tcp://HOST:PORT of a running dask scheduler")
 
 
+def add_executor_arguments(parser: Any, what: str = "tests") -> None:
+    """Add ``--workers N`` and ``--scheduler tcp://HOST:PORT`` (neither: run in this process)."""
+    group = parser.add_argument_group(f"parallel execution of the {what} (Dask distributed; neither flag: one "
+                                      "after the other in this process)")
+    group.add_argument("--workers", type=int, metavar="N",
+                       help="start a local cluster of N worker processes on 127.0.0.1")
+    group.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                       help="submit to a running dask scheduler whose workers have this project installed")
+
+
+def cluster_from_args(args: Any) -> Cluster | None:
+    """The cluster ``--workers`` / ``--scheduler`` ask for (started or connected), or None.
+
+    Raises
+    ------
+    ConfigError
+        As :func:`open_cluster`.
+    """
+    workers, scheduler = getattr(args, "workers", None), getattr(args, "scheduler", None)
+    check_executor_flags(workers, scheduler)
+    return open_cluster(workers, scheduler) if workers is not None or scheduler is not None else None
+
+
+def map_tasks(fn: Callable[[Any], Any], items: Iterable[Any], cluster: Cluster | None,
+              say: Callable[[str], None] | None = None) -> list[Any]:
+    """``[fn(x) for x in items]``: here without a cluster, on it otherwise (:func:`map_on_cluster`)."""
+    if cluster is None:
+        return [fn(x) for x in items]
+    return map_on_cluster(fn, items, cluster, say)
+
+
 def open_cluster(workers: int | None = None, scheduler: str | None = None) -> Cluster:
     """Connect to ``scheduler``, or start a LocalCluster of ``workers`` processes on 127.0.0.1.
 

@@ -7,6 +7,7 @@ with ``--json``, prints machine-readable results to stdout instead of the table.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -17,8 +18,9 @@ from typing import Any
 import numpy as np
 
 from bench import plots
+from bench.executor import add_executor_arguments, cluster_from_args, map_tasks
 from bench.theory_report import write_theory_report
-from bench.theory_results import (SUSPENSIONS, SWEEP_PARAMS, UNITS, freq_payload, simulate_payload, swept,
+from bench.theory_results import (SUSPENSIONS, SWEEP_PARAMS, UNITS, freq_payload, simulate_payload, sweep_point,
                                   write_csv, write_freq_figures)
 from firmware_sim.physics import calibration as cal
 from firmware_sim.physics import frequency as fr
@@ -133,19 +135,23 @@ def _parse_values(text: str) -> list[float]:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     p, v = _params(args), _velocity(args)
-    out = _out(args)
     f = fr.log_grid(800)
+    cluster = cluster_from_args(args)
+    try:
+        points = map_tasks(functools.partial(sweep_point, p, args.param, velocity_mps=v, freq_hz=f), args.values,
+                           cluster, say=lambda line: print(f"[sbds-theory] sweep {line}", file=sys.stderr))
+    finally:
+        if cluster is not None:
+            cluster.close()
+    out = _out(args)
     rows, text_rows = [], []
     overlay: dict[str, dict[str, np.ndarray]] = {name: {} for name in fr.TABLE_OUTPUTS}
-    for value in args.values:
-        q = swept(p, args.param, value)
-        table = fr.mean_amplitude_table(q, v)
-        mains = {s: fr.main_frequencies(q, s) for s in SUSPENSIONS}
-        rows.append({"value": value, "outputs": table, "main_frequencies_hz": mains})
-        resp = fr.amplitude_response(q, f, v)
+    for point in points:
+        value, table = point["value"], point["outputs"]
+        rows.append({"value": value, "outputs": table, "main_frequencies_hz": point["main_frequencies_hz"]})
         for name in fr.TABLE_OUTPUTS:
-            overlay[name][f"sbds {args.param}={value:g}"] = resp.amplitude["sbds"][name]
-            overlay[name].setdefault("original", resp.amplitude["original"][name])
+            overlay[name][f"sbds {args.param}={value:g}"] = point["amplitude"]["sbds"][name]
+            overlay[name].setdefault("original", point["amplitude"]["original"][name])
         text_rows += [(f"{value:g}", out_name, t["sbds_vs_original_pct"], t["sbds_vs_ideal_pct"])
                       for out_name, t in table.items()]
     for name, series in overlay.items():
@@ -258,6 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp = common("sweep", "Table 6 and curves for several values of one SBDS parameter", velocity=True)
     sp.add_argument("--param", required=True, choices=SWEEP_PARAMS)
     sp.add_argument("--values", required=True, type=_parse_values, metavar="A,B,C")
+    add_executor_arguments(sp, "values")
     sp.set_defaults(func=cmd_sweep)
 
     def road_args(sp: argparse.ArgumentParser) -> None:

@@ -88,6 +88,26 @@ def swept(p: SuspensionParameters, param: str, value: float) -> SuspensionParame
     raise ConfigError(f"unknown sweep parameter {param!r}; allowed: {', '.join(SWEEP_PARAMS)}")
 
 
+def sweep_point(p: SuspensionParameters, param: str, value: float, velocity_mps: float,
+                freq_hz: np.ndarray) -> dict[str, Any]:
+    """One value of ``sbds-theory sweep``: Table 6, the main frequencies and the amplitude
+    curves of every output for ``p`` with ``param`` set to ``value`` (a plain function of
+    its arguments, so the values can be mapped over Dask workers).
+
+    Returns
+    -------
+    dict
+        ``{"value", "outputs": Table 6 rows, "main_frequencies_hz": {suspension: [f1, f2]},
+        "amplitude": {suspension: {output: ndarray}}}``.
+    """
+    q = swept(p, param, value)
+    resp = fr.amplitude_response(q, freq_hz, velocity_mps)
+    return {"value": value, "outputs": fr.mean_amplitude_table(q, velocity_mps),
+            "main_frequencies_hz": {s: fr.main_frequencies(q, s) for s in SUSPENSIONS},
+            "amplitude": {s: {name: resp.amplitude[s][name] for name in fr.TABLE_OUTPUTS}
+                          for s in ("sbds", "original")}}
+
+
 def simulate_payload(p: SuspensionParameters, road: str, speed_kmh: float, duration_s: float, seed: int,
                      out: Path | None = None) -> dict[str, Any]:
     """Time-domain runs of the three suspensions on one ISO road (RMS + PSD figures)."""

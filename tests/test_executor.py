@@ -212,3 +212,16 @@ def test_ctrl_c_cancels_a_local_cluster_campaign_and_leaves_nothing_running(tmp_
         for name in json.loads(marker.read_text())["recordings"]:
             assert (run / "tests" / name).is_file()
     assert not list((run / "tests").glob("*.arriving"))
+
+
+@pytest.mark.slow
+def test_theory_sweep_on_two_local_workers_equals_the_serial_sweep(tmp_path):
+    cmd = [sys.executable, "-m", "bench.theory", "sweep", "--param", "Mh", "--values", "0.02,0.04,0.06", "--json"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    serial = subprocess.run([*cmd, "--out", str(tmp_path / "a")], capture_output=True, text=True, env=env,
+                            timeout=HANG_BOUND_S)
+    parallel = subprocess.run([*cmd, "--out", str(tmp_path / "b"), "--workers", "2"], capture_output=True,
+                              text=True, env=env, timeout=HANG_BOUND_S)
+    assert serial.returncode == 0 and parallel.returncode == 0, serial.stderr[-1000:] + parallel.stderr[-1000:]
+    assert json.loads(parallel.stdout) == json.loads(serial.stdout)
+    assert "[3/3]" in parallel.stderr  # progress as the values come back
