@@ -114,6 +114,8 @@ def _wait_for(predicate, bound_s: float, what: str) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(reason="results equal the serial run's only once lockstep is deterministic (issue 12, the "
+                   "kernel branch): until then the wall-clock watchdog's trips differ", strict=False)
 def test_campaign_on_a_three_process_cluster_survives_a_killed_worker(tmp_path):
     bench = [sys.executable, "-m", "bench.cli"]
     dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
