@@ -227,3 +227,29 @@ def test_theory_sweep_on_two_local_workers_equals_the_serial_sweep(tmp_path):
     assert serial.returncode == 0 and parallel.returncode == 0, serial.stderr[-1000:] + parallel.stderr[-1000:]
     assert json.loads(parallel.stdout) == json.loads(serial.stdout)
     assert "[3/3]" in parallel.stderr  # progress as the values come back
+
+
+@pytest.mark.parametrize("module", ["firmware_sim.process", "controller.daemon"])
+def test_a_daemon_started_with_exit_with_parent_stops_when_its_stdin_closes(module):
+    # What keeps a killed worker's HIL from running on as orphans on a bus without a bridge
+    # (socketcan; over the bridge the relay's own end-of-stdin stops the bus too): the
+    # launcher holds the write end of the daemon's stdin.
+    args = [sys.executable, "-m", module, "-i", "virtual", "-c", f"exit-with-parent-{module}", "--clock", "lockstep",
+            "--exit-with-parent"]
+    proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        assert proc.stderr is not None and proc.stdin is not None
+        for line in proc.stderr:  # up: its start event is logged
+            if "event=start" in line:
+                break
+        proc.stdin.close()
+        code = proc.wait(timeout=60.0)  # a bound against a hang only
+        rest = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+        proc.stderr.close()  # type: ignore[union-attr]
+    assert code == 0, f"{module} did not stop with its stdin"
+    assert "event=stop" in rest
