@@ -40,6 +40,7 @@ from typing import IO, Any
 
 import can
 import can.cli
+import can.typechecking
 import can.util
 
 from protocols.errors import BusUnavailableError, ConfigError
@@ -206,6 +207,80 @@ def open_bus(args: argparse.Namespace | None = None, *, prefix: str | None = Non
     except Exception as exc:  # python-can backends raise CanError, OSError, ValueError, ...
         text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise BusUnavailableError(f"{where} not available: {text}; {_HINT}") from exc
+
+
+class ListenOnlyBus:
+    """A bus that receives and cannot send: what a tool that only watches the bus opens.
+
+    It wraps an open bus and offers only the receiving side of :class:`can.BusABC`
+    (``recv``, ``set_filters``, ``channel_info``, ``shutdown``, context manager);
+    :meth:`send` raises. Where the interface has a listen-only controller mode (python-can's
+    ``BusState.PASSIVE``: PCAN, Kvaser, ...) it is switched on too, so the controller does
+    not even acknowledge frames; SocketCAN and the loopback bridge have none, and this
+    wrapper is what keeps the tool off the bus.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The open bus; shut down with the wrapper.
+    """
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self._bus = bus
+        try:
+            bus.state = can.BusState.PASSIVE
+            self.hardware_listen_only = True
+        except (NotImplementedError, can.CanError, OSError, ValueError):
+            self.hardware_listen_only = False
+
+    @property
+    def channel_info(self) -> str:
+        """The wrapped bus's description."""
+        return str(self._bus.channel_info)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """One received frame, or None after ``timeout`` seconds (python-can semantics)."""
+        return self._bus.recv(timeout)
+
+    def set_filters(self, filters: can.typechecking.CanFilters | None = None) -> None:
+        """Receive filters, as :meth:`can.BusABC.set_filters`."""
+        self._bus.set_filters(filters)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Never sends.
+
+        Raises
+        ------
+        BusUnavailableError
+            Always: the bus was opened listen-only.
+        """
+        raise BusUnavailableError(f"{self.channel_info} is open listen-only; this tool never sends a frame")
+
+    def shutdown(self) -> None:
+        """Shut the wrapped bus down (idempotent; a connection already gone is not an error:
+        there is nothing left to close)."""
+        try:
+            self._bus.shutdown()
+        except OSError:
+            pass
+
+    def __enter__(self) -> ListenOnlyBus:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.shutdown()
+
+
+def open_listen_only_bus(args: argparse.Namespace | None = None, **kwargs: Any) -> ListenOnlyBus:
+    """:func:`open_bus` wrapped in a :class:`ListenOnlyBus` (same parameters).
+
+    Raises
+    ------
+    BusUnavailableError
+        As :func:`open_bus`.
+    """
+    return ListenOnlyBus(open_bus(args, **kwargs))
 
 
 # --- loopback bridge -------------------------------------------------------------------
