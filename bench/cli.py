@@ -72,13 +72,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     params = load_parameters(args.params)
     campaign = load_campaign(args.campaign, params=params)
     run_dir = _run_dir(campaign, args.out)
+    if args.monitor and (getattr(args, "workers", None) is not None or getattr(args, "scheduler", None)):
+        raise ConfigError("--monitor watches the one HIL of a serial run; allowed: --monitor without "
+                          "--workers/--scheduler (each Dask worker runs its own HIL on its own bus)")
     # Connect (or start the local cluster) before anything is written: a scheduler that
     # does not answer leaves no run directory behind.
     cluster = cluster_from_args(args)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         _say(f"campaign {campaign.name}: {len(campaign.tests)} tests -> {run_dir}")
-        runner = CampaignRunner(campaign, run_dir, params, bus=BusChoice(args.interface, args.channel))
+        runner = CampaignRunner(campaign, run_dir, params, bus=BusChoice(args.interface, args.channel),
+                                live_monitor=args.monitor)
         start = time.monotonic()
         if cluster is None:
             summary = runner.run(resume=not args.no_resume, only=args.only or None)
@@ -171,6 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--params", metavar="TOML", help="suspension parameters (default: shipped)")
         sp.add_argument("--no-resume", action="store_true", help="run finished tests again")
         sp.add_argument("--only", action="append", metavar="TEST", help="run only this test (repeatable)")
+        sp.add_argument("--monitor", action="store_true",
+                        help="also start sbds-monitor on the HIL's bus and print the address of its page (127.0.0.1)")
         add_debug_argument(sp)
 
     sp = sub.add_parser("run", help="run a campaign on the HIL")

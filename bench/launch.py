@@ -115,13 +115,19 @@ class Hil:
     monitor_messages : sequence of str, optional
         DBC messages :attr:`monitor` receives (the filter runs in the bridge or the
         kernel; see :meth:`filter_monitor`); None: every frame.
+    live_monitor : bool
+        Also start ``sbds-monitor`` (:mod:`bench.monitor`) on the bus, serving its page on
+        127.0.0.1 (:attr:`live_monitor_url`).
+    live_monitor_port : int
+        Its port; 0 (default) picks a free one.
     """
 
     def __init__(self, workdir: str | Path, *, bus: BusChoice | None = None,
                  firmware_args: Sequence[str] = (), controller_args: Sequence[str] = (),
                  controller: bool = True, startup_timeout_s: float = STARTUP_TIMEOUT_S,
                  wait_valid: bool = True, realtime_setup: bool = False, idle_poll: bool = False,
-                 monitor_messages: Sequence[str] | None = None) -> None:
+                 monitor_messages: Sequence[str] | None = None, live_monitor: bool = False,
+                 live_monitor_port: int = 0) -> None:
         self.workdir = Path(workdir)
         self.realtime_setup = realtime_setup
         self.idle_poll: IdlePoll | None = IdlePoll() if idle_poll else None
@@ -138,6 +144,9 @@ class Hil:
         self.monitor_streams: tuple[str, ...] = STREAMS
         self.monitor_messages = None if monitor_messages is None else tuple(monitor_messages)
         self.bus_args: list[str] = []
+        self.live_monitor = live_monitor
+        self.live_monitor_port = live_monitor_port
+        self.live_monitor_url: str | None = None
 
     # -- lifecycle ----------------------------------------------------------------------
     def __enter__(self) -> Hil:
@@ -169,6 +178,8 @@ class Hil:
         else:
             self.bus_args = ["-i", self.bus.interface] + (["-c", self.bus.channel] if self.bus.channel else [])
         self._open_monitor(self.monitor_messages)
+        if self.live_monitor:
+            self.start_live_monitor(self.live_monitor_port)
         self._spawn("firmware", "firmware_sim.process", self.firmware_args)
         if self.with_controller:
             self._spawn("controller", "controller.daemon", self.controller_args)
@@ -219,9 +230,39 @@ class Hil:
                 self.monitor.recv(timeout=0.05)
         raise HilError(f"firmware printed no rig/daq ports within {timeout_s or self.startup_timeout_s:g} s")
 
+    def start_live_monitor(self, port: int = 0) -> str:
+        """Start ``sbds-monitor`` on this HIL's bus and wait (bounded) for its page's URL.
+
+        Raises
+        ------
+        HilError
+            It exits, or prints no URL within the start-up timeout.
+        """
+        from bench.monitor.cli import URL_LINE_PREFIX
+
+        child = self._spawn("live_monitor", "bench.monitor", ["--port", str(port)])
+        deadline = time.monotonic() + self.startup_timeout_s
+        while time.monotonic() < deadline:
+            for line in child.log_lines():
+                if line.startswith(URL_LINE_PREFIX):
+                    self.live_monitor_url = line[len(URL_LINE_PREFIX):].strip()
+                    return self.live_monitor_url
+            if not child.alive():
+                raise HilError(f"sbds-monitor exited with {child.proc.returncode}: {child.tail()}")
+            if self.monitor is not None:
+                self.monitor.recv(timeout=0.05)
+            else:
+                time.sleep(0.05)
+        raise HilError(f"sbds-monitor printed no URL within {self.startup_timeout_s:g} s: {child.tail()}")
+
     def check_children(self) -> None:
-        """Raise HilError when a child has died (with the end of its log)."""
+        """Raise HilError when a child has died (with the end of its log).
+
+        The live monitor is left out: a test run is not lost because its viewer stopped.
+        """
         for child in self.children.values():
+            if child.name == "live_monitor":
+                continue
             code = child.proc.poll()
             if code is not None:
                 raise HilError(f"{child.name} exited with {code}: {child.tail()}")
@@ -278,7 +319,9 @@ class Hil:
             if code is not None:
                 return code
             for other in self.children.values():
-                if other is not child and other.proc.poll() is not None and other.proc.returncode != 0:
+                if other is child or other.name == "live_monitor":
+                    continue
+                if other.proc.poll() is not None and other.proc.returncode != 0:
                     raise HilError(f"{other.name} exited with {other.proc.returncode}: {other.tail()}")
             if self.monitor is not None:
                 self.monitor.recv(timeout=0.05)  # keep the monitor's queue short
@@ -304,7 +347,7 @@ class Hil:
     def stop(self) -> dict[str, int]:
         """Tear down: controller first (it commands PASSIVE), then firmware, bus, bridge."""
         codes = {}
-        for name in ("controller", "firmware"):
+        for name in ("controller", "firmware", "live_monitor"):
             if name in self.children:
                 codes[name] = self.terminate(name)
         if self.monitor is not None:
@@ -343,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-poll", action="store_true",
                    help="keep every CPU polling while the HIL runs (a VM's halted vCPUs wake slowly; "
                         "holds the CPUs at 100 %%)")
+    p.add_argument("--monitor", action="store_true",
+                   help="also start sbds-monitor on the bus and print the address of its page (127.0.0.1)")
     add_debug_argument(p)
     return p
 
@@ -352,13 +397,15 @@ def _body(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *a: stop.update(flag=True))
     hil = Hil(args.workdir, bus=BusChoice(args.interface, args.channel),
               firmware_args=["--clock", args.clock], controller_args=["--clock", args.clock, "--law", args.law],
-              realtime_setup=args.realtime_setup, idle_poll=args.idle_poll)
+              realtime_setup=args.realtime_setup, idle_poll=args.idle_poll, live_monitor=args.monitor)
     start = time.monotonic()
     try:
         with hil:
             print(f"HIL up on {' '.join(hil.bus_args)}; logs in {args.workdir}; Ctrl-C stops", flush=True)
             if hil.idle_poll is not None:
                 print(hil.idle_poll.describe(), flush=True)
+            if hil.live_monitor_url:
+                print(f"live monitor: {hil.live_monitor_url}", flush=True)
             while not stop["flag"] and time.monotonic() - start < args.run_s:
                 hil.check_children()
                 hil.monitor.recv(timeout=0.1)

@@ -77,10 +77,13 @@ class CampaignRunner:
     bus : BusChoice
     progress : callable
         Receives one line of progress at a time.
+    live_monitor : bool
+        Also start ``sbds-monitor`` on the HIL's bus (its address goes to ``progress``).
     """
 
     def __init__(self, campaign: Campaign, run_dir: Path, params: SuspensionParameters, *,
-                 bus: BusChoice | None = None, progress: Callable[[str], None] = _say) -> None:
+                 bus: BusChoice | None = None, progress: Callable[[str], None] = _say,
+                 live_monitor: bool = False) -> None:
         self.campaign = campaign
         # Absolute: the daemons run with their own working directory and get paths under it.
         self.run_dir = Path(run_dir).resolve()
@@ -92,6 +95,7 @@ class CampaignRunner:
         self._controller_key: tuple[Any, ...] | None = None
         #: Asked during each drive; True stops the test (a cancelled distributed campaign).
         self.interrupt: Callable[[], bool] | None = None
+        self.live_monitor = live_monitor
 
     # -- files ---------------------------------------------------------------------------------
     def recording_path(self, name: str) -> Path:
@@ -178,9 +182,12 @@ class CampaignRunner:
         if (hil_dir / "firmware.log").exists():  # an earlier HIL of this run: keep its log
             n = len(list(hil_dir.glob("firmware-*.log"))) + 1
             (hil_dir / "firmware.log").replace(hil_dir / f"firmware-{n}.log")
-        hil = Hil(hil_dir, bus=self.bus, firmware_args=fw_args, controller=False)
+        hil = Hil(hil_dir, bus=self.bus, firmware_args=fw_args, controller=False,
+                  live_monitor=self.live_monitor)
         self._controller_key = None
         hil.start()
+        if hil.live_monitor_url:
+            self.say(f"live monitor: {hil.live_monitor_url}")
         return hil
 
     # -- one drive -----------------------------------------------------------------------------
