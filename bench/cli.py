@@ -7,7 +7,8 @@
 - ``sbds-bench report RUN_DIR``: analyse the recordings again and rewrite the report.
 - ``sbds-bench list``: the test procedures (a campaign's ``protocol`` values) and their parameters.
 - ``sbds-bench replay FILE``: a time history (CSV t_s,zr_m or .npy) with and without SBDS.
-- ``sbds-bench export RUN_DIR --csv``: every test's recording as CSV.
+- ``sbds-bench export RUN_DIR --csv --mf4``: every test's recording as CSV and/or ASAM
+  MDF4 (DAQ channels with units and the test's parameters; the CAN log as bus logging).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pathlib import Path
 from bench.campaign import Campaign, describe_procedures, load_campaign, parse_campaign
 from bench.executor import add_executor_arguments, cluster_from_args
 from bench.launch import BusChoice
+from bench.mdf4 import can_log_to_mf4, recording_to_mf4
 from bench.recorder import to_csv
 from bench.report import write_report
 from bench.results import analyse_all
@@ -147,6 +149,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir)
+    if not args.csv and not args.mf4:
+        raise ConfigError("nothing to export; allowed: --csv, --mf4 or both")
+    if not run_dir.is_dir():
+        raise ConfigError("no such run directory", file=str(run_dir))
     recs = sorted((run_dir / "tests").glob("*.rec"))
     if args.test:
         recs = [r for r in recs if r.stem == args.test or r.stem.startswith(f"{args.test}.seg")]
@@ -154,11 +160,30 @@ def cmd_export(args: argparse.Namespace) -> int:
             raise ConfigError(f"no recording of test {args.test!r}", file=str(run_dir))
     if not recs:
         raise ConfigError("no recordings (tests/*.rec)", file=str(run_dir))
-    out = Path(args.out) if args.out else run_dir / "csv"
-    out.mkdir(parents=True, exist_ok=True)
-    for rec in recs:
-        rows = to_csv(rec, out / f"{rec.stem}.csv")
-        print(f"{out / (rec.stem + '.csv')}: {rows} rows")
+    start = time.monotonic()
+    for n, rec in enumerate(recs, 1):
+        written = []
+        if args.csv:
+            out = Path(args.out) if args.out else run_dir / "csv"
+            out.mkdir(parents=True, exist_ok=True)
+            rows = to_csv(rec, out / f"{rec.stem}.csv")
+            written.append(f"{out / (rec.stem + '.csv')}: {rows} rows")
+        if args.mf4:
+            out = Path(args.out) if args.out else run_dir / "mf4"
+            out.mkdir(parents=True, exist_ok=True)
+            daq = recording_to_mf4(rec, out / f"{rec.stem}.mf4")
+            written.append(f"{daq.path}: {daq.rows} samples x {daq.channels} channels, "
+                           f"{daq.size_bytes / 1e6:.1f} MB in {daq.seconds:.2f} s")
+            blf = rec.with_suffix(".blf")
+            if blf.is_file():
+                bus = can_log_to_mf4(blf, out / f"{rec.stem}.can.mf4")
+                written.append(f"{bus.path}: {bus.rows} CAN frames, {bus.size_bytes / 1e6:.1f} MB in {bus.seconds:.2f} s")
+            else:
+                written.append(f"{blf.name}: no CAN log beside the recording")
+        elapsed = time.monotonic() - start
+        eta = f"; ETA {elapsed / n * (len(recs) - n):.0f} s" if n < len(recs) else ""
+        for line in written:
+            print(f"[{n}/{len(recs)}{eta}] {line}", flush=True)
     return 0
 
 
@@ -197,11 +222,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", metavar="DIR")
     bus(sp)
     sp.set_defaults(func=cmd_replay)
-    sp = sub.add_parser("export", help="write the recordings of a run as CSV")
+    sp = sub.add_parser("export", help="write the recordings of a run as CSV and/or ASAM MDF4")
     sp.add_argument("run_dir", metavar="RUN_DIR")
-    sp.add_argument("--csv", action="store_true", required=True, help="CSV (the one format for now)")
+    sp.add_argument("--csv", action="store_true", help="CSV: t_s, valid and one column per DAQ channel")
+    sp.add_argument("--mf4", action="store_true",
+                    help="ASAM MDF4: the DAQ channels with units, comments and the test's parameters (NAME.mf4), "
+                         "and the CAN log as MDF4 bus logging (NAME.can.mf4)")
     sp.add_argument("--test", help="only this test")
-    sp.add_argument("--out", metavar="DIR", help="where the CSV files go (default RUN_DIR/csv)")
+    sp.add_argument("--out", metavar="DIR", help="where the files go (default RUN_DIR/csv and RUN_DIR/mf4)")
     add_debug_argument(sp)
     sp.set_defaults(func=cmd_export)
     return p

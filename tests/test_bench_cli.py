@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from bench.cli import main
+from tests.test_mdf4 import assert_can_mf4_matches_log, assert_mf4_matches_recording
 
 SMALL = """
 [campaign]
@@ -112,5 +113,11 @@ def test_campaign_runs_reports_resumes_and_exports(tmp_path, capsys, monkeypatch
     code, out, _ = run_cli(["export", str(run), "--csv", "--test", "sbds_characterisation_sbds"], capsys)
     csv = run / "csv" / "sbds_characterisation_sbds.csv"
     assert code == 0 and csv.read_text().splitlines()[0].startswith("t_s,valid,")
+    # MDF4 of a real run: equal to its own recording and CAN log (tests/test_mdf4.py checks).
+    code, out, _ = run_cli(["export", str(run), "--mf4", "--test", "random_road_E40_sbds"], capsys)
+    assert code == 0
+    tests_dir, mf4 = run / "tests", run / "mf4"
+    assert_mf4_matches_recording(tests_dir / "random_road_E40_sbds.rec", mf4 / "random_road_E40_sbds.mf4")
+    assert assert_can_mf4_matches_log(tests_dir / "random_road_E40_sbds.blf", mf4 / "random_road_E40_sbds.can.mf4") > 0
     code, out, _ = run_cli(["report", str(run)], capsys)
     assert code == 0 and Path(run / "report.md").exists()
