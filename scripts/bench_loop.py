@@ -18,7 +18,14 @@ the wall clock. Figures:
   bus stamps seen there (the earlier method; the monitor costs CPU and bridge fan-out);
 - CPU per process (user + system over the run, % of one core).
 
+With ``--live-monitor`` each rate runs twice, back to back: without, then with ``sbds-monitor``
+attached to the bus and its page open in headless Chromium (where Debian's chromium and
+chromium-driver are installed; else the monitor alone, and it says so), and a last line per
+rate gives the change of period error p99, latency p99 and overruns: what watching the run
+costs the HIL (issue 16).
+
     python scripts/bench_loop.py [--duration-s 60] [--rates 500,1000] [--bus all|remote|socketcan]
+    python scripts/bench_loop.py --rates 1000 --live-monitor
     scripts/uml-vcan.sh python scripts/bench_loop.py --bus socketcan
 
 The targets (issue 4, idle machine): 1 kHz with p99 period error <= 200 us and overruns
@@ -52,6 +59,7 @@ from runtime.cli import ArgumentParser, add_debug_argument, run_main  # noqa: E4
 from runtime.idle_poll import IdlePoll  # noqa: E402
 from runtime.realtime import BRIDGE_FIFO_PRIORITY  # noqa: E402
 from tests import faultkit as fk  # noqa: E402
+from tests.browser import chromium_problem, headless_chromium  # noqa: E402
 
 #: Issue-4 targets.
 P99_TARGET_S = 200e-6
@@ -75,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="server of the loopback bridge (default relay; can-remote: python-can-remote's own)")
     p.add_argument("--monitor", action="store_true",
                    help="also record every frame in a monitor client (latency from its bus stamps, frames/s seen)")
+    p.add_argument("--live-monitor", action="store_true",
+                   help="run each rate twice, back to back: without, then with sbds-monitor attached and its page "
+                        "open in headless Chromium; print what it changed")
     p.add_argument("--no-rt-throttle", action="store_true",
                    help="root: turn the kernel's real-time throttling off for the run (sched_rt_runtime_us -1, "
                         "as on a dedicated rig), restored afterwards")
@@ -121,18 +132,54 @@ def latencies(frames: list[tuple[float, int, bytes]], codec: Codec) -> np.ndarra
     return np.asarray(out)
 
 
+#: Time the page gets to load and start streaming before the measured window [s].
+PAGE_LOAD_S = 10.0
+
+
+@contextlib.contextmanager
+def monitor_page(url: str | None):
+    """Headless Chromium showing ``url`` (yields its chromedriver's pid), or None where
+    chromium is not installed or no URL is given."""
+    if url is None or chromium_problem():
+        yield None
+        return
+    with headless_chromium() as driver:
+        driver.get(url)
+        time.sleep(PAGE_LOAD_S)  # a benchmark's settling time, not a test's wait
+        yield driver.service.process.pid
+
+
+def tree_cpu_s(pid: int) -> float:
+    """CPU time of a process and all its descendants so far [s] (0 for those gone)."""
+    import psutil
+
+    try:
+        procs = [psutil.Process(pid), *psutil.Process(pid).children(recursive=True)]
+    except psutil.Error:
+        return 0.0
+    total = 0.0
+    for proc in procs:
+        try:
+            times = proc.cpu_times()
+            total += times.user + times.system
+        except psutil.Error:
+            pass
+    return total
+
+
 def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: float, workdir: Path,
-            args: argparse.Namespace) -> dict:
+            args: argparse.Namespace, live_monitor: bool = False) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
     trace_path = workdir / "timing.npz"
     latency_path = workdir / "latency.npz"
     rate = f"{rate_hz:g}"
     fw_args = ["--clock", "realtime", "--rate-hz", rate, "--latency-npz", str(latency_path)]
     ct_args = ["--clock", "realtime", "--rate-hz", rate, "--timing-npz", str(trace_path)]
-    print(f"{bus} {rate} Hz: {args.duration_s:g} s ...", flush=True)
+    print(f"{bus} {rate} Hz{' with sbds-monitor' if live_monitor else ''}: {args.duration_s:g} s ...", flush=True)
     frames: list[tuple[float, int, bytes]] = []
     with Hil(workdir, bus=choice, firmware_args=fw_args, controller_args=ct_args,
-             realtime_setup=not args.no_realtime_setup, startup_timeout_s=STARTUP_S) as hil:
+             realtime_setup=not args.no_realtime_setup, startup_timeout_s=STARTUP_S,
+             live_monitor=live_monitor) as hil, monitor_page(hil.live_monitor_url) as page:
         pids = {name: child.proc.pid for name, child in hil.children.items()}
         if bridge is not None and bridge.pid is not None:
             pids["bridge"] = bridge.pid
@@ -141,6 +188,9 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         else:
             hil.close_monitor()  # it was needed to see the streams VALID; now only the daemons run
         cpu0 = {name: fk.cpu_s(pid) for name, pid in pids.items()}
+        if page is not None:
+            pids["chromium (page)"] = page
+            cpu0["chromium (page)"] = tree_cpu_s(page)
         t0, t0_wall = time.monotonic(), time.time()
         next_progress = t0 + 10.0
         recv = hil.monitor.recv if args.monitor else (lambda timeout: time.sleep(timeout))
@@ -157,7 +207,8 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
                 next_progress += 10.0
             hil.check_children()
         elapsed = time.monotonic() - t0
-        cpu = {name: (fk.cpu_s(pid) - cpu0[name]) / elapsed for name, pid in pids.items()}
+        cpu = {name: ((tree_cpu_s(pid) if name == "chromium (page)" else fk.cpu_s(pid)) - cpu0[name]) / elapsed
+               for name, pid in pids.items()}
         codes = hil.stop()
     trace = dict(np.load(trace_path))
     err, over, missed = trace["period_error_s"], trace["overrun"], trace["missed"]
@@ -186,6 +237,7 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
             key = names.get(arb_id, hex(arb_id))
             seen[key] = seen.get(key, 0) + 1 / elapsed
     return {
+        "live_monitor": ("with page" if page is not None else "without a page (no chromium)") if live_monitor else "",
         "bus": bus, "rate_hz": rate_hz, "realtime_setup": _setup_lines(workdir), "duration_s": elapsed, "exit_codes": codes, "ticks": int(err.size),
         "period_error_us": {"p50": pct(err, 50) * 1e6, "p99": pct(err, 99) * 1e6, "max": float(err.max()) * 1e6},
         "overruns": int(over.sum()), "overrun_share": float(over.mean()), "missed_periods": int(missed.sum()),
@@ -286,6 +338,8 @@ def verdict(ok: bool) -> str:
 def print_result(r: dict) -> None:
     pe, lat = r["period_error_us"], r["latency_us"]
     head = f"== {r['bus']} {r['rate_hz']:g} Hz"
+    if r["live_monitor"]:
+        head += f" with sbds-monitor {r['live_monitor']}"
     print(f"{head}: {r['ticks']} ticks over {r['duration_s']:.1f} s; exit codes {r['exit_codes']}")
     target = r["rate_hz"] >= 1000
     p99_note = f" [target <= {P99_TARGET_S * 1e6:.0f}: {verdict(pe['p99'] <= P99_TARGET_S * 1e6)}]" if target else ""
@@ -312,6 +366,17 @@ def print_result(r: dict) -> None:
     for name, lines in r["realtime_setup"].items():
         print(f"{head}: {name} real-time setup: {'; '.join(lines) if lines else 'none'}")
     print(f"{head}: CPU % of one core " + ", ".join(f"{k} {v:.0f}" for k, v in r["cpu_pct"].items()))
+
+
+def print_monitor_cost(without: dict, with_monitor: dict) -> None:
+    """One line: what attaching sbds-monitor changed, back to back (read against the
+    run-to-run noise of the same figures)."""
+    a, b = without, with_monitor
+    print(f"== monitor cost {a['bus']} {a['rate_hz']:g} Hz ({b['live_monitor']}): period error p99 "
+          f"{a['period_error_us']['p99']:.1f} -> {b['period_error_us']['p99']:.1f} us, latency p99 "
+          f"{a['latency_us']['p99']:.0f} -> {b['latency_us']['p99']:.0f} us, overruns {a['overruns']} -> "
+          f"{b['overruns']}; monitor CPU {b['cpu_pct'].get('live_monitor', float('nan')):.0f} % of a core"
+          + (f", page {b['cpu_pct']['chromium (page)']:.0f} %" if "chromium (page)" in b["cpu_pct"] else ""))
 
 
 def _body(args: argparse.Namespace) -> int:
@@ -344,6 +409,11 @@ def _body(args: argparse.Namespace) -> int:
                     r = run_one(bus, choice, bridge, rate_hz, root / f"{bus}-{rate_hz:g}", args)
                     print_result(r)
                     results.append(r)
+                    if args.live_monitor:
+                        m = run_one(bus, choice, bridge, rate_hz, root / f"{bus}-{rate_hz:g}-monitor", args, True)
+                        print_result(m)
+                        results.append(m)
+                        print_monitor_cost(r, m)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0
