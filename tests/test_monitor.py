@@ -6,6 +6,7 @@ from __future__ import annotations
 import http.client
 import math
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -186,6 +187,20 @@ def test_a_session_streams_what_the_feed_received(feed):
     assert max(session.sources["SensorFrame"].data["SprungAcc"]) == pytest.approx(4.9)
     session.set_paused(False)
     assert max(session.sources["SensorFrame"].data["SprungAcc"]) == pytest.approx(9.0)
+
+
+def test_a_browser_that_does_not_keep_up_gets_fewer_updates_and_loses_nothing(feed):
+    tx = Sender()
+    session = MonitorSession(Document(), feed, bus_label="virtual")
+    session.update()  # sent; the browser has not shown it yet
+    feed.handle(tx.frame("SensorFrame", T0, PlantStep=1, SprungAcc=1.5))
+    session.update()
+    assert session.skipped == 1 and not session.sources["SensorFrame"].data["SprungAcc"]
+    stamp = re.search(r'data-rendered="([0-9.]+)"', session.header.text).group(1)
+    session._acknowledged(f'<span id="page-lag" data-acked="{stamp}">page lag 3 ms</span>')
+    feed.handle(tx.frame("SensorFrame", T0 + 1e-3, PlantStep=2, SprungAcc=2.5))
+    session.update()
+    assert session.skipped == 1 and list(session.sources["SensorFrame"].data["SprungAcc"]) == [1.5, 2.5]
 
 
 def test_the_server_serves_the_page_on_a_free_loopback_port(feed):

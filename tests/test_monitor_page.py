@@ -35,18 +35,16 @@ pytestmark = [
     pytest.mark.skipif(chromium_problem() is not None, reason=str(chromium_problem())),
 ]
 
-#: Reads an element by id through bokeh's shadow roots (its widgets render inside them).
-FIND_JS = """
-function find(root, id) {
-  const hit = root.getElementById ? root.getElementById(id) : root.querySelector('#' + id);
-  if (hit) return hit;
-  for (const el of root.querySelectorAll('*')) {
-    if (el.shadowRoot) { const f = find(el.shadowRoot, id); if (f) return f; }
-  }
-  return null;
-}
+#: Text of an element (by id) inside the Div model named ``arguments[1]``: bokeh renders a
+#: Div's HTML in the shadow root of its view (found through Bokeh.index, not a DOM walk: a
+#: busy page answers each script late enough as it is).
+TEXT_JS = """
+const doc = (window.Bokeh && Bokeh.documents.length) ? Bokeh.documents[0] : null;
+const model = doc ? doc.get_model_by_name(arguments[1]) : null;
+const view = model ? Bokeh.index.find_one(model) : null;
+const el = view && view.el.shadowRoot ? view.el.shadowRoot.getElementById(arguments[0]) : null;
+return el ? el.textContent.trim() : null;
 """
-TEXT_JS = FIND_JS + "const el = find(document, arguments[0]); return el ? el.textContent.trim() : null;"
 #: The newest plotted rows of a source, as the browser holds them.
 DATA_JS = """
 const doc = (window.Bokeh && Bokeh.documents.length) ? Bokeh.documents[0] : null;
@@ -112,8 +110,8 @@ def test_the_page_shows_the_live_hil_and_the_controllers_death(browser, tmp_path
         watch = BusWatch(hil)
         browser.get(hil.live_monitor_url)
 
-        def text(element_id: str) -> str:
-            return browser.execute_script(TEXT_JS, element_id) or ""
+        def text(element_id: str, div: str = "header") -> str:
+            return browser.execute_script(TEXT_JS, element_id, div) or ""
 
         # 1. The plots show values that change between two reads.
         def fresh(source: str, column: str, after: float = float("-inf")):  # type: ignore[no-untyped-def]
@@ -143,6 +141,7 @@ def test_the_page_shows_the_live_hil_and_the_controllers_death(browser, tmp_path
         browser.execute_script(CLICK_JS, "pause")
         _wait("PAUSED", PAGE_BOUND_S, lambda: "PAUSED" in text("status-line"))
         frozen = browser.execute_script(DATA_JS, "source-SensorFrame", "SprungAcc")
+        assert text("page-lag", "page-lag").startswith("page lag ")
         clock = text("last-frame")
         _wait("the header moving on while paused", PAGE_BOUND_S, lambda: text("last-frame") != clock)
         assert browser.execute_script(DATA_JS, "source-SensorFrame", "SprungAcc") == frozen
@@ -163,7 +162,7 @@ def test_the_page_shows_the_live_hil_and_the_controllers_death(browser, tmp_path
 
         # 5. Kill the controller: the page shows PASSIVE (the ECU's watchdog), and the
         # command stream's E2E state INVALID.
-        before = text("status-line")
+        before, page_lag = text("status-line"), text("page-lag", "page-lag")
         killed_at = time.monotonic()
         hil.children["controller"].proc.kill()
         _wait("PASSIVE", PASSIVE_BOUND_S, lambda: text("actuator-mode") == "PASSIVE")
@@ -175,4 +174,4 @@ def test_the_page_shows_the_live_hil_and_the_controllers_death(browser, tmp_path
         browser.save_screenshot(str(shots / "monitor-controller-killed.png"))
         lag = before.split("monitor lag", 1)[-1].split("ms", 1)[0].strip()
         print(f"\nsbds-monitor: PASSIVE shown {shown_after_s * 1e3:.0f} ms after SIGKILL of the controller "
-              f"(was {running_mode}; monitor lag {lag} ms before the kill); screenshots in {shots}")
+              f"(was {running_mode}; before the kill: monitor lag {lag} ms, {page_lag}); screenshots in {shots}")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import html
 import math
+import re
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -47,14 +48,34 @@ UPDATE_INTERVAL_MS = 100
 #: Windows offered [s]; the first plot shows :data:`DEFAULT_WINDOW_S` unless told otherwise.
 WINDOWS_S = (5.0, 10.0, 30.0, 60.0)
 DEFAULT_WINDOW_S = 10.0
-#: Peak-detect bin of the fast streams: about one pixel column of a 10 s window [s] (assumed).
-BIN_S = 0.01
+#: Peak-detect bin of the fast streams: about one pixel column of a 10 s window on a plot
+#: frame of ~580 px (derived); finer bins only give the browser more to draw.
+BIN_S = 0.02
 #: Tables drawn decimated (1 kHz streams); the 100 Hz and 10 Hz ones are drawn as they come.
 DECIMATED = frozenset({"SensorFrame", "AbsorberFrame", "ControllerCommand", "Latency"})
 #: Latency figures in the header cover this much of the newest commands [s] (assumed).
 LATENCY_SPAN_S = 1.0
 #: Monitor lag beyond which the header says the monitor is behind the bus [s] (assumed).
 LAG_WARNING_S = 0.5
+#: Run in the browser on every header update: it shows how long ago the server rendered
+#: what the page shows now (same clock on one machine; NTP-close on another) and, by
+#: writing the header's stamp back (the change syncs to the server), acknowledges the
+#: update: :meth:`MonitorSession.update` keeps at most :data:`MAX_UNACKED_S` of updates in
+#: flight, so a starved browser gets fewer updates instead of a growing backlog.
+PAGE_LAG_JS = """
+const m = /data-rendered="([0-9.]+)"/.exec(cb_obj.text);
+if (m) {
+  const lag = Date.now() / 1000 - parseFloat(m[1]);
+  const late = lag > warn_s;
+  target.text = '<span id="page-lag" data-acked="' + m[1] + '" style="font-size:13px;color:'
+    + (late ? '#b45309;font-weight:700' : '#555') + '">page lag ' + Math.max(0, Math.round(lag * 1000))
+    + ' ms' + (late ? ' (this browser is behind)' : '') + '</span>';
+}
+"""
+#: Updates sent but not yet shown by the browser, at most [s of updates] (assumed: two or
+#: three updates); past :data:`ACK_TIMEOUT_S` without an acknowledgement one goes anyway.
+MAX_UNACKED_S = 0.25
+ACK_TIMEOUT_S = 5.0
 #: Rows of the event log on the page, and its height [px].
 EVENT_ROWS = 200
 EVENT_LOG_HEIGHT = 180
@@ -149,8 +170,13 @@ def _badge(text: str, colour: str, element_id: str | None = None, big: bool = Fa
 
 
 def header_html(status: FeedStatus, *, bus_label: str, latency_us: np.ndarray, heartbeat: dict[str, float],
-                soc: float | None, power_w: float | None, frames_per_s: float, paused: bool) -> str:
-    """The status header: modes, controller state, E2E states, faults and headline figures."""
+                soc: float | None, power_w: float | None, frames_per_s: float, paused: bool,
+                rendered_s: float) -> str:
+    """The status header: modes, controller state, E2E states, faults and headline figures.
+
+    ``rendered_s`` (wall time of this rendering) rides along for the page's own check of how
+    far behind the server it is (:data:`PAGE_LAG_JS`).
+    """
     mode = status.mode
     mode_text = mode.name if mode is not None else "no status"
     requested = status.requested_mode.name if status.requested_mode is not None else "none"
@@ -172,10 +198,11 @@ def header_html(status: FeedStatus, *, bus_label: str, latency_us: np.ndarray, h
         if math.isfinite(status.last_stamp_s) else "&ndash;"
     cell = 'style="padding:2px 14px 2px 0;vertical-align:middle"'
     return f"""
-<div style="font-family:system-ui,sans-serif;font-size:14px;line-height:1.35">
+<div data-rendered="{rendered_s:.3f}" style="font-family:system-ui,sans-serif;font-size:14px;line-height:1.35">
  <div style="font-size:20px;font-weight:700">SBDS live monitor
   <span id="status-line" style="font-size:13px;font-weight:400;color:#555">&nbsp;bus {html.escape(bus_label)}
   &middot; last frame <span id="last-frame">{clock}</span> &middot; monitor lag {_fmt(status.lag_s * 1e3, '.0f', ' ms')}
+
   {'<b style="color:#b45309">(behind the bus: this machine is short of CPU for the monitor)</b>'
    if status.lag_s > LAG_WARNING_S else ''}
   {'&middot; <b style="color:#b45309">PAUSED</b> (plots frozen; header and log live)' if paused else ''}</span></div>
@@ -230,6 +257,9 @@ class MonitorSession:
         self.events_seen = 0
         self.events: list[Any] = []
         self._frames_before: tuple[float, int] | None = None
+        self.sent_s = -math.inf  # wall time of the last update sent, and of the last the browser showed
+        self.acked_s = -math.inf
+        self.skipped = 0
         self.frames_per_s = 0.0
         self.sources = {name: ColumnDataSource(self._empty(name), name=f"source-{name}") for name in TABLES}
         now_ms = float(_local_ms(time.time()))
@@ -238,6 +268,7 @@ class MonitorSession:
         self._build()
         doc.add_periodic_callback(self.update, UPDATE_INTERVAL_MS)
         self.update()
+        self.sent_s = -math.inf  # that one is in the document the browser loads: nothing to wait for
 
     # -- layout ----------------------------------------------------------------------------
     def _empty(self, table: str) -> dict[str, list[float]]:
@@ -334,13 +365,18 @@ class MonitorSession:
             tool.do.emit('save');
         """))
         self.header = Div(text="", name="header", width=2 * PLOT_WIDTH + 40)
+        page_lag = Div(text="", name="page-lag", width=360)
+        self.header.js_on_change("text", CustomJS(args={"target": page_lag, "warn_s": LAG_WARNING_S},
+                                                  code=PAGE_LAG_JS))
+        page_lag.on_change("text", lambda attr, old, new: self._acknowledged(new))
         self.event_log = Div(text="", name="event-log", width=2 * PLOT_WIDTH, height=EVENT_LOG_HEIGHT,
                              styles={"overflow-y": "auto", "border": "1px solid #ddd"})
         note = Div(text=NOTE.format(speed=MIN_DAMPING_SPEED_RAD_S, bin_ms=BIN_S * 1e3), width=2 * PLOT_WIDTH,
                    styles={"font-size": "12px", "color": "#444"})
         events_title = Div(text="<b>Events</b> (newest first: mode and state changes, fault bits, E2E)",
                            styles={"font-size": "13px"})
-        self.doc.add_root(column(self.header, row(pause, window, snapshot), grid, events_title, self.event_log, note))
+        self.doc.add_root(column(self.header, row(pause, window, snapshot, page_lag), grid, events_title,
+                                 self.event_log, note))
         self.doc.title = "SBDS live monitor"
 
     # -- controls --------------------------------------------------------------------------
@@ -348,7 +384,7 @@ class MonitorSession:
         """Freeze (True) or resume the plots; resuming catches up from the feed's history."""
         self.paused = paused
         if not paused:
-            self.update()
+            self.update(force=True)
 
     def set_window(self, window_s: float) -> None:
         """Show the last ``window_s`` seconds: the plots are refilled from the feed's history."""
@@ -356,7 +392,7 @@ class MonitorSession:
         for name, source in self.sources.items():
             source.data = self._empty(name)
             self.last_t[name] = -math.inf
-        self.update()
+        self.update(force=True)
 
     # -- the periodic update ---------------------------------------------------------------
     def _rollover(self, table: str) -> int:
@@ -364,8 +400,32 @@ class MonitorSession:
         rate = min(cycle, 2.0 / BIN_S) if table in DECIMATED else cycle
         return int(rate * self.window_s * 1.2) + 10
 
-    def update(self) -> None:
-        """Stream what is new into the plots, move the window, rewrite header and log."""
+    def update(self, force: bool = False) -> None:
+        """Stream what is new into the plots, move the window, rewrite header and log.
+
+        All of a tick's changes go to the browser as one message (``Document.hold``), so the
+        page draws once per tick, not once per change. A tick is skipped while the browser
+        has not shown the updates sent :data:`MAX_UNACKED_S` ago (``force``: a user's
+        action, answered at once).
+        """
+        now = time.time()
+        in_flight = self.sent_s - self.acked_s
+        if not force and in_flight > MAX_UNACKED_S and now - self.sent_s < ACK_TIMEOUT_S:
+            self.skipped += 1  # nothing is lost: the next update streams all since last_t
+            return
+        self.doc.hold("combine")
+        try:
+            self._update()
+        finally:
+            self.doc.unhold()
+        self.sent_s = now
+
+    def _acknowledged(self, text: str) -> None:
+        match = re.search(r'data-acked="([0-9.]+)"', text)
+        if match:
+            self.acked_s = max(self.acked_s, float(match.group(1)))
+
+    def _update(self) -> None:
         now = time.time()
         status = self.feed.status()
         total = sum(n for k, n in status.frames.items())
@@ -387,7 +447,8 @@ class MonitorSession:
         self.header.text = header_html(
             status, bus_label=self.bus_label, latency_us=lat["LatencyUs"],
             heartbeat=self.feed.last("ControllerHeartbeat"), soc=actuator.get("StorageSoc"),
-            power_w=actuator.get("HarvestedPower"), frames_per_s=self.frames_per_s, paused=self.paused)
+            power_w=actuator.get("HarvestedPower"), frames_per_s=self.frames_per_s, paused=self.paused,
+            rendered_s=time.time())
         self._events()
 
     def _stream(self, name: str, t0: float) -> None:
