@@ -34,7 +34,7 @@ import can
 import numpy as np
 
 from bench.recorder import read_test_recording
-from firmware_sim.daq import CHANNEL_UNITS
+from protocols.daq_channels import CHANNELS
 from protocols.errors import RecordError
 
 #: MDF version written (4.10: invalidation bits, bus logging, read by CANape 11+ and asammdf).
@@ -47,14 +47,13 @@ TIME_CHANNEL = "time"
 
 
 def daq_channel_info(name: str) -> tuple[str, str]:
-    """Unit and one-line description of DAQ channel ``name``.
-
-    The one place the MDF4 export learns what a channel is: until the DAQ channel table
-    moves into the wire contract, units come from ``firmware_sim.daq.CHANNEL_UNITS`` and
-    the description only names the channel and its source.
-    """
-    unit = CHANNEL_UNITS.get(name, "")
-    return unit, f"DAQ channel {name} of the HIL rig (firmware_sim/daq.py)"
+    """Unit and one-line description of DAQ channel ``name``, from the contract's table
+    (:data:`protocols.daq_channels.CHANNELS`); a name it does not know gets no unit and
+    says so."""
+    channel = CHANNELS.get(name)
+    if channel is None:
+        return "", f"{name}: not a channel of the DAQ contract (protocols/daq_channels.py)"
+    return channel.unit, channel.description
 
 
 @dataclasses.dataclass(frozen=True)
