@@ -15,6 +15,10 @@ A campaign is one TOML file::
     seed = 0                            # default of every procedure's ``seed``
     # damping_n_s_per_m = 7300.0        # fixed law's damping; left out: the suspension's cs
 
+    [campaign.targets]                  # what the run must show: the report's verdict (optional)
+    sprung_acc_change_pct = -5.0        # RMS, SBDS against original, every test run both ways [%]
+    key_frequency_error_pct = 10.0      # every key frequency a road finds, against theory [%]
+
     [[test]]
     protocol = "random_road"            # a procedure of bench.procedures.REGISTRY
     road = "E"                          # ... then that procedure's parameters
@@ -112,6 +116,32 @@ class CampaignDefaults:
 
 
 @dataclasses.dataclass(frozen=True)
+class CampaignTargets:
+    """What the run must show (``[campaign.targets]``): the report's verdict checks every
+    target given here (none given: the report leads with its headline figures alone).
+
+    Attributes
+    ----------
+    sprung_acc_change_pct, dynamic_load_change_pct, deflection_change_pct : float, optional
+        Largest RMS change allowed with against without the SBDS, ``100 (SBDS / original -
+        1)``, in every test run both ways [%]; negative: the SBDS must lower the output by at
+        least that much.
+    key_frequency_error_pct : float, optional
+        Largest ``|100 (test / theory - 1)|`` allowed of every key frequency a road test
+        finds [%].
+    """
+
+    sprung_acc_change_pct: float | None = bounded(None, lo=-100.0, hi=1000.0, unit="%",
+                                                  doc="largest sprung acceleration RMS change, SBDS against original")
+    dynamic_load_change_pct: float | None = bounded(None, lo=-100.0, hi=1000.0, unit="%",
+                                                    doc="largest dynamic load RMS change, SBDS against original")
+    deflection_change_pct: float | None = bounded(None, lo=-100.0, hi=1000.0, unit="%",
+                                                  doc="largest deflection RMS change, SBDS against original")
+    key_frequency_error_pct: float | None = bounded(None, lo=0.0, hi=1000.0, unit="%",
+                                                    doc="largest key frequency error against theory")
+
+
+@dataclasses.dataclass(frozen=True)
 class CampaignHeader:
     """The ``[campaign]`` table.
 
@@ -124,12 +154,14 @@ class CampaignHeader:
     out : str
         Run directory template with ``{name}`` and ``{timestamp}``.
     defaults : CampaignDefaults
+    targets : CampaignTargets
     """
 
     name: str = bounded(doc="campaign name")
     description: str = bounded("", doc="free text")
     out: str = bounded("runs/{name}_{timestamp}", doc="run directory template")
     defaults: CampaignDefaults = bounded(default_factory=CampaignDefaults)
+    targets: CampaignTargets = bounded(default_factory=CampaignTargets)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -288,8 +320,8 @@ def _header(data: Mapping[str, Any], file: str, text: str, lines: TomlLines) -> 
         head = from_mapping(CampaignHeader, raw, file=file, text=text, prefix="campaign")
     except ConfigError as exc:
         # [campaign.defaults] may be its own table or an inline table inside [campaign].
-        in_defaults = (exc.key or "").startswith("campaign.defaults.")
-        table = "campaign.defaults" if in_defaults and lines.header("campaign.defaults") else "campaign"
+        sub = next((t for t in ("campaign.defaults", "campaign.targets") if (exc.key or "").startswith(t + ".")), None)
+        table = sub if sub and lines.header(sub) else "campaign"
         raise _relocate(exc, file, lines, table, 0, "campaign") from None
     if not _SAFE_NAME.match(head.name):
         raise ConfigError(f"{head.name!r} is not allowed; allowed: letters, digits, '_', '-', '.'", file=file,
@@ -599,7 +631,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return run_main(_body, build_parser(), argv)
 
 
-__all__ = ["Campaign", "CampaignDefaults", "CampaignHeader", "OUT_FIELDS", "TEST_KEYS",
+__all__ = ["Campaign", "CampaignDefaults", "CampaignHeader", "CampaignTargets", "OUT_FIELDS", "TEST_KEYS",
            "TestSpec", "check_drives", "create_run_dir", "describe_procedures", "load_campaign", "main",
            "parse_campaign"]
 

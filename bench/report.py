@@ -1,6 +1,7 @@
 """The run report: ``report.md``, a self-contained ``report.html`` and ``results.json``.
 
 What a person reads first after a campaign (SYSTEM.md "What a run leaves behind"): the
+verdict (:mod:`bench.verdict`: headline figures, PASS/FAIL against the campaign's targets), the
 comparison of the outputs with against without the SBDS, each procedure's own section
 (asked of the procedure, ``Procedure.report_section``), the loop timing and every fault
 and DAQ gap. Both documents are rendered from one list of blocks (``bench.document``).
@@ -20,6 +21,7 @@ from bench.procedures.base import SectionInput
 from bench.results import analyse_all, results_json
 from bench.signals import OUTPUTS
 from bench.testdata import TestAnalysis, TestData
+from bench.verdict import judge, verdict_blocks
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
 from protocols.daq_channels import CHANNELS
 
@@ -160,7 +162,8 @@ def write_report(run_dir: str | Path, tests: Sequence[TestData], analyses: Seque
               Block("p", f"Generated {datetime.datetime.now().isoformat(timespec='seconds')}; run directory "
                          f"{run.name}; {len(an)} test run(s)."
                          + (f" {campaign.description}" if getattr(campaign, "description", "") else ""))]
-    # A verdict on the run as a whole (against the study's figures) goes here, first after the title.
+    verdict = judge(an, getattr(getattr(campaign, "header", None), "targets", None))
+    blocks += verdict_blocks(verdict)
     blocks += _overview(an, tests)
     blocks += _comparison(an)
     blocks += _procedure_sections(an, tests, p, fig_dir)
@@ -174,6 +177,7 @@ def write_report(run_dir: str | Path, tests: Sequence[TestData], analyses: Seque
     results["campaign"] = {"name": getattr(campaign, "name", None),
                            "description": getattr(campaign, "description", None)}
     results["faults"] = list(faults)
+    results["verdict"] = verdict.json()
     if timing:
         results["timing"] = json.loads(json.dumps(timing, default=float))
     json_path.write_text(json.dumps(results, indent=2, allow_nan=False), encoding="utf-8")
