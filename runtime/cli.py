@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import signal
 import sys
 import threading
@@ -104,8 +105,11 @@ def watch_parent(stop: StopFlag) -> threading.Thread:
     """
 
     def wait_for_eof() -> None:
+        # os.read on the descriptor, not sys.stdin.buffer: a daemon thread blocked inside the
+        # buffered reader holds its lock, and the interpreter aborts at exit when it cannot
+        # take it ("Fatal Python error: _enter_buffered_busy", exit code -6).
         try:
-            while sys.stdin.buffer.read(4096):
+            while os.read(sys.stdin.fileno(), 4096):
                 pass
         except (OSError, ValueError):
             pass

@@ -10,6 +10,7 @@ import re
 import socket
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import can
@@ -254,6 +255,35 @@ def test_bad_input_is_one_line_and_exit_code_2():
     assert taken.stderr.strip().splitlines()[-1] == (f"sbds-monitor: port {port} on 127.0.0.1 is in use; allowed: "
                                                      f"a free port, or --port 0 for any free one")
     assert "Traceback" not in taken.stderr
+
+
+@pytest.mark.parametrize("how", ["parent_gone", "sigterm"])
+def test_the_monitor_stops_cleanly_with_a_parent_watch(tmp_path, how):
+    """--exit-with-parent: the launcher's pipe on stdin closes, or SIGTERM comes while it is
+    open; either way exit code 0 (a daemon thread blocked in a buffered read of stdin used to
+    abort the interpreter at exit: -6)."""
+    log = tmp_path / "monitor.log"
+    with log.open("w") as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "bench.monitor", "-i", "virtual", "-c", "x", "--port", "0",
+                                 "--exit-with-parent"], stdin=subprocess.PIPE, stdout=fh, stderr=subprocess.STDOUT,
+                                cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        try:
+            for _ in range(1200):  # bounded: it prints its URL once serving
+                if URL_LINE_PREFIX in log.read_text() or proc.poll() is not None:
+                    break
+                threading.Event().wait(0.05)
+            assert proc.poll() is None, log.read_text()
+            if how == "parent_gone":
+                proc.stdin.close()
+            else:
+                proc.terminate()
+            assert proc.wait(60) == 0, log.read_text()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            if proc.stdin and not proc.stdin.closed:
+                proc.stdin.close()
 
 
 @pytest.mark.slow

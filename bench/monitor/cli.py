@@ -23,7 +23,14 @@ from bench.monitor.page import DEFAULT_WINDOW_S, WINDOWS_S
 from bench.monitor.server import DEFAULT_ADDRESS, DEFAULT_PORT, MonitorServer
 from protocols.errors import ConfigError
 from runtime.bus import add_bus_arguments, open_listen_only_bus
-from runtime.cli import ArgumentParser, add_debug_argument, run_main, stop_on_signals
+from runtime.cli import (
+    ArgumentParser,
+    add_debug_argument,
+    add_parent_watch_argument,
+    run_main,
+    stop_on_signals,
+    watch_parent,
+)
 from runtime.logfmt import get_logger, install_logging
 
 log = get_logger("monitor")
@@ -51,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
                         f"the page offers {', '.join(f'{w:g}' for w in WINDOWS_S)})")
     p.add_argument("--nice", type=int, default=DEFAULT_NICE,
                    help=f"niceness to add to this process, 0..19 (default {DEFAULT_NICE})")
+    add_parent_watch_argument(p)
     add_debug_argument(p)
     return p
 
@@ -72,6 +80,8 @@ def _body(args: argparse.Namespace) -> int:
     with stop_on_signals() as stop, open_listen_only_bus(args) as bus, BusFeed(bus) as feed, \
             MonitorServer(feed, address=args.address, port=args.port, bus_label=bus.channel_info,
                           window_s=args.window_s) as server:
+        if args.exit_with_parent:
+            watch_parent(stop)
         print(f"{URL_LINE_PREFIX}{server.url}", flush=True)
         log.info("start", url=server.url, bus=bus.channel_info)
         wait = threading.Event()
