@@ -1,11 +1,13 @@
 """The closed HIL loop in one process: the reference the CAN run is compared with.
 
-The very same objects as the two daemons (``FirmwareSim`` + ``FirmwareLink`` on one side,
-``ControlCore`` + ``ControllerLink`` on the other) exchange the very same DBC frames over
-python-can's in-process ``virtual`` bus, in the lockstep order of the processes:
-sensors (and every 10 ms the status) of period k -> the controller steps -> command k ->
-the plant advances one period. Run over the same road, this is what the lockstep CAN
-loop must reproduce (test_hil). Fast enough for parameter studies of the control laws.
+The daemons' own per-period code on both sides (``LockstepPlant`` of the firmware,
+``LockstepController`` of the controller, each with its link and codec) exchanges the
+very same DBC frames over python-can's in-process ``virtual`` bus, in the lockstep order
+of the processes: the sample (and every 10 ms the status) of period k -> the controller
+steps -> command k -> the plant advances one period. Only the waiting is left out: each
+side finds the other's frame already on the bus. Run over the same road, this is what the
+lockstep CAN loop reproduces bit for bit (test_hil). Fast enough for parameter studies of
+the control laws.
 
 The bench imports the controller's pure modules here, and only here, to run it offline.
 """
@@ -21,40 +23,34 @@ import can
 import numpy as np
 
 from controller.config import load_config
-from controller.core import ControlCore
-from controller.daemon import RECEIVES, ControllerLink
+from controller.core import CommandOut, ControlCore
+from controller.daemon import RECEIVES, ControllerLink, LockstepController
+from firmware_sim.actuator.circuit import EnergyLedger
 from firmware_sim.physics.parameters import SuspensionParameters
-from firmware_sim.process import STATUS_PERIOD_S, FirmwareLink
+from firmware_sim.process import FirmwareLink, LockstepPlant
 from firmware_sim.process import log as firmware_log
 from firmware_sim.sensors import Sensors
 from firmware_sim.simulator import FirmwareSim
+from protocols.can_codec import Codec
 
 _channel_ids = itertools.count()
 
 
-class _Clock:
-    """Shared simulated clock: the loop advances it one control period per step."""
-
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
 @dataclasses.dataclass
 class ReferenceRun:
-    """Per-step plant log and the commands of an offline closed-loop run."""
+    """Per-step plant log, the commands and the actuator's energy ledger of an offline
+    closed-loop run."""
 
     log: dict[str, np.ndarray]
-    commands: list[Any]
+    commands: list[CommandOut]
     rate_hz: float
+    ledger: EnergyLedger | None = None
 
 
-def run_reference_loop(zr_m: np.ndarray, *, configuration: str = "sbds", law: str = "skyhook",
-                    rate_hz: float = 500.0, params: SuspensionParameters | None = None, seed: int = 0,
-                    noise: bool = True, flags: Mapping[str, Any] | None = None,
-                    progress: Callable[[float], None] | None = None) -> ReferenceRun:
+def run_reference_loop(zr_m: np.ndarray, *, configuration: str = "sbds", law: str | None = None,
+                       rate_hz: float = 500.0, params: SuspensionParameters | None = None, seed: int = 0,
+                       noise: bool = True, flags: Mapping[str, Any] | None = None,
+                       progress: Callable[[float], None] | None = None) -> ReferenceRun:
     """Run controller and firmware in lockstep in this process over the whole road.
 
     Parameters
@@ -62,8 +58,8 @@ def run_reference_loop(zr_m: np.ndarray, *, configuration: str = "sbds", law: st
     zr_m : ndarray
         Road at the plant step (1e-4 s) [m].
     configuration : {'sbds', 'original'}
-    law : str
-        Control law name (see ``controller.laws``).
+    law : str, optional
+        Control law name (see ``controller.laws``); None: the controller config's default.
     rate_hz : float
         Control rate.
     params : SuspensionParameters, optional
@@ -79,46 +75,34 @@ def run_reference_loop(zr_m: np.ndarray, *, configuration: str = "sbds", law: st
     Returns
     -------
     ReferenceRun
+        The plant's per-step log and the command of every period.
     """
-    config = load_config(None, environ={}, flags={"law": law, "rate_hz": rate_hz, "clock": "lockstep",
-                                                  **dict(flags or {})})
+    config = load_config(None, environ={}, flags={**({"law": law} if law else {}), "rate_hz": rate_hz,
+                                                  "clock": "lockstep", **dict(flags or {})})
     core = ControlCore.from_config(config)
-    clock = _Clock()
     sim = FirmwareSim(zr_m, params=params, configuration=configuration, repeat=False,
-                      sensors=Sensors(rate_hz=1000.0, seed=seed, noise=noise), log=True, ecu_clock=clock)
+                      sensors=Sensors(rate_hz=1000.0, seed=seed, noise=noise), log=True)
     channel = f"sbds-offline-{next(_channel_ids)}"
-    period = config.period_s
-    steps = max(1, int(round(period / sim.dt_s)))
-    status_every = max(1, int(round(STATUS_PERIOD_S / period)))
-    n_periods = (len(zr_m) - 1) // steps
-    commands = []
+    commands: list[CommandOut] = []
     # The firmware's info lines (unlatch at start-up) are the daemon's log, not this tool's output.
     with firmware_log.at_least("warning"), can.Bus(interface="virtual", channel=channel) as fw_bus, \
             can.Bus(interface="virtual", channel=channel) as ct_bus:
-        from protocols.can_codec import Codec
-
-        fw = FirmwareLink(sim, fw_bus, Codec(receives=("ControllerCommand", "ControllerHeartbeat"), clock=clock))
-        ct = ControllerLink(ct_bus, Codec(receives=RECEIVES, clock=clock), clock=clock)
+        fw = FirmwareLink(sim, fw_bus, Codec(receives=("ControllerCommand", "ControllerHeartbeat")))
+        ct = ControllerLink(ct_bus, Codec(receives=RECEIVES))
         fw.start()
         ct.start()
-        ct.plant_period_s = period
-        index = 0
+        plant = LockstepPlant(fw, config.period_s)
+        controller = LockstepController(core, ct, config)
+        n_periods = (len(zr_m) - 1) // plant.steps
         for k in range(n_periods):
-            fw.send_sensors(k, request=True)
-            if k % status_every == 0:
-                fw.send_status()
-            clock.t += 0.5 * period
-            ct.drain(0.0, until_sample=True)
-            if ct.plant_restarted:
-                ct.plant_restarted = False
-                core.reset()
-            index = max(index, ct.plant_period_index)
-            cmd = core.step(ct.inputs(index * period), index * period)
-            commands.append(cmd)
-            ct.send_command(cmd)
-            clock.t += 0.5 * period
-            fw.drain(0.0, expect_step=k & 0xFFFF)
-            sim.advance(steps)
+            plant.send_sample()
+            if ct.drain(0.0, until_sample=True):
+                cmd = controller.on_sample()
+                if cmd is not None:
+                    commands.append(cmd)
+            plant.take_command(0.0)
+            plant.advance()
             if progress is not None and k % 500 == 0:
                 progress(k / n_periods)
-    return ReferenceRun(sim.log.arrays(), commands, rate_hz)
+    assert sim.log is not None
+    return ReferenceRun(sim.log.arrays(), commands, rate_hz, sim.actuator.ledger)

@@ -3,7 +3,9 @@
 The acquisition clock is the plant clock: a sample is taken after each plant step the
 exciter plays (10 kHz at the 1e-4 s step; an integer divisor of it on request, by taking
 every d-th step), so the DAQ and the plant can never drift apart, in lockstep or real
-time alike; while the rig is idle no samples are taken. Sample ``i`` of an acquisition is
+time alike; while the rig is idle no samples are taken. The samples are rows the plant
+wrote while it stepped (the kernel's rows for the station, :mod:`firmware_sim.kernel`),
+handed over once per period (:meth:`Acquisition.take_rows`). Sample ``i`` of an acquisition is
 stamped ``t = i / rate_hz`` from its START; blocks of ``block_samples`` samples (default
 1000 = 0.1 s) carry sequence numbers 0, 1, 2 ... as :class:`protocols.daq_wire.SampleBlock`.
 When a drive ends or the acquisition stops, the samples gathered so far go out as a
@@ -20,33 +22,28 @@ from __future__ import annotations
 
 import collections
 import math
-from collections.abc import Sequence
-from typing import Any, Protocol
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
-from firmware_sim.simulator import FirmwareSim
 from protocols.daq_channels import CHANNELS, SUSPENSION_CHANNELS
 from protocols.daq_wire import MAX_FRAME_BYTES, SampleBlock
 from protocols.errors import SbdsError
 
+#: The station channels named otherwise in the firmware's rows (``FirmwareSim.columns``).
+ROW_COLUMN_OF = {"exciter_disp": "zr_m", "motor_current": "current_a", "motor_voltage": "dc_voltage_v",
+                 "energy_in": "mechanical_in_j", "energy_stored": "stored_j", "heat_total": "heat_j",
+                 "heat_rh": "rh_j", "heat_rb": "rb_j", "heat_rm": "motor_copper_j"}
 #: Samples per block by default (0.1 s at 10 kHz, the DH5929N's transfer size as set up here).
 DEFAULT_BLOCK_SAMPLES = 1000
 #: Completed blocks held for the transport before the oldest are dropped (and counted).
 MAX_PENDING_BLOCKS = 256
 
 
-class DaqSource(Protocol):
-    """What the DAQ samples after every plant step: named channels, one row of values."""
-
-    @property
-    def daq_channels(self) -> tuple[str, ...]:
-        """Channel names, in the order of :meth:`daq_row`."""
-        ...
-
-    def daq_row(self) -> np.ndarray:
-        """The present value of every channel (float64)."""
-        ...
+def station_columns(row_columns: Mapping[str, int]) -> dict[str, int]:
+    """Column of every station channel (:data:`SUSPENSION_CHANNELS`) in the firmware's rows."""
+    return {name: row_columns[ROW_COLUMN_OF.get(name, name)] for name in SUSPENSION_CHANNELS}
 
 
 class DaqRequestError(SbdsError, ValueError):
@@ -74,60 +71,6 @@ ERR_BUSY = 4             #: configure while acquiring
 ERR_BAD_BLOCK_SIZE = 5   #: block_samples out of range
 
 
-class SuspensionSource:
-    """The station's channels, read from a :class:`FirmwareSim` after each plant step.
-
-    Node indices are looked up again whenever the sim's plant was rebuilt (a new set-up).
-
-    Parameters
-    ----------
-    sim : FirmwareSim
-    """
-
-    daq_channels: tuple[str, ...] = SUSPENSION_CHANNELS
-
-    def __init__(self, sim: FirmwareSim) -> None:
-        self.sim = sim
-        self.k_theta_rad_per_m = sim.actuator.datasheet.k_theta
-        self._plant: Any = None
-
-    def _bind(self) -> None:
-        plant = self.sim.plant
-        nodes = plant.net.nodes
-        n = len(nodes)
-
-        def pos(node: str) -> int | None:
-            # A clamped node (the rig frame) is not a state: it reads zero.
-            return nodes.index(node) if node in nodes else None
-
-        upper, lower = plant.net.absorber
-        self._n = n
-        self._i_s, self._i_u = pos("s"), pos("u")
-        self._i_up, self._i_lo = pos(upper), pos(lower)
-        self._ku, self._cu = self.sim.params.ku, self.sim.params.cu
-        self._plant = plant
-
-    def _state(self, i: int | None, derivative: int) -> float:
-        return 0.0 if i is None else float(self._plant.x[i + derivative * self._n])
-
-    def daq_row(self) -> np.ndarray:
-        """Every channel of :data:`SUSPENSION_CHANNELS` at the present state."""
-        sim = self.sim
-        if sim.plant is not self._plant:
-            self._bind()
-        plant = self._plant
-        y = plant.outputs_now()
-        zu, vu = self._state(self._i_u, 0), self._state(self._i_u, 1)
-        stroke_m = self._state(self._i_up, 0) - self._state(self._i_lo, 0)
-        v_abs = self._state(self._i_up, 1) - self._state(self._i_lo, 1)
-        return np.array((
-            y["sprung_acc"], self._state(self._i_s, 0), plant.zr,
-            self._ku * (plant.zr - zu) + self._cu * (plant.vr - vu),
-            self.k_theta_rad_per_m * stroke_m, sim.last_current_a, sim.last_dc_voltage_v,
-            y["dynamic_load"], y["deflection"], y["inertial_acc"], plant.force_n + y["inertial_force"],
-            y.get("sbds_deformation", 0.0), v_abs))
-
-
 def check_channels(channels: Sequence[str]) -> tuple[str, ...]:
     """Validate a channel selection.
 
@@ -149,8 +92,9 @@ def check_channels(channels: Sequence[str]) -> tuple[str, ...]:
 class Acquisition:
     """Channel selection, sampling and block cutting of the simulated DH5929N.
 
-    Runs in the simulation loop's thread: :meth:`on_step` after every plant step,
-    :meth:`end_of_run` when a drive ends, :meth:`take_blocks` to hand blocks on.
+    Runs in the simulation loop's thread: :meth:`take_rows` with the rows of the plant
+    steps of each period, :meth:`end_of_run` when a drive ends, :meth:`take_blocks` to
+    hand blocks on.
 
     Parameters
     ----------
@@ -161,7 +105,8 @@ class Acquisition:
     noise_rms : mapping, optional
         Channel -> white noise RMS added to every sample (unit of the channel); seeded.
     seed : int
-        Noise seed.
+        Noise seed (each acquisition starts the noise from it: the noise of a test does not
+        depend on the tests before it).
     max_pending_blocks : int
         Blocks held for the transport; beyond it the oldest are dropped (counted in
         :attr:`blocks_overflowed`, and seen as a gap by the bench).
@@ -179,6 +124,7 @@ class Acquisition:
             check_channels(tuple(self.noise_rms))
         if not all(math.isfinite(v) and v >= 0 for v in self.noise_rms.values()):
             raise DaqRequestError(ERR_BAD_REQUEST, f"noise_rms {self.noise_rms}; allowed: finite values >= 0")
+        self.seed = seed
         self._rng = np.random.default_rng(seed)
         self.max_pending_blocks = max_pending_blocks
         self.acquiring = False
@@ -191,7 +137,7 @@ class Acquisition:
         self._n = 0
         self._tick = 0
         self._block_t0_s = 0.0
-        self._map_key: tuple[str, ...] | None = None
+        self._map_key: Mapping[str, int] | None = None
         self._take: np.ndarray = np.zeros(0, dtype=int)
         self._missing: np.ndarray = np.zeros(0, dtype=bool)
         self._has_missing = False
@@ -249,6 +195,7 @@ class Acquisition:
         self._map_key = None
         self._n = 0
         self._tick = 0
+        self._rng = np.random.default_rng(self.seed)  # every acquisition draws the same noise
         self.next_seq = 0
         self.samples_taken = 0
         self._pending.clear()
@@ -267,36 +214,43 @@ class Acquisition:
                 "rate_hz": self.rate_hz, "block_samples": self.block_samples, "next_seq": self.next_seq,
                 "samples": self.samples_taken, "blocks_overflowed": self.blocks_overflowed}
 
-    def on_step(self, source: DaqSource) -> None:
-        """Sample ``source`` after a plant step (every ``divisor``-th step)."""
-        if not self.acquiring:
-            return
-        self._tick += 1
-        if self._tick < self.divisor:
-            return
-        self._tick = 0
-        if self._map_key != source.daq_channels:
-            self._bind(source.daq_channels)
-        row = source.daq_row()
-        if self._n == 0:
-            self._block_t0_s = self.samples_taken / self.rate_hz
-        out = self._rows[self._n]
-        out[:] = row[self._take]
-        if self._has_missing:
-            out[self._missing] = np.nan
-        if self._has_noise:
-            out += self._rng.normal(0.0, 1.0, out.size) * self._noise
-        self._n += 1
-        self.samples_taken += 1
-        if self._n == self.block_samples:
-            self._emit()
+    def take_rows(self, rows: np.ndarray, columns: Mapping[str, int]) -> None:
+        """Sample the rows of the plant steps just run (every ``divisor``-th step).
 
-    def _bind(self, provided: tuple[str, ...]) -> None:
-        index = {name: i for i, name in enumerate(provided)}
-        self._missing = np.array([c not in index for c in self._active], dtype=bool)
+        Parameters
+        ----------
+        rows : ndarray
+            One row per plant step, in step order.
+        columns : mapping
+            Channel name -> its column in ``rows`` (the mounted specimen's channels).
+        """
+        if not self.acquiring or len(rows) == 0:
+            return
+        if self._map_key is not columns:
+            self._bind(columns)
+        first = self.divisor - 1 - self._tick  # the step that completes the divisor
+        self._tick = (self._tick + len(rows)) % self.divisor
+        picked = rows[first::self.divisor, :][:, self._take]
+        if self._has_missing:
+            picked[:, self._missing] = np.nan
+        if self._has_noise:
+            picked += self._rng.normal(0.0, 1.0, picked.shape) * self._noise
+        while len(picked):
+            if self._n == 0:
+                self._block_t0_s = self.samples_taken / self.rate_hz
+            take = min(len(picked), self.block_samples - self._n)
+            self._rows[self._n:self._n + take] = picked[:take]
+            picked = picked[take:]
+            self._n += take
+            self.samples_taken += take
+            if self._n == self.block_samples:
+                self._emit()
+
+    def _bind(self, columns: Mapping[str, int]) -> None:
+        self._missing = np.array([c not in columns for c in self._active], dtype=bool)
         self._has_missing = bool(self._missing.any())
-        self._take = np.array([index.get(c, 0) for c in self._active], dtype=int)
-        self._map_key = provided
+        self._take = np.array([columns.get(c, 0) for c in self._active], dtype=int)
+        self._map_key = columns
 
     def end_of_run(self) -> None:
         """The drive ended: send what was sampled as a (shorter) block."""

@@ -31,13 +31,13 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
-from firmware_sim.daq import DaqSource, SuspensionSource
+from firmware_sim.daq import station_columns
 from firmware_sim.physics.buffer import BufferSpecimen, load_buffer
-from firmware_sim.simulator import FirmwareSim
+from firmware_sim.simulator import FirmwareSim, drive_seed
 from protocols.daq_channels import BUFFER_CHANNELS
 from protocols.errors import ConfigError, SbdsError
 from protocols.rig_wire import (EXCITER_STROKE_M, ErrorQueue, RigCommand, RigHeader, RigSetup, RigState, ScpiCode,
@@ -77,14 +77,16 @@ class BufferBench:
         kb, cb and mb of the buffer (``firmware_sim/physics/buffer.toml``).
     noise : bool
         Add the seeded sensor noise of :data:`BUFFER_NOISE_RMS`.
-    seed : int
+    seed : int or SeedSequence
         Noise seed.
     """
 
-    daq_channels: tuple[str, ...] = BUFFER_CHANNELS
+    daq_channels: ClassVar[tuple[str, ...]] = BUFFER_CHANNELS
+    #: Column of each channel in the rows of :meth:`advance`.
+    daq_columns: ClassVar[dict[str, int]] = {name: i for i, name in enumerate(BUFFER_CHANNELS)}
 
     def __init__(self, x_m: np.ndarray, dt_s: float, specimen: BufferSpecimen, *, noise: bool = False,
-                 seed: int = 0) -> None:
+                 seed: int | np.random.SeedSequence = 0) -> None:
         self.x_m = np.asarray(x_m, dtype=float)
         self.dt_s = float(dt_s)
         self.specimen = specimen
@@ -101,15 +103,21 @@ class BufferBench:
         b = self.specimen
         return b.kb * self.disp_m + b.cb * self.vel_mps + b.mb * self.acc_mps2
 
-    def advance(self, n_steps: int) -> None:
-        """Advance ``n_steps`` steps (the caller keeps within the drive)."""
-        for _ in range(n_steps):
+    def advance(self, n_steps: int, rows: np.ndarray | None = None) -> int:
+        """Advance ``n_steps`` steps (the caller keeps within the drive).
+
+        ``rows[k]`` (if given) gets :meth:`daq_row` after step ``k``. Returns the steps run.
+        """
+        for i in range(n_steps):
             k = self.step_index
             vel_mps = (self.x_m[k + 1] - self.x_m[k]) / self.dt_s
             self.acc_mps2 = (vel_mps - self.vel_mps) / self.dt_s
             self.vel_mps = vel_mps
             self.disp_m = float(self.x_m[k + 1])
             self.step_index = k + 1
+            if rows is not None:
+                rows[i] = self.daq_row()
+        return n_steps
 
     def daq_row(self) -> np.ndarray:
         """``[buffer_disp, buffer_force, exciter_disp, exciter_force]`` now, with noise if enabled."""
@@ -173,7 +181,9 @@ class Exciter:
     ----------
     sim : FirmwareSim
         The rig's plant and actuator; rebuilt (:meth:`FirmwareSim.load_road`) on START with
-        the suspension mounted, resting otherwise. Its ECU and actuator keep running.
+        the suspension mounted, resting otherwise. Its ECU and actuator keep running; the
+        loop that steps the rig begins each drive as a new test (``FirmwareSim.new_test``
+        with :attr:`test_seed`).
     buffer : BufferSpecimen, optional
         The buffer specimen (default: the shipped ``firmware_sim/physics/buffer.toml``).
     buffer_noise : bool
@@ -184,12 +194,15 @@ class Exciter:
         Largest drive displacement accepted [m].
     identity : str
         The ``*IDN?`` reply.
+    seed : int
+        The rig's noise seed (with each drive's samples, :func:`~firmware_sim.simulator.drive_seed`).
     """
 
     def __init__(self, sim: FirmwareSim, *, buffer: BufferSpecimen | None = None, buffer_noise: bool = False,
                  errors: ErrorQueue | None = None, max_displacement_m: float = EXCITER_STROKE_M,
-                 identity: str = IDENTITY) -> None:
+                 identity: str = IDENTITY, seed: int = 0) -> None:
         self.sim = sim
+        self.seed = seed
         self.buffer = buffer if buffer is not None else load_buffer()
         self.buffer_noise = buffer_noise
         self.errors = errors if errors is not None else ErrorQueue()
@@ -201,8 +214,11 @@ class Exciter:
         self.drive_rate_hz = DEFAULT_DRIVE_RATE_HZ
         self.drive_steps = 0
         self.runs = 0
+        #: The noise seed of the drive STARTed last: the rig's ``seed`` and the drive's samples.
+        self.test_seed = drive_seed(seed, np.zeros(1))
         self._bench: BufferBench | None = None
-        self._sim_source: DaqSource | None = None
+        self._rows = np.zeros((0, 0))
+        self._station_columns: tuple[dict[str, int] | None, dict[str, int]] = (None, {})
         self._handlers: dict[RigHeader, Callable[[Any], str | None]] = {
             RigHeader.IDN: lambda _: self.identity,
             RigHeader.RST: lambda _: self.reset(),
@@ -302,7 +318,7 @@ class Exciter:
         self.drive_rate_hz = float(rate_hz)
 
     def start(self) -> None:
-        """Play the drive into the mounted specimen, from rest.
+        """Play the drive into the mounted specimen, from rest, as a new test.
 
         Raises
         ------
@@ -315,8 +331,10 @@ class Exciter:
             raise RigRefusedError(ScpiCode.EXECUTION_ERROR, "no drive loaded (DRIVE:UPLOAD first)")
         zr_m = resample_drive(self.drive_m, self.drive_rate_hz, self.sim.dt_s)
         setup = self.setup
+        self.test_seed = drive_seed(self.seed, zr_m)
         if setup.specimen is Specimen.BUFFER:
-            self._bench = BufferBench(zr_m, self.sim.dt_s, self.buffer, noise=self.buffer_noise, seed=self.runs)
+            self._bench = BufferBench(zr_m, self.sim.dt_s, self.buffer, noise=self.buffer_noise,
+                                      seed=self.test_seed)
         else:
             self._bench = None
             try:
@@ -345,52 +363,54 @@ class Exciter:
 
     # -- stepping (simulation thread) ---------------------------------------------------------
     @property
-    def source(self) -> DaqSource:
-        """What the DAQ samples now: the buffer bench or the station's plant."""
-        if self._bench is not None:
-            return self._bench
-        if self._sim_source is None:
-            self._sim_source = SuspensionSource(self.sim)
-        return self._sim_source
+    def daq_channels(self) -> tuple[str, ...]:
+        """What the DAQ can sample now: the buffer bench's channels or the station's."""
+        return self._bench.daq_channels if self._bench is not None else tuple(self.daq_columns)
 
-    def advance(self, n_steps: int, on_step: Callable[[DaqSource], None] | None = None) -> int:
+    @property
+    def daq_columns(self) -> dict[str, int]:
+        """Column of each channel of :attr:`daq_channels` in the rows of :meth:`advance`."""
+        if self._bench is not None:
+            return self._bench.daq_columns
+        if self._station_columns[0] is not self.sim.columns:  # a new plant: look them up again
+            self._station_columns = (self.sim.columns, station_columns(self.sim.columns))
+        return self._station_columns[1]
+
+    def advance(self, n_steps: int) -> np.ndarray:
         """Play up to ``n_steps`` plant steps of the drive; DONE when it ends.
 
         Parameters
         ----------
         n_steps : int
             Steps to run at most (fewer when the drive ends).
-        on_step : callable, optional
-            Called after every step with :attr:`source` (the DAQ's sampling hook).
 
         Returns
         -------
-        int
-            Steps run (0 unless RUNNING).
+        ndarray
+            The row of every step run, in step order (:attr:`daq_columns` name the DAQ's
+            columns; no rows unless RUNNING).
         """
         if not self.running:
-            return 0
+            return self._rows[:0]
         target = self._bench if self._bench is not None else self.sim
         first = target.step_index
         n = min(n_steps, self.drive_steps - first)
-        source = self.source
+        width = len(self.daq_columns) if self._bench is not None else len(self.sim.columns)
+        if self._rows.shape[0] < n or self._rows.shape[1] != width:
+            self._rows = np.empty((max(n, 1), width))
+        rows = self._rows[:n]
         try:
-            if on_step is None:
-                target.advance(n)
-            else:
-                for _ in range(n):
-                    target.advance(1)
-                    on_step(source)
+            target.advance(n, rows)
         except (SbdsError, ValueError, FloatingPointError) as exc:
             # A plant or circuit failure mid-drive: the rig stops in ERROR, the bench sees why.
             self.state = RigState.ERROR
             self._come_to_rest()
             self.errors.push(ScpiCode.EXECUTION_ERROR, f"drive aborted at step {target.step_index}: {exc}"[:200])
-            return target.step_index - first
+            return self._rows[:0]
         if target.step_index >= self.drive_steps:
             self.state = RigState.DONE
             self._come_to_rest()
-        return n
+        return rows
 
     def _come_to_rest(self) -> None:
         if self._bench is None:

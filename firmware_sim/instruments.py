@@ -10,8 +10,8 @@ simulation loop's thread, which calls :meth:`RigStation.period` once per period:
 - :meth:`RigServer.service` parses the received bytes (``protocols.rig_wire``; faults go
   to the SCPI error queue that ``SYST:ERR?`` reads) and has the :class:`Exciter` carry
   out each command; replies go back through the server thread;
-- the exciter plays the drive, the :class:`~firmware_sim.daq.Acquisition` samples after
-  every step;
+- the exciter plays the drive, the :class:`~firmware_sim.daq.Acquisition` samples the
+  rows the plant wrote after every step;
 - :meth:`DaqServer.service` handles control messages (``configure``, ``start``, ``stop``,
   ``status``; ``protocols.daq_wire`` framing, bounded msgpack) and :meth:`DaqServer.flush`
   sends the finished blocks.
@@ -601,7 +601,7 @@ class RigStation:
         self.input_event = threading.Event()
         self.rig = None if rig_port is None else RigServer(exciter, host, rig_port, input_event=self.input_event)
         self.daq = None if daq_port is None else DaqServer(
-            self.acquisition, lambda: exciter.source.daq_channels, host, daq_port,
+            self.acquisition, lambda: exciter.daq_channels, host, daq_port,
             input_event=self.input_event, faults=daq_faults, overflow=daq_overflow)
 
     @property
@@ -654,8 +654,15 @@ class RigStation:
         """True while the exciter plays a drive."""
         return self.exciter.running
 
+    @property
+    def starts(self) -> int:
+        """Drives STARTed so far (a change: a new test began in the last :meth:`period`)."""
+        return self.exciter.runs
+
     def period(self, n_steps: int) -> int:
         """One period of the rig: apply commands, play up to ``n_steps`` steps, stream.
+
+        A period that STARTs a drive plays none of it (:attr:`starts` counts the STARTs).
 
         Returns
         -------
@@ -669,17 +676,20 @@ class RigStation:
         """
         self.input_event.clear()
         was_running = self.exciter.running
+        runs = self.exciter.runs
         if self.rig is not None:
             self.rig.service()
         if self.daq is not None:
             self.daq.service()
-        on_step = self.acquisition.on_step if self.acquisition.acquiring else None
-        steps = self.exciter.advance(n_steps, on_step)
+        # A drive STARTed now begins with the next period: its first sample goes out before
+        # its first step, as every later one (the lockstep loop restarts PlantStep there).
+        rows = self.exciter.advance(n_steps if self.exciter.runs == runs else 0)
+        self.acquisition.take_rows(rows, self.exciter.daq_columns)
         if was_running and not self.exciter.running:
             self.acquisition.end_of_run()  # drive ended or stopped: nothing held back
         if self.daq is not None:
             self.daq.flush()
-        return steps
+        return len(rows)
 
     def wait_for_input(self, timeout_s: float) -> bool:
         """Wait (idle loop) until a client sends something or ``timeout_s`` passes."""

@@ -74,13 +74,13 @@ class Sensors:
     ----------
     rate_hz : float
         Sampling rate; the plant must step at an integer multiple of it.
-    seed : int
+    seed : int or SeedSequence
         Noise seed (runs are reproducible).
     noise : bool
         False: ideal sensors (only ADC quantisation), for comparisons with theory.
     """
 
-    def __init__(self, rate_hz: float = 1000.0, *, seed: int = 0, noise: bool = True,
+    def __init__(self, rate_hz: float = 1000.0, *, seed: int | np.random.SeedSequence = 0, noise: bool = True,
                  accelerometer: Channel = ACCELEROMETER, travel: Channel = TRAVEL,
                  rocker_angle: Channel = ROCKER_ANGLE, motor_speed: Channel = MOTOR_SPEED) -> None:
         if not rate_hz > 0:
@@ -91,6 +91,10 @@ class Sensors:
         self.travel = travel
         self.rocker_angle = rocker_angle
         self.motor_speed = motor_speed
+        self.reseed(seed)
+
+    def reseed(self, seed: int | np.random.SeedSequence) -> None:
+        """Start the noise sequence again from ``seed`` (a new test, :meth:`FirmwareSim.new_test`)."""
         self._rng = np.random.default_rng(seed)
         self._z: list[float] = []
         self._next = 0

@@ -4,56 +4,120 @@
 one-process reference run drive the very same object directly, so a closed loop over CAN
 and the same loop in one process differ only by what crosses the bus.
 
-Co-simulation per plant step (1e-4 s): the absorber's relative velocity goes to the
-actuator circuit, whose force (held over the step) goes back into the plant. The plant's
-own damper is set to zero: all damping comes from the circuit (friction c0 included); the
-rotor inertia stays in the plant as the inerter mr.
+Co-simulation per plant step (1e-4 s), in the compiled kernel (:mod:`firmware_sim.kernel`):
+the absorber's relative velocity goes to the actuator circuit, whose force (held over the
+step) goes back into the plant. The plant's own damper is set to zero: all damping comes
+from the circuit (friction c0 included); the rotor inertia stays in the plant as the
+inerter mr. After every step the kernel writes one row (:attr:`FirmwareSim.columns`): the
+log, the DAQ and the sensors all read these rows, logged or not, real time or lockstep.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import operator
-from collections.abc import Mapping
+import zlib
 
 import numpy as np
 
+from firmware_sim import kernel
 from firmware_sim.actuator.circuit import Actuator
 from firmware_sim.actuator.datasheet import Datasheet, load_datasheet
 from firmware_sim.ecu import ActuatorEcu
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
-from firmware_sim.physics.timedomain import DEFAULT_DT_S, Plant
+from firmware_sim.physics.timedomain import DEFAULT_DT_S, ExtraOutputs, Plant
 from firmware_sim.sensors import Reading, Sensors
+from protocols.value_tables import Mode
 
-#: Channels logged at every plant step (the DAQ's view of the rig).
+#: Channels logged at every plant step (the DAQ's view of the rig); all but ``t_s`` are
+#: columns of the kernel's rows.
 LOG_CHANNELS = ("t_s", "zr_m", "sprung_acc", "deflection", "dynamic_load", "inertial_acc", "inertial_force",
                 "absorber_force", "sbds_deformation", "v_rel", "mode", "duty", "current_a", "soc")
+#: What the rig measures beyond the network's outputs (rows of the state and the inputs):
+#: the wire displacement of the sprung mass, the wheel pad load, the rocker angle, the
+#: absorber's relative velocity and the motor speed.
+RIG_OUTPUTS = ("sprung_disp", "exciter_force", "rocker_angle", "absorber_velocity", "motor_speed")
 
 
-@dataclasses.dataclass
+def rig_outputs(plant: Plant, params: SuspensionParameters, datasheet: Datasheet) -> ExtraOutputs:
+    """The rows of :data:`RIG_OUTPUTS` for ``plant`` (a clamped node, the rig frame, reads 0).
+
+    Parameters
+    ----------
+    plant : Plant
+    params : SuspensionParameters
+        For the wheel pad's ``ku`` and ``cu``: load ``ku (zr - zu) + cu (vr - vu)``.
+    datasheet : Datasheet
+        For the rocker's ``k_theta`` and the motion ratio ``i_g k_theta``.
+    """
+    nodes = plant.net.nodes
+    n = len(nodes)
+
+    def at(node: str, derivative: int, coeff: float, row: np.ndarray) -> np.ndarray:
+        if node in nodes:
+            row[derivative * n + nodes.index(node)] += coeff
+        return row
+
+    no_input = np.zeros(4)
+    upper, lower = plant.net.absorber
+    stroke = at(lower, 0, -1.0, at(upper, 0, 1.0, np.zeros(2 * n)))
+    velocity = plant.absorber_velocity_row
+    pad = at("u", 1, -params.cu, at("u", 0, -params.ku, np.zeros(2 * n)))
+    return (("sprung_disp", at("s", 0, 1.0, np.zeros(2 * n)), no_input),
+            ("exciter_force", pad, np.array((params.ku, params.cu, 0.0, 0.0))),
+            ("rocker_angle", datasheet.k_theta * stroke, no_input),
+            ("absorber_velocity", velocity.copy(), no_input),
+            ("motor_speed", datasheet.motion_ratio * velocity, no_input))
+
+
+def drive_seed(seed: int, zr_m: np.ndarray) -> np.random.SeedSequence:
+    """Noise seed of a drive: the rig's seed and the drive's samples.
+
+    A test's noise so depends only on what is run, never on the order of the tests or on
+    how long the rig idled; two drives on the same road (with and without the SBDS, or
+    under two control laws) see the same sensor noise.
+    """
+    return np.random.SeedSequence((int(seed), zlib.crc32(np.ascontiguousarray(zr_m, dtype=np.float64).tobytes())))
+
+
 class StepLog:
-    """Per-step channels of a run, grown in chunks (bounded by ``max_samples``)."""
+    """Per-step channels of a run (:data:`LOG_CHANNELS`), kept in chunks of preallocated rows.
 
-    max_samples: int = 50_000_000
-    _chunks: list[np.ndarray] = dataclasses.field(default_factory=list)
-    _rows: list[tuple[float, ...]] = dataclasses.field(default_factory=list)
+    Parameters
+    ----------
+    max_samples : int
+        Steps kept at most; beyond it the oldest chunks go.
+    chunk_samples : int
+        Rows per chunk.
+    """
 
-    def append(self, row: tuple[float, ...]) -> None:
-        self._rows.append(row)
-        if len(self._rows) >= 65536:
-            self.flush()
+    def __init__(self, max_samples: int = 50_000_000, chunk_samples: int = 65_536) -> None:
+        self.max_samples = max_samples
+        self.chunk_samples = chunk_samples
+        self._chunks: list[np.ndarray] = []
+        self._fill = chunk_samples  # rows used in the last chunk (full: a new one is due)
 
-    def flush(self) -> None:
-        if self._rows:
-            self._chunks.append(np.asarray(self._rows, dtype=float))
-            self._rows = []
-            total = sum(len(c) for c in self._chunks)
-            while total > self.max_samples and self._chunks:
-                total -= len(self._chunks.pop(0))
+    def append(self, t_s: np.ndarray, rows: np.ndarray) -> None:
+        """Keep the steps at times ``t_s`` whose logged columns (:data:`LOG_CHANNELS` after
+        ``t_s``, in that order) are ``rows``."""
+        done = 0
+        while done < len(t_s):
+            if self._fill == self.chunk_samples:
+                self._chunks.append(np.empty((self.chunk_samples, len(LOG_CHANNELS))))
+                self._fill = 0
+                if len(self._chunks) * self.chunk_samples > self.max_samples + self.chunk_samples:
+                    self._chunks.pop(0)
+            n = min(len(t_s) - done, self.chunk_samples - self._fill)
+            chunk = self._chunks[-1]
+            chunk[self._fill:self._fill + n, 0] = t_s[done:done + n]
+            chunk[self._fill:self._fill + n, 1:] = rows[done:done + n]
+            self._fill += n
+            done += n
 
     def arrays(self) -> dict[str, np.ndarray]:
-        self.flush()
-        data = np.concatenate(self._chunks) if self._chunks else np.zeros((0, len(LOG_CHANNELS)))
+        """Every logged channel over the run (copies)."""
+        if self._chunks:
+            data = np.concatenate([*self._chunks[:-1], self._chunks[-1][:self._fill]])
+        else:
+            data = np.zeros((0, len(LOG_CHANNELS)))
         return {name: data[:, i] for i, name in enumerate(LOG_CHANNELS)}
 
 
@@ -77,11 +141,15 @@ class FirmwareSim:
     sensors : Sensors, optional
         Sensor front end (default: 1 kHz, noise, seed 0).
     soc0 : float
-        Initial storage state of charge.
+        Storage state of charge at boot and at the start of every test (:meth:`new_test`).
     log : bool
         Keep per-step channels (:attr:`log`).
     ecu_clock : callable, optional
-        The ECU watchdog's wall clock.
+        The ECU watchdog's clock.
+    command_timeout_s : float, optional
+        The ECU's command timeout.
+    sprung_fixed, torsion_bar : bool
+        Rig set-up (sprung mass clamped; torsion bar connected).
     """
 
     def __init__(self, zr_m: np.ndarray, *, params: SuspensionParameters | None = None,
@@ -91,11 +159,13 @@ class FirmwareSim:
                  torsion_bar: bool = True) -> None:
         self.params = params or load_parameters()
         self.dt_s = dt_s
+        self.soc0 = soc0
         self.actuator = Actuator(datasheet or load_datasheet(), soc=soc0)
         kwargs = {} if command_timeout_s is None else {"command_timeout_s": command_timeout_s}
         self.ecu = ActuatorEcu(self.actuator, **kwargs, **({"clock": ecu_clock} if ecu_clock else {}))
         self.sensors = sensors or Sensors()
         self._keep_log = log
+        self._rows = np.zeros((0, 0))
         self.load_road(zr_m, configuration=configuration, sprung_fixed=sprung_fixed, torsion_bar=torsion_bar,
                        repeat=repeat)
 
@@ -104,8 +174,8 @@ class FirmwareSim:
         """Rebuild the plant for a rig set-up and a new road, at rest on the road's first sample.
 
         The actuator (mode, duty, storage), the ECU (latch, counters) and the sensors carry
-        on, as on the rig where the exciter is reprogrammed between tests while the actuator
-        firmware keeps running. The step count and the log start again. None keeps a setting.
+        on (:meth:`new_test` resets them). The step count and the log start again. None
+        keeps a setting.
 
         Parameters
         ----------
@@ -141,215 +211,126 @@ class FirmwareSim:
         self.step_index = 0
         self._road_index = 0
         self.plant.reset(self.zr[0])
+        # Every rig reads an SBDS deformation (zero without an SBDS), as the DAQ's channel list.
+        no_sbds = (("sbds_deformation", np.zeros(len(self.plant.x)), np.zeros(4)),)
+        extra = (*(() if "sbds_deformation" in self.plant.outputs else no_sbds),
+                 *rig_outputs(self.plant, self.params, self.actuator.datasheet))
+        # The plant's own damper is zero: the circuit is the absorber's damping.
+        self._matrices = self.plant.matrices(0.0, extra)
+        measured = (*self.plant.outputs, *(name for name, _, _ in extra))
+        #: Column of every channel in the kernel's rows (:meth:`advance`).
+        self.columns = {name: i for i, name in enumerate((*kernel.RIG_COLUMNS, *measured))}
+        self._measured0 = len(kernel.RIG_COLUMNS)
+        self._log_columns = [self.columns[name] for name in LOG_CHANNELS[1:]]
+        self._now = np.zeros(len(measured))
+        kernel.measure(self._matrices, self.plant.state, self.plant.x, self._now)
         self.log = StepLog() if self._keep_log else None
-        self._upper, self._lower = self.plant.net.absorber
-        nodes = self.plant.net.nodes
-        # Velocity rows of the absorber's ends (a clamped end, the rig frame, reads zero).
-        self._sel = np.zeros(2 * len(nodes))
-        for node, sign in ((self._upper, 1.0), (self._lower, -1.0)):
-            if node in nodes:
-                self._sel[len(nodes) + nodes.index(node)] = sign
-        #: Blocks :meth:`advance` stepped as one :class:`FeedbackBlock`, and those a contact
-        #: change inside sent back to stepping one by one.
-        self.blocks_fused = self.blocks_stepped = 0
-        self._out_names = self.plant.outputs
-        self.last_current_a = 0.0
-        self.last_dc_voltage_v = 0.0
         self.finished = False
+
+    def new_test(self, seed: np.random.SeedSequence | int) -> None:
+        """A new test starts: the actuator back to PASSIVE at :attr:`soc0` with an empty
+        ledger, the ECU back to its boot latch, the sensors reseeded with ``seed``.
+
+        So a test's result does not depend on the tests before it (their storage charge,
+        the latch, how many noise samples they drew).
+        """
+        self.actuator.reset(mode=Mode.PASSIVE, duty=0.0, soc=self.soc0)
+        self.ecu.reset()
+        self.sensors.reseed(seed)
 
     def rest(self) -> None:
         """Bring the plant to rest where the road now stands (the drive stopped); the log stays."""
         self.plant.reset(self.plant.zr)
-        self.last_current_a = 0.0
-        self.last_dc_voltage_v = 0.0
+        state = self.actuator.state[0]
+        state["current_a"] = state["link_v"] = 0.0
+        kernel.measure(self._matrices, self.plant.state, self.plant.x, self._now)
 
     @property
     def time_s(self) -> float:
         return self.step_index * self.dt_s
 
-    def advance(self, n_steps: int) -> None:
-        """Advance the plant and actuator ``n_steps`` steps (the road wraps if ``repeat``)."""
-        plant, act, dt = self.plant, self.actuator, self.dt_s
-        sel = self._sel
-        if self.log is None and (self._block_loop(n_steps, sel) or self._hot_loop(n_steps, sel)):
-            return
-        for _ in range(n_steps):
-            nxt = self._road_index + 1
-            if nxt >= len(self.zr):
+    @property
+    def last_current_a(self) -> float:
+        """DC-side current of the last step [A]."""
+        return float(self.actuator.state[0]["current_a"])
+
+    @property
+    def last_dc_voltage_v(self) -> float:
+        """DC-link voltage of the last step [V]."""
+        return float(self.actuator.state[0]["link_v"])
+
+    @property
+    def peak_current_a(self) -> float:
+        """Largest DC-side current of the steps the last :meth:`advance` ran [A]."""
+        return float(self.actuator.state[0]["peak_current_a"])
+
+    @property
+    def peak_dc_voltage_v(self) -> float:
+        """Largest DC-link voltage of the steps the last :meth:`advance` ran [V]."""
+        return float(self.actuator.state[0]["peak_link_v"])
+
+    def advance(self, n_steps: int, rows: np.ndarray | None = None) -> int:
+        """Advance the plant and actuator up to ``n_steps`` steps (the road wraps if ``repeat``).
+
+        Parameters
+        ----------
+        n_steps : int
+            Steps to run (fewer when a road that does not repeat ends: :attr:`finished`).
+        rows : ndarray, optional
+            ``(n_steps, len(columns))`` buffer for the kernel's row after every step (see
+            :attr:`columns`); an internal one when None.
+
+        Returns
+        -------
+        int
+            Steps run.
+        """
+        if rows is None:
+            if self._rows.shape[0] < n_steps or self._rows.shape[1] != len(self.columns):
+                self._rows = np.empty((n_steps, len(self.columns)))
+            rows = self._rows
+        state = self.actuator.state
+        state[0]["peak_current_a"] = state[0]["peak_link_v"] = 0.0
+        done = 0
+        while done < n_steps:
+            room = len(self.zr) - 1 - self._road_index
+            if room == 0:
                 if not self.repeat:
                     self.finished = True
-                    return
-                nxt = 0
+                    break
                 # Restart the road from where the plant stands: keep continuity. In place:
                 # a new array per wrap fragmented the heap (firmware RSS grew ~30 KiB/s).
                 self.zr += self.zr[-1] - self.zr[0]
-            v_rel = float(sel @ plant.x)
-            if self.log is None:
-                force, self.last_current_a, self.last_dc_voltage_v = act.step_force(v_rel, dt)
-                plant.step(self.zr[nxt], force_n=force, cs=0.0)
-                self._road_index = nxt
-                self.step_index += 1
+                self._road_index = 0
                 continue
-            out = act.step(v_rel, dt)
-            plant.step(self.zr[nxt], force_n=out.force_n, cs=0.0)
-            self._road_index = nxt
-            self.step_index += 1
-            self.last_current_a = out.current_a
-            self.last_dc_voltage_v = out.dc_link_voltage_v
+            n = min(n_steps - done, room)
+            kernel.advance_rig(self._matrices, self.actuator.constants, self.plant.state, self.plant.x, state,
+                               self.zr, self._road_index, n, rows[done:done + n])
+            self._road_index += n
+            done += n
+        if done:
+            self._now[:] = rows[done - 1, self._measured0:]
             if self.log is not None:
-                y = plant.outputs_now()
-                self.log.append((self.time_s, plant.zr, y["sprung_acc"], y["deflection"], y["dynamic_load"],
-                                 y["inertial_acc"], y["inertial_force"], out.force_n + y["inertial_force"],
-                                 y.get("sbds_deformation", 0.0), v_rel, float(out.mode), out.duty,
-                                 out.current_a, out.soc))
+                t_s = (self.step_index + np.arange(1, done + 1)) * self.dt_s
+                self.log.append(t_s, rows[:done].take(self._log_columns, axis=1))
+        self.step_index += done
+        if done:
+            self.ecu.check_power(self.peak_current_a, self.peak_dc_voltage_v, self.time_s)
+        return done
 
-    def _block_loop(self, n_steps: int, sel: np.ndarray) -> bool:
-        """:meth:`_hot_loop` as one :class:`~firmware_sim.physics.timedomain.FeedbackBlock`.
-
-        The plant part of ``n_steps`` steps is linear maps built once per regime; what is
-        left per step is the circuit's scalar algebra (the same as in :meth:`_hot_loop`)
-        and the forces' effect on the velocities still to come. False (nothing done)
-        where :meth:`_hot_loop` would decline, and when the contact regime changes
-        inside the block (then :meth:`_hot_loop` redoes it step by step, locating the
-        contact).
-        """
-        plant, act = self.plant, self.actuator
-        consts = act.hot_loop_constants()
-        start = self._road_index
-        end = start + n_steps
-        if consts is None or end >= len(self.zr):
-            return False
-        kem, drop, gain, kforce, c0, rm = consts
-        regime = plant.regime
-        block = plant.feedback_block(regime, n_steps, sel)
-        z_next = self.zr[start + 1:end + 1]
-        q = block.stacked(plant.x, plant.zr, z_next)
-        ns = len(plant.x)
-        v_free = (block.free_v @ q).tolist()
-        forces: list[float] = []
-        # Sums over the block for the circuit's energy ledger, with |drive| factored out
-        # (i = |drive| gain, link = |drive| (1 - Rm gain)): the terms of _hot_loop.
-        s_emf = s_fric = s_sq = s_abs = 0.0
-        drive = v = 0.0
-        for k in range(n_steps):
-            v = v_free[k] + sum(map(operator.mul, block.taps[k], forces))
-            e = kem * v
-            drive = e - 0.5 * (abs(e + drop) - abs(e - drop))
-            ad = abs(drive)
-            s_emf += abs(v) * ad
-            s_fric += v * v
-            s_sq += ad * ad
-            s_abs += ad
-            forces.append(kforce * drive + c0 * v)
-        q[block.force_columns] = forces
-        out = block.out @ q
-        if plant.end_stops:
-            d = out[ns:].tolist()
-            stroke = plant.stroke_m
-            if regime == 0:
-                inside = -stroke <= min(d) and max(d) <= stroke
-            else:
-                inside = min(d) > stroke if regime > 0 else max(d) < -stroke
-            if not inside:
-                self.blocks_stepped += 1
-                return False
-        i = abs(drive) * gain
-        link = abs(drive) - rm * i
-        act.book_hot_loop(emf_vas=kem * gain * s_emf, friction_w=c0 * s_fric, copper_w=rm * gain * gain * s_sq,
-                          diodes_w=drop * gain * s_abs, load_w=(1.0 - rm * gain) * gain * s_sq, dt_s=self.dt_s,
-                          current_a=i, link_v=link)
-        zr_before = float(z_next[-2]) if n_steps > 1 else plant.zr
-        plant.x, plant.zr = out[:ns].copy(), float(z_next[-1])
-        plant.vr = (plant.zr - zr_before) / self.dt_s
-        plant.force_n = forces[-1]
-        plant.cs = 0.0
-        plant.steps += n_steps
-        self._road_index = end
-        self.step_index += n_steps
-        self.last_current_a, self.last_dc_voltage_v = i, link
-        self.blocks_fused += 1
-        return True
-
-    def _hot_loop(self, n_steps: int, sel: np.ndarray) -> bool:
-        """:meth:`advance` without a log, fused: the same arithmetic as ``Actuator.step`` +
-        ``Plant.step`` per step, with no calls or objects in the loop (the real-time
-        firmware spends most of its CPU here). False (nothing done) where the actuator
-        needs its own step (REGEN, switching model) or the road ends or wraps within the
-        block; an end-stop regime change within a step goes through the plant's own
-        contact location.
-        """
-        plant, act, dt = self.plant, self.actuator, self.dt_s
-        consts = act.hot_loop_constants()
-        end = self._road_index + n_steps
-        if consts is None or end >= len(self.zr):
-            return False
-        kem, drop, gain, kforce, c0, rm = consts
-        sys_ = plant.system(plant.regime, 0.0)
-        phi, g, g1 = sys_.Phi, sys_.G, sys_.G1
-        zr = self.zr
-        x = plant.x
-        zr_now = plant.zr
-        regime = plant.regime
-        emf = fric = copper = diodes = load = 0.0
-        i = link = force = vr = 0.0
-        for k in range(self._road_index + 1, end + 1):
-            v = float(sel @ x)
-            e = kem * v
-            drive = e - 0.5 * (abs(e + drop) - abs(e - drop))
-            i = abs(drive) * gain
-            link = abs(drive) - rm * i
-            force = kforce * drive + c0 * v
-            emf += kem * abs(v) * i
-            fric += c0 * v * v
-            copper += rm * i * i
-            diodes += drop * i
-            load += link * i
-            z_next = float(zr[k])
-            dz = z_next - zr_now
-            vr = dz / dt
-            u = np.array((zr_now, vr, force, 1.0))
-            x_new = phi @ x + g @ u + g1 * dz
-            new = plant.contact(x_new, regime)
-            if new != regime:
-                x_new, new, _ = plant.contact_step(x, u, regime, sys_.cs, x_new)
-                regime = new
-                sys_ = plant.system(regime, 0.0)
-                phi, g, g1 = sys_.Phi, sys_.G, sys_.G1
-            x = x_new
-            zr_now = z_next
-        plant.x, plant.zr, plant.vr, plant.force_n = x, zr_now, vr, force
-        plant.cs, plant.regime = sys_.cs, regime
-        plant.steps += n_steps
-        act.book_hot_loop(emf_vas=emf, friction_w=fric, copper_w=copper, diodes_w=diodes, load_w=load, dt_s=dt,
-                          current_a=i, link_v=link)
-        self._road_index = end
-        self.step_index += n_steps
-        self.last_current_a, self.last_dc_voltage_v = i, link
-        return True
-
-    def absorber_stroke(self) -> float:
-        """Stroke of the absorber's ends from static equilibrium (upper minus lower) [m]."""
-        nodes = self.plant.net.nodes
-        z = {nd: self.plant.node(nd, 0) for nd in (self._upper, self._lower) if nd in nodes}
-        return z.get(self._upper, 0.0) - z.get(self._lower, 0.0)
+    def measured(self, name: str) -> float:
+        """A measured output at the present state (a network output or one of :data:`RIG_OUTPUTS`)."""
+        return float(self._now[self.columns[name] - self._measured0])
 
     def absorber_velocity(self) -> float:
         """Relative velocity of the absorber's ends (upper minus lower) [m/s]."""
-        nodes = self.plant.net.nodes
-        v = {nd: self.plant.node(nd, 1) for nd in (self._upper, self._lower) if nd in nodes}
-        return v.get(self._upper, 0.0) - v.get(self._lower, 0.0)
-
-    def outputs(self) -> Mapping[str, float]:
-        """True plant outputs at the present state."""
-        return self.plant.outputs_now()
+        return self.measured("absorber_velocity")
 
     def read_sensors(self) -> Reading:
         """Sample the sensors now: sprung mass acceleration, suspension travel zs - zu, the
         rocker angle (k_theta times the absorber's stroke) and the motor speed."""
-        y = self.plant.outputs_now()
-        ds = self.actuator.datasheet
-        return self.sensors.sample(y["sprung_acc"], y["deflection"], ds.k_theta * self.absorber_stroke(),
-                                   ds.motion_ratio * self.absorber_velocity(), self.step_index)
+        return self.sensors.sample(self.measured("sprung_acc"), self.measured("deflection"),
+                                   self.measured("rocker_angle"), self.measured("motor_speed"), self.step_index)
 
     def sensor_frames(self, plant_step: int) -> dict[str, dict[str, float | int]]:
         """The signals (DBC names) of the AbsorberFrame and the SensorFrame of one sample of
@@ -363,11 +344,10 @@ class FirmwareSim:
                                 "AccClipped": int(r.acc_clipped), "TravelClipped": int(r.travel_clipped),
                                 "SensorFault": 0, "PlantStep": step}}
 
-    def status_signals(self, codec_counters: Mapping[str, int] | None = None) -> dict[str, float | int]:
+    def status_signals(self, codec_counters: dict[str, int] | None = None) -> dict[str, float | int]:
         """ActuatorStatus signals (DBC names)."""
         act = self.actuator
-        v_rel = self.absorber_velocity()
         return {"Mode": int(act.mode), "FaultBits": int(self.ecu.fault_bits(dict(codec_counters or {}))),
-                "AppliedDuty": act.duty, "MotorSpeed": act.datasheet.motion_ratio * v_rel,
+                "AppliedDuty": act.duty, "MotorSpeed": self.measured("motor_speed"),
                 "MotorCurrent": self.last_current_a, "DcVoltage": self.last_dc_voltage_v,
                 "StorageSoc": act.soc}

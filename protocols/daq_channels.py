@@ -48,6 +48,13 @@ _TABLE: tuple[DaqChannel, ...] = (
     DaqChannel("absorber_force", "N", "absorber force: circuit force plus inertial force (truth)"),
     DaqChannel("sbds_deformation", "m", "SBDS buffer deformation, 0 without SBDS (truth)"),
     DaqChannel("absorber_velocity", "m/s", "absorber relative velocity (truth)"),
+    # The absorber's energy ledger, cumulative (balance residual: energy_in - energy_stored - heat_total).
+    DaqChannel("energy_in", "J", "mechanical work into the absorber's circuit (force times relative velocity)"),
+    DaqChannel("energy_stored", "J", "energy into the storage (REGEN, after the converter's efficiency)"),
+    DaqChannel("heat_total", "J", "every dissipation: Rm, diodes, Rh, Rb, converter, friction"),
+    DaqChannel("heat_rh", "J", "heat in the energy-consumption resistor Rh (ENERGY)"),
+    DaqChannel("heat_rb", "J", "heat in the passive resistor Rb (PASSIVE)"),
+    DaqChannel("heat_rm", "J", "heat in the motor's winding resistance Rm"),
     # The SBDS buffer alone on the single-DOF bench.
     DaqChannel("buffer_disp", "m", "buffer displacement (LVDT)"),
     DaqChannel("buffer_force", "N", "buffer force (load cell), compression positive"),
@@ -60,7 +67,7 @@ CHANNELS: Mapping[str, DaqChannel] = types.MappingProxyType({c.name: c for c in 
 SUSPENSION_CHANNELS: tuple[str, ...] = (
     "sprung_acc", "sprung_disp", "exciter_disp", "exciter_force", "rocker_angle", "motor_current",
     "motor_voltage", "dynamic_load", "deflection", "inertial_acc", "absorber_force", "sbds_deformation",
-    "absorber_velocity")
+    "absorber_velocity", "energy_in", "energy_stored", "heat_total", "heat_rh", "heat_rb", "heat_rm")
 
 #: What the buffer bench provides, in the order of its DAQ rows (the exciter's own displacement
 #: and force read the same as the buffer's there).

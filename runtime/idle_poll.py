@@ -23,6 +23,8 @@ import sys
 import time
 from collections.abc import Iterable, Sequence
 
+from runtime.cli import stop_on_signals
+
 #: Empty loop passes between two looks at the parent (about 0.3 ms of Python here):
 #: rare enough to stay off the kernel, often enough to exit soon after an orphaning.
 _SPIN_BATCH = 10_000
@@ -182,13 +184,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if poll.reason is not None:
         print(f"error: {poll.describe()}", file=sys.stderr)
         return 2
-    stop = []
     # A flag, not KeyboardInterrupt: a second Ctrl-C must not cut the spinners' reaping short.
-    for signum in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(signum, lambda *_: stop.append(True))
-    with poll:
+    with stop_on_signals() as stop, poll:
         print(poll.describe(), flush=True)
-        while not stop and all(p.poll() is None for p in poll.procs):
+        while not stop.requested and all(p.poll() is None for p in poll.procs):
             time.sleep(0.2)
     return 0
 

@@ -3,7 +3,9 @@
 
 Runs 20 s of ISO 8608 random road at the 1e-4 s step through the SBDS configuration with
 end stops (E class at 30 km/h, and a rougher road on which the end stops engage many more
-times), and compares :func:`firmware_sim.physics.timedomain.simulate`, on the same input, with
+times), and compares :func:`firmware_sim.physics.timedomain.simulate` (the compiled plant
+kernel, :mod:`firmware_sim.kernel`, that every path of the project steps), on the same
+input, with
 
 (a) ``scipy.integrate.solve_ivp`` RK45 (rtol 1e-8, atol 1e-10) of the same continuous
     piecewise-linear system: road displacement linearly interpolated between samples, road
@@ -28,8 +30,10 @@ ever asked to follow a smooth (linear, constant-coefficient) right-hand side.
 
 Outputs compared: ``sprung_acc``, ``deflection``, ``sbds_deformation`` (absolute and relative
 to the channel's RMS over the window). A final block prints PASS/FAIL against the targets:
-``simulate`` >= 20x real time; >= 10x faster than RK45 at equal or better accuracy; no
-slower than ``forced_response`` on the linear case.
+``simulate`` >= 1000x real time (after the first call) on E 30 km/h with end stops, >= 20x
+on the rougher road; >= 10x faster than RK45 at equal or better accuracy; no slower than
+``forced_response`` on the linear case. First it times the first call of ``simulate`` in
+a fresh process, with an empty numba cache (the compile) and with the cache.
 
 Usage: ``python scripts/bench_sim.py [--quick] [--ref-window S]`` (``--quick``: 2 s runs,
 short reference). BLAS runs single-threaded unless ``OPENBLAS_NUM_THREADS`` is set.
@@ -40,7 +44,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -63,9 +69,11 @@ from firmware_sim.physics.roads import RoadSpec, generate_road  # noqa: E402
 from firmware_sim.physics.timedomain import Plant, SimulationResult, continuous_model, simulate  # noqa: E402
 
 DT_S = 1e-4
-#: How this version of simulate decides contact (the lead's original decided it at step ends).
-CONTACT = "contact located in-step" if hasattr(Plant, "contact_step") else "contact at step ends"
+#: How simulate decides contact.
+CONTACT = "compiled kernel, contact located in-step"
 CHANNELS = ("sprung_acc", "deflection", "sbds_deformation")
+#: Real-time factor targets: E 30 km/h with end stops (issue 12), any road.
+RT_TARGET_E30 = 1000.0
 RT_TARGET = 20.0
 IVP_TARGET = 10.0
 RK45 = {"method": "RK45", "rtol": 1e-8, "atol": 1e-10}
@@ -149,7 +157,11 @@ def make_case(name: str, road_class: str, speed_kmh: float, duration_s: float, s
 
 # -- methods ------------------------------------------------------------------------------------
 
-def time_simulate(case: Case, repeats: int = 3) -> tuple[float, SimulationResult]:
+#: Timed runs of simulate per case (the best counts: the least disturbed by other load).
+REPEATS = 5
+
+
+def time_simulate(case: Case, repeats: int = REPEATS) -> tuple[float, SimulationResult]:
     """Best wall time of ``simulate`` over ``repeats`` runs, each on a fresh plant (discretisation included)."""
     simulate(case.plant(), case.zr[:2000])  # warm-up (first calls into SciPy), not timed
     best, res = np.inf, None
@@ -301,15 +313,48 @@ def sim_channels(res: SimulationResult) -> dict[str, np.ndarray]:
 
 # -- main ---------------------------------------------------------------------------------------
 
+#: The first call of simulate in a fresh process (imports excluded).
+FIRST_CALL = """
+import time
+from firmware_sim.physics.parameters import load_parameters
+from firmware_sim.physics.roads import RoadSpec, generate_road
+from firmware_sim.physics.timedomain import Plant, simulate
+road = generate_road(RoadSpec(road_class="E", speed_kmh=30.0, duration_s=0.1, rate_hz=1e4, seed=1)).zr_m
+plant = Plant.from_parameters(load_parameters(), "sbds")
+t0 = time.perf_counter()
+simulate(plant, road)
+print(time.perf_counter() - t0)
+"""
+
+
+def first_call_s(cache_dir: str | None) -> float:
+    """Wall time of simulate's first call in a new process; ``cache_dir``: an empty numba cache."""
+    env = dict(os.environ)
+    if cache_dir is not None:
+        env["NUMBA_CACHE_DIR"] = cache_dir
+    out = subprocess.run([sys.executable, "-c", FIRST_CALL], env=env, capture_output=True, text=True, check=True)
+    return float(out.stdout.split()[-1])
+
+
+def compile_case(summary: list) -> None:
+    with tempfile.TemporaryDirectory() as empty:
+        cold = first_call_s(empty)
+    first_call_s(None)  # fills the project's own cache if it was empty
+    warm = first_call_s(None)
+    print(f"\n== first call of simulate in a new process (imports excluded): {cold:.1f} s with an empty numba "
+          f"cache (the compile), {warm:.2f} s with the cache")
+    summary.append(("first call with the cache < 1 s", warm < 1.0, f"{warm:.2f} s (compile {cold:.1f} s)"))
+
+
 def stop_case(name: str, road_class: str, speed: float, duration: float, ref_window: float, seed: int,
-              summary: list) -> None:
+              summary: list, rt_target: float = RT_TARGET) -> None:
     case, desc = make_case(name, road_class, speed, duration, seed, end_stops=True)
     n_all = len(case.zr)
     n_ref = min(n_all, int(round(ref_window / DT_S)))
     print(f"\n== {name}: {desc}, SBDS configuration 1 with end stops, dt {DT_S:g} s")
     wall, res = time_simulate(case)
     rt = duration / wall
-    print(f"  simulate       wall {wall * 1e3:8.1f} ms (best of 3)  real-time factor {rt:7.1f}x  "
+    print(f"  simulate       wall {wall * 1e3:8.1f} ms (best of {REPEATS})  real-time factor {rt:7.1f}x  "
           f"end-stop engagements {res.stop_engagements} (contact {np.mean(res.channels['contact'] != 0):.1%}"
           " of samples)")
     w_rk, x_rk, nfev_rk = run_rk45(case, n_all)
@@ -340,8 +385,8 @@ def stop_case(name: str, road_class: str, speed: float, duration: float, ref_win
     ratio = w_rk / wall
     acc_ok = worst(e_sim) <= worst(e_rk)
     summary.append((f"{name}: end stops engage", res.stop_engagements > 0, f"{res.stop_engagements} engagements"))
-    summary.append((f"{name}: simulate >= {RT_TARGET:g}x real time", rt >= RT_TARGET,
-                    f"{wall * 1e3:.0f} ms for {duration:g} s = {rt:.1f}x"))
+    summary.append((f"{name}: simulate >= {rt_target:g}x real time", rt >= rt_target,
+                    f"{wall * 1e3:.1f} ms for {duration:g} s = {rt:.1f}x"))
     summary.append((f"{name}: >= {IVP_TARGET:g}x faster than RK45", ratio >= IVP_TARGET, f"{ratio:.1f}x"))
     summary.append((f"{name}: accuracy >= RK45's", acc_ok,
                     f"worst rel err simulate {worst(e_sim):.1e} vs RK45 {worst(e_rk):.1e}"))
@@ -354,7 +399,7 @@ def linear_case(duration: float, ref_window: float, seed: int, summary: list) ->
     n_ref = min(n_all, int(round(ref_window / DT_S)))
     print(f"\n== linear case: {desc}, SBDS configuration 1 without end stops, dt {DT_S:g} s")
     wall, res = time_simulate(case)
-    print(f"  simulate         wall {wall * 1e3:8.1f} ms (best of 3)  real-time factor {duration / wall:7.1f}x")
+    print(f"  simulate         wall {wall * 1e3:8.1f} ms (best of {REPEATS})  real-time factor {duration / wall:7.1f}x")
     w_fr, y_fr = run_forced_response(case)
     print(f"  forced_response  wall {w_fr * 1e3:8.1f} ms (best of 3, FOH input)  "
           f"forced_response / simulate = {w_fr / wall:.1f}x")
@@ -390,7 +435,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"bench_sim: {duration:g} s runs at dt {DT_S:g} s{' (--quick: targets are for 20 s runs)' if args.quick else ''}; "
           f"simulate: {CONTACT}; OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
     summary: list[tuple[str, bool, str]] = []
-    stop_case("E 30", "E", 30.0, duration, ref_window, args.seed, summary)
+    compile_case(summary)
+    stop_case("E 30", "E", 30.0, duration, ref_window, args.seed, summary, RT_TARGET_E30)
     stop_case(f"{rough_class} {float(rough_speed):g}", rough_class, float(rough_speed), duration, ref_window,
               args.seed, summary)
     linear_case(duration, lin_window, args.seed, summary)

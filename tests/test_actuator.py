@@ -239,7 +239,7 @@ def test_actuator_boots_passive_and_clamps_the_duty() -> None:
 
 
 def test_over_current_is_reported() -> None:
-    out = Actuator(SHEET, mode=Mode.ENERGY, duty=1.0).run(np.array([0.5, -1.5]), DT_S)
+    out = Actuator(SHEET, mode=Mode.ENERGY, duty=1.0).run(np.array([0.5, -3.0]), DT_S)
     np.testing.assert_array_equal(out.over_current, [False, True])
 
 

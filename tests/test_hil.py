@@ -11,7 +11,7 @@ import pytest
 from bench.launch import BusChoice, Hil
 from bench.reference_loop import run_reference_loop
 from firmware_sim.physics.roads import RoadSpec, generate_road
-from protocols.can_codec import signal_resolutions
+from firmware_sim.simulator import LOG_CHANNELS
 from tests import faultkit as fk
 from tests.buses import bus_spec, remote_bridge  # noqa: F401  (fixtures)
 
@@ -22,18 +22,14 @@ def road_args(duration_s: float) -> list[str]:
     return ["--road", "E", "--speed-kmh", "40", "--road-duration-s", str(duration_s), "--seed", "0", "--once"]
 
 
-#: Wall-clock safety nets widened for the determinism test: lockstep is paced by the plant,
-#: but the watchdogs and E2E no-data timeouts run on the wall clock, and a slow machine
-#: (UML on 2 cores) can pause a process for longer than the 50 ms defaults.
-WIDE = {"fw": ["--command-timeout-ms", "5000", "--no-data-timeout-s", "5"],
-        "ct": ["--lockstep-grace-s", "5", "--no-data-timeout-s", "5"]}
-
-
-def test_lockstep_closed_loop_matches_one_process_run(bus_spec, tmp_path):  # noqa: F811
-    duration = 10.0
-    fw_args = ["--clock", "lockstep", "--run-s", str(duration), "--log-npz", "fw.npz", *road_args(duration),
-               *WIDE["fw"]]
-    ct_args = ["--clock", "lockstep", "--law", "skyhook", *WIDE["ct"]]
+@pytest.mark.parametrize(("law", "duration"), [("skyhook", 10.0), ("lqr", 3.0)])
+def test_lockstep_closed_loop_matches_one_process_run(law, duration, bus_spec, tmp_path):  # noqa: F811
+    # The daemons with their defaults: in lockstep their watchdogs and E2E checks run on
+    # the plant's clock, so the run is the reference to the last bit. The lqr law's
+    # observer integrates every frame it is given: over CAN and in one process it must see
+    # the same frames in the same order, or the runs drift apart.
+    fw_args = ["--clock", "lockstep", "--run-s", str(duration), "--log-npz", "fw.npz", *road_args(duration)]
+    ct_args = ["--clock", "lockstep", "--law", law]
     with Hil(tmp_path, bus=BusChoice(bus_spec.interface, bus_spec.channel), firmware_args=fw_args,
              controller_args=ct_args) as hil:
         assert hil.wait("firmware", timeout_s=300) == 0
@@ -41,16 +37,13 @@ def test_lockstep_closed_loop_matches_one_process_run(bus_spec, tmp_path):  # no
     assert codes == {"controller": 0, "firmware": 0}
     on = np.load(tmp_path / "fw.npz")
     road = generate_road(RoadSpec(road_class="E", speed_kmh=40, duration_s=duration, seed=0))
-    off = run_reference_loop(road.zr_m, law="skyhook").log
-    n = min(len(on["t_s"]), len(off["t_s"]))
-    assert n >= int(duration / 1e-4) - 40
-    res = signal_resolutions()
-    bounds = {"sprung_acc": res["SensorFrame"]["SprungAcc"] / 2, "deflection": res["SensorFrame"]["Travel"] / 2,
-              "duty": res["ControllerCommand"]["Duty"] / 2, "mode": 0.0}
-    for name, bound in bounds.items():
-        worst = float(np.max(np.abs(on[name][:n] - off[name][:n])))
-        print(f"{bus_spec.kind}: {name} max |CAN - one process| = {worst:.3g} (bound {bound:.3g})")
-        assert worst <= bound, name
+    off = run_reference_loop(road.zr_m, law=law).log
+    n = len(off["t_s"])
+    assert n >= int(duration / 1e-4) - 40 and len(on["t_s"]) >= n
+    for name in LOG_CHANNELS:
+        differ = np.flatnonzero(on[name][:n] != off[name][:n])
+        print(f"{bus_spec.kind} {law}: {name}: {differ.size} of {n} steps differ from the one-process run")
+        assert differ.size == 0, f"{name} first differs at step {differ[0]}"
     # The law really acted: the actuator left PASSIVE and the duty varied.
     assert np.mean(on["mode"] != 0) > 0.5 and np.std(on["duty"]) > 0.01
 
@@ -64,9 +57,8 @@ def test_offline_hil_keeps_the_firmwares_info_lines_to_itself(capsys):
     # ... and the logger is back to writing info lines afterwards.
     from firmware_sim.process import log
     assert log.min_level == "info"
-    with pytest.raises(ValueError, match="log level 'loud'; allowed: info, warning, error"):
-        with log.at_least("loud"):
-            pass
+    with pytest.raises(ValueError, match="log level 'loud'; allowed: info, warning, error"), log.at_least("loud"):
+        pass
 
 
 def _until_commands(hil: Hil, n: int, timeout_s: float = 120.0) -> None:

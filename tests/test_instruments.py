@@ -137,9 +137,10 @@ def test_acquisition_cuts_numbered_blocks_and_flushes_the_rest() -> None:
     acq.start(bench.daq_channels)
     with pytest.raises(DaqRequestError, match="only while stopped"):
         acq.configure(["buffer_disp"], 10_000.0)
-    for _ in range(20):
-        bench.advance(1)
-        acq.on_step(bench)
+    for n in (1, 3, 7, 9):  # periods of any length: the divisor's phase carries over
+        rows = np.empty((n, len(bench.daq_channels)))
+        bench.advance(n, rows)
+        acq.take_rows(rows, bench.daq_columns)
     acq.stop()
     blocks = acq.take_blocks()
     assert [(b.seq, b.t0_s, b.n_samples) for b in blocks] == [(0, 0.0, 4), (1, 8e-4, 4), (2, 16e-4, 2)]
@@ -175,6 +176,16 @@ def test_a_drive_end_to_end_matches_the_simulation_log(bench: Bench) -> None:
     weight_n = bench.sim.params.total_mass_kg * 9.80665
     np.testing.assert_allclose(samples.data["exciter_force"], -log["dynamic_load"] * weight_n, rtol=1e-5, atol=1e-2)
     assert np.ptp(samples.data["motor_voltage"]) > 0 and np.ptp(samples.data["rocker_angle"]) > 0
+    # The ledger as channels: cumulative, as the actuator keeps it, and it balances.
+    led = bench.sim.actuator.ledger
+    for channel, joules in (("energy_in", led.mechanical_in_j), ("energy_stored", led.stored_j),
+                            ("heat_total", led.heat_j), ("heat_rb", led.rb_j), ("heat_rm", led.motor_copper_j),
+                            ("heat_rh", led.rh_j)):
+        assert samples.data[channel][-1] == pytest.approx(joules, rel=1e-6, abs=1e-6), channel
+        assert np.all(np.diff(samples.data[channel].astype(float)) >= 0), channel
+    assert led.rb_j > 0  # booted PASSIVE: the drive's power went into Rb
+    residual = samples.data["energy_in"].astype(float) - samples.data["energy_stored"] - samples.data["heat_total"]
+    assert np.max(np.abs(residual)) <= 1e-5 * led.mechanical_in_j
     bench.rig.stop()
     assert bench.rig.state() is RigState.IDLE
 

@@ -245,3 +245,48 @@ def test_rig_variants_clamped_sprung_mass_and_disconnected_torsion_bar():
     # Clamped sprung mass: the absorber force is c * v plus the inerter; travel = -zu.
     np.testing.assert_allclose(res.channels["deflection"], -res.channels["z_u"])
     assert np.max(np.abs(res.channels["absorber_force"])) > P.cs * 0.3
+
+
+# --- the shipped calibration against the study (issue 15 item 6) ----------------------------
+# The targets are PHYSICS.md's "Facts from the study", typed here from the spec (not read
+# from the calibration code, whose own copy is what the fit uses). The bounds are what the
+# physics work's closing note (stop 6) documented for the shipped defaults: Table-6
+# residuals at most 6.14 points (the sprung-acceleration pair cannot be met together
+# within the plausible bounds; the minimax fit spreads that miss), fz +1.54 % (held to
+# 2 %), RMS inertial force -0.25 % (held to 1 %).
+STUDY_TABLE6_PCT = {"inertial_acc": (-82.14, -94.63), "sprung_acc": (-69.45, -31.25),
+                    "dynamic_load": (-11.93, 21.70), "deflection": (17.14, 1.23)}
+STUDY_FZ_HZ = 4.06
+STUDY_RMS_INERTIAL_FORCE_N = 34_763.0
+TABLE6_RESIDUAL_POINTS = 6.14
+FZ_TOLERANCE = 0.02
+RMS_TOLERANCE = 0.01
+
+
+def test_shipped_parameters_hold_the_studys_table_6_within_the_documented_residual():
+    from firmware_sim.physics.calibration import load_velocity_amplitude
+
+    table = fr.mean_amplitude_table(P, load_velocity_amplitude())
+    for out, published in STUDY_TABLE6_PCT.items():
+        for key, target in zip(("sbds_vs_original_pct", "sbds_vs_ideal_pct"), published):
+            model = table[out][key]
+            print(f"{out} {key}: study {target:+.2f} %, shipped {model:+.2f} %, residual {model - target:+.3f} points")
+            assert abs(model - target) <= TABLE6_RESIDUAL_POINTS, (out, key, model, target)
+
+
+def test_shipped_parameters_turn_at_the_studys_fz_within_two_percent():
+    # The original's sprung mass acceleration crosses the ideal's going up inside
+    # fz +- 2 %: below the band the inertial mass still lowers it, above it raises it.
+    band = np.array([STUDY_FZ_HZ * (1 - FZ_TOLERANCE), STUDY_FZ_HZ * (1 + FZ_TOLERANCE)])
+    ideal, orig = (np.abs(fr.frequency_response(build_network(P, c), band, ["sprung_acc"])["sprung_acc"])
+                   for c in ("ideal", "original"))
+    assert orig[0] < ideal[0] and orig[1] > ideal[1], (band, orig, ideal)
+    assert abs(fr.turning_frequency(P) / STUDY_FZ_HZ - 1) <= FZ_TOLERANCE
+
+
+def test_shipped_parameters_give_the_studys_rms_inertial_force_within_one_percent():
+    from firmware_sim.physics.calibration import expected_rms
+
+    rms = expected_rms(P, "original", "inertial_force", road_class="E", speed_kmh=30.0)
+    print(f"RMS inertial force, original, E 30 km/h: {rms:.0f} N (study {STUDY_RMS_INERTIAL_FORCE_N:.0f} N)")
+    assert abs(rms / STUDY_RMS_INERTIAL_FORCE_N - 1) <= RMS_TOLERANCE

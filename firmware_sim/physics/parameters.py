@@ -15,6 +15,7 @@ from typing import Any
 
 from protocols.errors import ConfigError
 from runtime.config import Quantity, QuantitySpec, dump_quantities, load_parsed, parse_quantities
+from runtime.plant_params import SHARED_PLANT_SPECS
 
 #: Standard gravity used for the relative dynamic load [m/s^2].
 GRAVITY_MPS2 = 9.80665
@@ -23,19 +24,8 @@ GRAVITY_MPS2 = 9.80665
 #: Ranges are wide sanity bounds (positivity, finiteness); calibration bounds are
 #: narrower and live in :mod:`firmware_sim.physics.calibration`.
 PARAMETER_SPECS: dict[str, QuantitySpec] = {
-    "ms": QuantitySpec("kg", 0.0, 1e6, doc="sprung mass per road-wheel station"),
-    "mu": QuantitySpec("kg", 0.0, 1e5, doc="unsprung mass: road wheel + balance elbow"),
-    "mr": QuantitySpec("kg", 0.0, 1e5, lo_open=False, doc="inertance of the absorber (rotor + gears)"),
-    "ks": QuantitySpec("N/m", 0.0, 1e9, doc="torsion bar stiffness at the suspension coordinate"),
+    **SHARED_PLANT_SPECS,
     "cs": QuantitySpec("N*s/m", 0.0, 1e7, lo_open=False, doc="absorber damping coefficient"),
-    "ku": QuantitySpec("N/m", 0.0, 1e10, doc="wheel/track vertical stiffness"),
-    "cu": QuantitySpec("N*s/m", 0.0, 1e7, lo_open=False, doc="wheel/track damping"),
-    "kh": QuantitySpec("N/m", 0.0, 1e13, doc="SBDS stiffness at the suspension coordinate"),
-    "ch": QuantitySpec("N*s/m", 0.0, 1e7, lo_open=False, doc="SBDS damping at the suspension coordinate"),
-    "mh": QuantitySpec("kg", 0.0, 1e4, doc="SBDS node mass"),
-    "Mh": QuantitySpec("m", 0.0, 1.0, doc="SBDS stroke limit (each way)"),
-    "stop_k": QuantitySpec("N/m", 0.0, 1e12, doc="SBDS end-stop contact stiffness"),
-    "stop_c": QuantitySpec("N*s/m", 0.0, 1e9, lo_open=False, doc="SBDS end-stop contact damping"),
 }
 
 #: The parameters a user reads and sets (``sbds-theory params``); the end-stop contact

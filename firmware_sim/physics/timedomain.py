@@ -9,12 +9,10 @@ intra-step solution, Brent's method on the SBDS deformation), so the piecewise-l
 system is solved to round-off, end stops included (``scripts/bench_sim.py`` checks it
 against event-located DOP853).
 
-Two ways to run the same discrete systems:
-
-- :meth:`Plant.step` advances one step (the firmware process co-simulates the actuator
-  circuit this way, with the absorber force as an input);
-- :func:`simulate` runs a whole excitation, propagating blocks of steps in modal
-  coordinates with ``scipy.signal.lfilter`` (a C loop) until the contact state changes.
+This module builds the discrete systems (:class:`Plant`); the steps themselves run in the
+compiled kernel (:mod:`firmware_sim.kernel`), the same code the firmware co-simulates the
+actuator circuit with: :meth:`Plant.step` advances one step, :func:`simulate` a whole
+excitation with prescribed absorber forces.
 """
 
 from __future__ import annotations
@@ -25,9 +23,8 @@ from collections.abc import Mapping
 
 import numpy as np
 from scipy.linalg import expm
-from scipy.optimize import brentq
-from scipy.signal import lfilter
 
+from firmware_sim import kernel
 from firmware_sim.physics.network import ROAD, Element, Network, build_network
 from firmware_sim.physics.parameters import SuspensionParameters
 from protocols.errors import ConfigError
@@ -38,13 +35,12 @@ DEFAULT_DT_S = 1e-4
 #: Input vector of every discrete system.
 INPUTS = ("zr", "vr", "absorber_force", "one")
 
-#: Largest eigenvector condition number for which modal block propagation is trusted;
-#: above it :func:`simulate` steps directly.
+#: Largest eigenvector condition number for which the closed-form intra-step solution is
+#: trusted to locate a contact inside a step; above it the regime is decided at step ends.
 MAX_MODAL_CONDITION = 1e7
 
-#: Most contact switches located inside one step; past it the rest of the step keeps the
-#: regime decided at its end (a contact grazing the stroke back and forth within 1e-4 s).
-MAX_SWITCHES_PER_STEP = 4
+#: The contact regimes in the order of the kernel's per-regime arrays (``regime + 1``).
+REGIMES = (-1, 0, 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,6 +132,8 @@ def continuous_model(net: Network, *, regime: int = 0, stop_k: float = 0.0, stop
             else:
                 cy[row] += coeff * a[n + i]
                 dy[row] += coeff * b[n + i]
+        if name == "absorber_force":
+            dy[row, 2] += 1.0  # the external (circuit) force acts through the absorber too
     return ContinuousModel(a, b, cy, dy, names, net.nodes)
 
 
@@ -155,10 +153,6 @@ class DiscreteSystem:
     cs: float
     A: np.ndarray | None = None
     B: np.ndarray | None = None
-
-    @functools.cached_property
-    def modal(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        return _modal(self)
 
     @functools.cached_property
     def intrastep(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
@@ -191,11 +185,6 @@ def discretise(model: ContinuousModel, dt_s: float, regime: int = 0, cs: float =
     return DiscreteSystem(phi, g, g1, model.C, model.D, regime, cs, model.A, model.B)
 
 
-def _modal(sys: DiscreteSystem) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    lam, vec = np.linalg.eig(sys.Phi)
-    return lam, vec, np.linalg.inv(vec), float(np.linalg.cond(vec))
-
-
 @dataclasses.dataclass
 class SimulationResult:
     """Channels of a time-domain run, one sample per step (``rate_hz`` = 1/dt).
@@ -206,7 +195,8 @@ class SimulationResult:
     channels : dict
         Every output of the network (``sprung_acc`` [m/s^2], ``dynamic_load`` [-],
         ``deflection`` [m], ``inertial_acc`` [m/s^2], ``inertial_force`` [N],
-        ``absorber_force`` [N], ``sbds_deformation`` [m]), node displacements ``z_<node>``
+        ``absorber_force`` [N]: damper, inerter and the external force, ``sbds_deformation``
+        [m]), node displacements ``z_<node>``
         and velocities ``v_<node>``, the road ``zr``/``vr`` and ``contact`` (-1, 0, 1).
     configuration : str
     dt_s : float
@@ -231,8 +221,15 @@ class SimulationResult:
         return {k: float(np.sqrt(np.mean(self.channels[k][i0:] ** 2))) for k in names}
 
 
+#: Rows of extra measured outputs a caller adds to a plant's own: (name, C row, D row).
+ExtraOutputs = tuple[tuple[str, np.ndarray, np.ndarray], ...]
+
+
 class Plant:
     """Discrete-time plant of one suspension network, with SBDS end stops.
+
+    Holds the discrete systems and the plant's state (:attr:`x` and the kernel record
+    :attr:`state`); the kernel steps it in place.
 
     Parameters
     ----------
@@ -243,6 +240,11 @@ class Plant:
         SBDS stroke Mh [m] and contact stiffness/damping; ignored without an SBDS.
     end_stops : bool
         Whether the SBDS stroke is limited (False: linear network throughout).
+
+    Raises
+    ------
+    ConfigError
+        A step outside (0, 0.01] s.
     """
 
     def __init__(self, net: Network, dt_s: float = DEFAULT_DT_S, *, stroke_m: float = np.inf,
@@ -258,16 +260,23 @@ class Plant:
         self.outputs = tuple(net.outputs)
         self.cs_nominal = net.element_value("cs")
         self._cache: dict[tuple[int, float], DiscreteSystem] = {}
-        self._blocks: dict[tuple[int, int, bytes], FeedbackBlock] = {}
+        self._matrices: dict[float, kernel.PlantMatrices] = {}
         n = len(net.nodes)
         self._n = n
+        self._d_row = np.zeros(2 * n)
         if net.sbds is not None:
-            self._d_row = np.zeros(2 * n)
             self._d_row[net.nodes.index(net.sbds[0])] = 1.0
             if net.sbds[1] in net.nodes:
                 self._d_row[net.nodes.index(net.sbds[1])] = -1.0
-        else:
-            self._d_row = None
+        #: Absorber velocity (upper minus lower end) from the state; a clamped end reads 0.
+        self.absorber_velocity_row = np.zeros(2 * n)
+        for node, sign in zip(net.absorber, (1.0, -1.0)):
+            if node in net.nodes:
+                self.absorber_velocity_row[n + net.nodes.index(node)] = sign
+        #: The kernel's record of the scalar state (regime, road, held inputs, counts).
+        self.state = kernel.new_plant_state()
+        #: State vector ``[q, dq/dt]`` over the free nodes (updated in place by the kernel).
+        self.x = np.zeros(2 * n)
         self.reset()
 
     @classmethod
@@ -277,9 +286,46 @@ class Plant:
         net = build_network(params, configuration, sprung_fixed=sprung_fixed, torsion_bar=torsion_bar)
         return cls(net, dt_s, stroke_m=params.Mh, stop_k=params.stop_k, stop_c=params.stop_c, end_stops=end_stops)
 
+    # -- state ----------------------------------------------------------------------------
+    @property
+    def regime(self) -> int:
+        """Contact regime now: 1 past +Mh, -1 past -Mh, 0 free."""
+        return int(self.state[0]["regime"])
+
+    @property
+    def zr(self) -> float:
+        """Road displacement now [m]."""
+        return float(self.state[0]["zr"])
+
+    @property
+    def vr(self) -> float:
+        """Road velocity over the last step [m/s]."""
+        return float(self.state[0]["vr"])
+
+    @property
+    def force_n(self) -> float:
+        """External absorber force held over the last step [N]."""
+        return float(self.state[0]["force_n"])
+
+    @property
+    def steps(self) -> int:
+        """Steps since the last :meth:`reset`."""
+        return int(self.state[0]["steps"])
+
+    @property
+    def stop_engagements(self) -> int:
+        """End-stop engagements since the last :meth:`reset`."""
+        return int(self.state[0]["engagements"])
+
     # -- systems --------------------------------------------------------------------------
     def system(self, regime: int = 0, cs: float | None = None) -> DiscreteSystem:
-        """The discrete system of a contact regime at damping ``cs`` (cached)."""
+        """The discrete system of a contact regime at damping ``cs`` (cached).
+
+        Raises
+        ------
+        ConfigError
+            ``cs`` not finite and >= 0.
+        """
         c = self.cs_nominal if cs is None else float(cs)
         key = (regime, c)
         sys = self._cache.get(key)
@@ -295,34 +341,58 @@ class Plant:
             self._cache[key] = sys
         return sys
 
-    def feedback_block(self, regime: int, n: int, sel: np.ndarray) -> FeedbackBlock:
-        """:func:`feedback_block` of ``n`` steps in ``regime`` with no damper of its own (cached)."""
-        key = (regime, n, sel.tobytes())
-        block = self._blocks.get(key)
-        if block is None:
-            if len(self._blocks) > 64:  # bounded: a few regimes x block lengths in practice
-                self._blocks.clear()
-            block = self._blocks[key] = feedback_block(self.system(regime, 0.0), n, self.dt_s, sel,
-                                                       self._d_row if self.end_stops else None)
-        return block
+    def matrices(self, cs: float | None = None, extra: ExtraOutputs = ()) -> kernel.PlantMatrices:
+        """The kernel's :class:`~firmware_sim.kernel.PlantMatrices` at damping ``cs``.
 
-    def contact(self, x: np.ndarray, current: int = 0) -> int:
-        """Contact regime for state ``x``: 1 past +Mh, -1 past -Mh, else 0."""
-        if not self.end_stops:
-            return 0
-        d = float(self._d_row @ x)
-        return 1 if d > self.stroke_m else (-1 if d < -self.stroke_m else 0)
+        Measured outputs: the network's (:attr:`outputs`), then ``extra`` (rows of the state
+        and the inputs, the same in every regime). Cached without ``extra``.
+
+        Raises
+        ------
+        ConfigError
+            ``cs`` not finite and >= 0.
+        """
+        c = self.cs_nominal if cs is None else float(cs)
+        if not extra and c in self._matrices:
+            return self._matrices[c]
+        free = self.system(0, c)
+        systems = [self.system(r, c) if self.end_stops else free for r in REGIMES]
+        ns, n_in = free.G.shape
+        n_out = len(self.outputs) + len(extra)
+        located = np.zeros(3, dtype=np.bool_)
+        lam = np.zeros((3, ns), dtype=np.complex128)
+        vec = np.zeros((3, ns, ns), dtype=np.complex128)
+        vinv = np.zeros((3, ns, ns), dtype=np.complex128)
+        a_inv, q1 = np.zeros((3, ns, ns)), np.zeros((3, ns))
+        cy, dy = np.zeros((3, n_out, ns)), np.zeros((3, n_out, n_in))
+        for s, sys in enumerate(systems):
+            data = sys.intrastep
+            if data is not None:
+                located[s] = True
+                lam[s], vec[s], vinv[s], a_inv[s], q1[s] = data
+            m = len(self.outputs)
+            cy[s, :m], dy[s, :m] = sys.C, sys.D
+            for r, (_, c_row, d_row) in enumerate(extra, start=m):
+                cy[s, r], dy[s, r] = c_row, d_row
+        mats = kernel.PlantMatrices(
+            dt_s=self.dt_s, phi=np.stack([s.Phi for s in systems]), g=np.stack([s.G for s in systems]),
+            g1=np.stack([s.G1 for s in systems]), located=located, lam=lam, vec=vec, vinv=vinv, a_inv=a_inv,
+            b=np.stack([s.B for s in systems]), q1=q1, end_stops=self.end_stops, stroke_m=self.stroke_m,
+            d_row=self._d_row.copy(), sel=self.absorber_velocity_row.copy(), cy=cy, dy=dy)
+        if not extra:
+            if len(self._matrices) > 64:  # bounded, as the systems
+                self._matrices.clear()
+            self._matrices[c] = mats
+        return mats
 
     # -- stepping ------------------------------------------------------------------------
     def reset(self, zr0_m: float = 0.0) -> None:
         """Rest at static equilibrium on a road at height ``zr0_m`` (all nodes translated)."""
-        self.x = np.concatenate([np.full(self._n, float(zr0_m)), np.zeros(self._n)])
-        self.zr = float(zr0_m)
-        self.vr = 0.0
-        self.force_n = 0.0
-        self.regime = 0
+        self.x[:self._n] = float(zr0_m)
+        self.x[self._n:] = 0.0
+        self.state[0] = 0
+        self.state[0]["zr"] = float(zr0_m)
         self.cs = self.cs_nominal
-        self.steps = 0
 
     def step(self, zr_next_m: float, force_n: float = 0.0, cs: float | None = None) -> None:
         """Advance one step to road height ``zr_next_m`` with absorber force ``force_n`` held.
@@ -330,94 +400,15 @@ class Plant:
         ``force_n`` is the external absorber force (same sign as ``cs * (v_upper - v_lower)``);
         ``cs`` the damping of the network's own absorber damper over this step.
         """
-        sys = self.system(self.regime, cs)
-        dz = zr_next_m - self.zr
-        self.vr = dz / self.dt_s
-        self.force_n = float(force_n)
-        self.cs = sys.cs
-        u = np.array((self.zr, self.vr, self.force_n, 1.0))
-        x0 = self.x
-        self.x = sys.Phi @ x0 + sys.G @ u + sys.G1 * dz
-        self.zr = float(zr_next_m)
-        new = self.contact(self.x, self.regime)
-        if new != self.regime:
-            self.x, new, _ = self.contact_step(x0, u, self.regime, sys.cs, self.x)
-        self.regime = new
-        self.steps += 1
-
-    def contact_step(self, x0: np.ndarray, u: np.ndarray, regime: int, cs: float,
-                     x_end: np.ndarray) -> tuple[np.ndarray, int, int]:
-        """Redo a step across which the contact regime changes, switching where it changes.
-
-        Inside the step the state of a regime is known in closed form (see
-        :attr:`DiscreteSystem.intrastep`); the instant the SBDS deformation crosses the
-        stroke is found by Brent's method on it, and the rest of the step runs in the new
-        regime from there (repeated if it switches again).
-
-        Parameters
-        ----------
-        x0 : ndarray
-            State at the start of the step.
-        u : ndarray
-            Inputs ``[zr, vr, absorber_force, 1]`` at the start of the step.
-        regime : int
-            Regime at the start of the step.
-        cs : float
-            Absorber damping over the step.
-        x_end : ndarray
-            End state without switching (returned as is if the systems are ill-conditioned).
-
-        Returns
-        -------
-        x : ndarray
-            State at the end of the step.
-        regime : int
-            Regime at the end of the step.
-        engagements : int
-            How many times an end stop engaged within the step.
-        """
-        t, x, u = 0.0, x0, np.array(u, dtype=float)
-        engagements = 0
-        for i in range(MAX_SWITCHES_PER_STEP + 1):
-            sys = self.system(regime, cs)
-            data = sys.intrastep
-            if data is None:  # fall back on the decision at the step boundary
-                new = self.contact(x_end)
-                return x_end, new, int(regime == 0 and new != 0)
-            lam, vec, vinv, a_inv, q1 = data
-            p1 = q1 * u[1]
-            p0 = a_inv @ (p1 - sys.B @ u)
-            z = vinv @ (x - p0)
-            rem = self.dt_s - t
-            x_end = p0 + p1 * rem + (vec @ (np.exp(lam * rem) * z)).real
-            target = self.contact(x_end)
-            if target == regime or i == MAX_SWITCHES_PER_STEP:
-                return x_end, target, engagements + int(regime == 0 and target != 0)
-            bound = self.stroke_m * (target if regime == 0 else regime)
-            w = (self._d_row @ vec) * z
-            d0 = float(self._d_row @ p0) - bound
-            d1 = float(self._d_row @ p1)
-
-            def gap(s: float) -> float:
-                return d0 + d1 * s + float((w @ np.exp(lam * s)).real)
-
-            s = 0.0  # already past the stroke at the start (round-off at the boundary)
-            if (gap(0.0) > 0) != (gap(rem) > 0):
-                s = brentq(gap, 0.0, rem, xtol=1e-18, rtol=4 * np.finfo(float).eps)
-            x = p0 + p1 * s + (vec @ (np.exp(lam * s) * z)).real
-            u[0] += u[1] * s
-            t += s
-            if regime == 0:
-                engagements += 1
-                regime = target
-            else:
-                regime = 0
-        raise AssertionError("unreachable")
+        mats = self.matrices(cs)
+        self.cs = self.cs_nominal if cs is None else float(cs)
+        kernel.advance_forced(mats, self.state, self.x, np.array((self.zr, float(zr_next_m))),
+                              np.array((float(force_n),)), 0, 1)
 
     def outputs_now(self) -> dict[str, float]:
         """Outputs at the present state (inputs held from the last step)."""
-        sys = self.system(self.regime, self.cs)
-        y = sys.C @ self.x + sys.D @ np.array((self.zr, self.vr, self.force_n, 1.0))
+        y = np.empty(len(self.outputs))
+        kernel.measure(self.matrices(self.cs), self.state, self.x, y)
         return dict(zip(self.outputs, y.tolist()))
 
     def node(self, name: str, derivative: int = 0) -> float:
@@ -426,104 +417,12 @@ class Plant:
         return float(self.x[i + derivative * self._n])
 
 
-@dataclasses.dataclass(frozen=True)
-class FeedbackBlock:
-    """``n`` steps of one regime as linear maps, for a force fed back from one velocity.
-
-    Step ``k`` is ``x[k+1] = Phi x[k] + G u[k] + G1 (z[k+1] - z[k])`` with ``u[k] =
-    [z[k], (z[k+1] - z[k]) / dt, f[k], 1]``: linear in the stacked vector ``q = [x[0],
-    z[0..n], f[0..n-1], 1]``. The force ``f[k]`` may be any function of the velocity
-    ``v[k] = sel . x[k]``, because ``v[k]`` depends only on the forces before it:
-    ``v[k] = free_v[k] . q + sum_j taps[k][j] f[j]`` over ``j < k`` (``free_v`` has zero
-    force columns). Once the forces are known, ``out @ q`` gives ``x[n]`` (the first
-    rows) and the SBDS deformation after every step (the last ``n`` rows, zero without an
-    SBDS).
-    """
-
-    n: int
-    free_v: np.ndarray
-    taps: tuple[tuple[float, ...], ...]
-    out: np.ndarray
-
-    @property
-    def force_columns(self) -> slice:
-        """Where ``f[0..n-1]`` sit in ``q``."""
-        start = self.out.shape[1] - 1 - self.n
-        return slice(start, start + self.n)
-
-    def stacked(self, x0: np.ndarray, z0: float, z_next: np.ndarray) -> np.ndarray:
-        """``q`` for state ``x0``, road ``z0`` now and ``z_next`` (``z[1..n]``), forces 0."""
-        ns = len(x0)
-        q = np.zeros(self.out.shape[1])
-        q[:ns] = x0
-        q[ns] = z0
-        q[ns + 1:ns + 1 + self.n] = z_next
-        q[-1] = 1.0
-        return q
-
-
-def feedback_block(sys: DiscreteSystem, n: int, dt_s: float, sel: np.ndarray,
-                   d_row: np.ndarray | None) -> FeedbackBlock:
-    """The :class:`FeedbackBlock` of ``n`` steps of ``sys`` (state powers built once).
-
-    Parameters
-    ----------
-    sys : DiscreteSystem
-        One regime at one damping.
-    n : int
-        Steps per block (>= 1).
-    dt_s : float
-        The step the system was discretised with [s].
-    sel : ndarray
-        Row giving the fed-back velocity from the state.
-    d_row : ndarray or None
-        Row giving the SBDS deformation from the state (None: no SBDS).
-    """
-    ns = sys.Phi.shape[0]
-    zc, fc = ns, ns + n + 1  # column offsets of z[0..n] and f[0..n-1] in q
-    width = fc + n + 1
-    e1 = sys.G[:, 1] / dt_s + sys.G1  # on z[k+1]: the ramp and the road velocity
-    e0 = sys.G[:, 0] - e1  # on z[k]
-    lin = np.zeros((ns, width))
-    lin[:, :ns] = np.eye(ns)
-    v_rows, d_rows = [], []
-    for k in range(n):
-        v_rows.append(sel @ lin)
-        lin = sys.Phi @ lin
-        lin[:, zc + k] += e0
-        lin[:, zc + k + 1] += e1
-        lin[:, fc + k] += sys.G[:, 2]
-        lin[:, -1] += sys.G[:, 3]
-        d_rows.append(d_row @ lin if d_row is not None else np.zeros(width))
-    v = np.array(v_rows)
-    taps = tuple(tuple(float(t) for t in v[k, fc:fc + k]) for k in range(n))  # strictly lower triangle
-    free = v.copy()
-    free[:, fc:fc + n] = 0.0
-    return FeedbackBlock(n, free, taps, np.vstack([lin, np.array(d_rows)]))
-
-
-def _propagate_block(sys: DiscreteSystem, x0: np.ndarray, u: np.ndarray, dz: np.ndarray) -> np.ndarray:
-    """States x_1..x_N from x_0 under ``sys`` for inputs ``u`` (N, 4) and zr ramps ``dz`` (N,)."""
-    g = u @ sys.G.T + dz[:, None] * sys.G1[None, :]
-    lam, vec, vinv, cond = sys.modal
-    if cond > MAX_MODAL_CONDITION:
-        out = np.empty((len(u), len(x0)))
-        x = x0
-        for k in range(len(u)):
-            x = sys.Phi @ x + g[k]
-            out[k] = x
-        return out
-    w = g.astype(complex) @ vinv.T  # cast first: the mixed real @ complex product is slower
-    z0 = vinv @ x0
-    z = np.empty_like(w)
-    for i, li in enumerate(lam):
-        z[:, i] = lfilter([1.0], [1.0, -li], w[:, i], zi=[li * z0[i]])[0]
-    return (z @ vec.T).real
-
-
 def simulate(plant: Plant, zr_m: np.ndarray, *, force_n: np.ndarray | float = 0.0,
-             cs: np.ndarray | float | None = None, progress: bool = False) -> SimulationResult:
+             cs: np.ndarray | float | None = None) -> SimulationResult:
     """Run ``plant`` over a road displacement history sampled at the plant step.
+
+    Sample ``k`` of every output is at ``t = k dt`` with the inputs of the step that starts
+    there (the road's slope to the next sample, ``force_n[k]``, ``cs[k]``).
 
     Parameters
     ----------
@@ -540,13 +439,19 @@ def simulate(plant: Plant, zr_m: np.ndarray, *, force_n: np.ndarray | float = 0.
     -------
     SimulationResult
         One sample per road sample.
+
+    Raises
+    ------
+    ConfigError
+        A road that is not a finite 1-D array of at least 2 samples, a force that is not
+        finite, a damping that is not finite and >= 0.
     """
-    zr = np.asarray(zr_m, dtype=float)
+    zr = np.ascontiguousarray(zr_m, dtype=float)
     if zr.ndim != 1 or len(zr) < 2 or not np.all(np.isfinite(zr)):
         raise ConfigError("road displacement must be a finite 1-D array of at least 2 samples")
     n_s = len(zr)
-    f = np.broadcast_to(np.asarray(force_n, dtype=float), (n_s,)).copy()
-    c = np.broadcast_to(np.asarray(plant.cs_nominal if cs is None else cs, dtype=float), (n_s,)).copy()
+    f = np.ascontiguousarray(np.broadcast_to(np.asarray(force_n, dtype=float), (n_s,)))
+    c = np.broadcast_to(np.asarray(plant.cs_nominal if cs is None else cs, dtype=float), (n_s,))
     if not np.all(np.isfinite(f)):
         raise ConfigError("absorber force must be finite")
     if not (np.all(np.isfinite(c)) and np.all(c >= 0)):
@@ -554,53 +459,21 @@ def simulate(plant: Plant, zr_m: np.ndarray, *, force_n: np.ndarray | float = 0.
     dt = plant.dt_s
     dz = np.diff(zr)
     vr = np.append(dz / dt, dz[-1] / dt)
-    u = np.column_stack([zr, vr, f, np.ones(n_s)])
-    nx = 2 * plant._n
-    x = np.empty((n_s, nx))
+    x = np.empty((n_s, 2 * plant._n))
     regime = np.zeros(n_s, dtype=np.int8)
     plant.reset(zr[0])
     x[0] = plant.x
-    # Block boundaries where the damping changes.
-    change = np.flatnonzero(np.diff(c[:-1]) != 0) + 1
-    seg_ends = np.append(change, n_s - 1)
-    k, block, engagements = 0, 512, 0
-    reg = 0
-    seg = 0
-    while k < n_s - 1:
-        while seg_ends[seg] <= k:
-            seg += 1
-        end = min(k + block, seg_ends[seg])
-        sys = plant.system(reg, float(c[k]))
-        xs = _propagate_block(sys, x[k], u[k:end], dz[k:end])
-        if plant.end_stops:
-            d = xs @ plant._d_row
-            new = np.where(d > plant.stroke_m, 1, np.where(d < -plant.stroke_m, -1, 0))
-            bad = np.flatnonzero(new != reg)
-            if bad.size:
-                # The regime changes within step k+j: redo it switching where it changes.
-                j = int(bad[0])
-                x[k + 1:k + j + 1] = xs[:j]
-                regime[k + 1:k + j + 1] = reg
-                x[k + j + 1], reg, entered = plant.contact_step(x[k + j], u[k + j], reg, float(c[k]), xs[j])
-                engagements += entered
-                regime[k + j + 1] = reg
-                k = k + j + 1
-                block = max(64, 2 * (j + 1))
-                continue
-        x[k + 1:end + 1] = xs
-        regime[k + 1:end + 1] = reg
-        k = end
-        block = min(block * 2, 1 << 16)
-    # Outputs per (regime, cs) group.
+    # Stretches of constant damping: step k runs at c[k].
+    cuts = np.flatnonzero(np.diff(c[:-1]) != 0) + 1 if c.strides[0] else np.zeros(0, dtype=int)
+    bounds = [0, *cuts.tolist(), n_s - 1]
     y = np.empty((n_s, len(plant.outputs)))
-    c_values, c_index = np.unique(c, return_inverse=True)
-    group = c_index.ravel() * 3 + (regime + 1)
-    order = np.argsort(group, kind="stable")
-    cuts = np.flatnonzero(np.diff(group[order])) + 1
-    for idx in np.split(order, cuts):
-        g = int(group[idx[0]])
-        sys = plant.system(g % 3 - 1, float(c_values[g // 3]))
-        y[idx] = x[idx] @ sys.C.T + u[idx] @ sys.D.T
+    for k0, k1 in zip(bounds[:-1], bounds[1:]):
+        kernel.advance_forced(plant.matrices(float(c[k0])), plant.state, plant.x, zr, f, k0, k1 - k0,
+                              x[k0 + 1:k1 + 1], regime[k0 + 1:k1 + 1], y[k0:k1])
+    # The last sample, with the last step's road velocity and its own force and damping.
+    plant.state[0]["force_n"] = f[-1]
+    kernel.measure(plant.matrices(float(c[-1])), plant.state, plant.x, y[-1])
+    plant.cs = float(c[-1])
     channels: dict[str, np.ndarray] = {name: y[:, i] for i, name in enumerate(plant.outputs)}
     n = plant._n
     for i, node in enumerate(plant.net.nodes):
@@ -609,12 +482,8 @@ def simulate(plant: Plant, zr_m: np.ndarray, *, force_n: np.ndarray | float = 0.
     channels["zr"] = zr
     channels["vr"] = vr
     channels["contact"] = regime
-    plant.x = x[-1].copy()
-    plant.zr = float(zr[-1])
-    plant.regime = int(regime[-1])
     t = np.arange(n_s) * dt
-    return SimulationResult(t, channels, plant.net.name, dt, engagements)
-
+    return SimulationResult(t, channels, plant.net.name, dt, plant.stop_engagements)
 
 def steady_state_amplitude(result: SimulationResult, name: str, freq_hz: float, cycles: int = 4) -> float:
     """Amplitude of the fundamental of channel ``name`` over the last ``cycles`` periods."""
