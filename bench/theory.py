@@ -1,4 +1,4 @@
-"""``sbds-theory``: frequency response, sweeps, time-domain simulation, calibration, duty sweep.
+"""``sbds-theory``: frequency response, sweeps, time-domain simulation, calibration, duty sweep, tuning.
 
 Each subcommand prints a readable table, writes PNG figures and CSV to ``--out DIR`` and,
 with ``--json``, prints machine-readable results to stdout instead of the table.
@@ -65,6 +65,18 @@ def _positive(name: str) -> Callable[[str], float]:
             raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
         if not np.isfinite(v) or v <= 0:
             raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
+        return v
+    return conv
+
+
+def _int_in(name: str, lo: int, hi: int) -> Callable[[str], int]:
+    def conv(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer in {lo}..{hi}, got {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer in {lo}..{hi}, got {text!r}")
         return v
     return conv
 
@@ -189,6 +201,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                 + f"\nlargest residual: {payload['max_abs_residual']:.2f}")
         _emit(args, payload, text)
         return 0
+    if args.write_to and Path(args.write_to).exists() and not Path(args.write_to).is_dir():
+        # Checked before the fit: it takes minutes, and its result would have nowhere to go.
+        raise ConfigError("--write-to must be a directory (it receives suspension.toml and calibration.toml)",
+                          file=args.write_to)
     start = time.monotonic()
 
     def progress(i: int, best: float) -> None:
@@ -224,16 +240,105 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_duty_sweep(args: argparse.Namespace) -> int:
-    from bench.duty import duty_sweep_payload, write_duty_figure
+    from bench.duty import DELIVERED_AMPLITUDES_MPS, delivered_sweep, duty_sweep_payload, write_duty_figure
 
     payload = duty_sweep_payload(points=args.points, velocity_amplitude_mps=args.velocity_amplitude_mps,
                                  freq_hz=args.freq_hz, ideal_diodes=args.ideal_diodes)
     out = _out(args)
-    write_duty_figure(out, payload)
     rows = [(d, m, s, s - m) for d, m, s in zip(payload["duty"], payload["model_c"], payload["measured_c"])]
-    text = (_table(rows, ("duty", "model c [N*s/m]", "measured c [N*s/m]", "difference"))
-            + f"\npassive c(Rb) = {payload['c_passive']:.1f} N*s/m, c0 = {payload['c0']:.1f} N*s/m"
-            + f"\nfigure and CSV in {out}")
+    text = (f"constant duty, {args.velocity_amplitude_mps:g} m/s {args.freq_hz:g} Hz\n"
+            + _table(rows, ("duty", "model c [N*s/m]", "measured c [N*s/m]", "difference"))
+            + f"\npassive c(Rb) = {payload['c_passive']:.1f} N*s/m, c0 = {payload['c0']:.1f} N*s/m")
+    delivered = None
+    if args.delivered:
+        delivered = delivered_sweep(args.amplitudes_mps or DELIVERED_AMPLITUDES_MPS, freq_hz=args.freq_hz,
+                                    rate_hz=args.rate_hz)
+        payload["delivered"] = delivered
+        drows = [(r["velocity_amplitude_mps"], r["duty"], r["commanded"], r["reach"], r["delivered"],
+                  r["delivered_vs_commanded_pct"], r["delivered_vs_reported_pct"], r["uncompensated_vs_commanded_pct"])
+                 for r in delivered["rows"]]
+        text += (f"\n\nthrough the controller's mapping ({args.rate_hz:g} Hz, told the DBC's motor speed), "
+                 f"{args.freq_hz:g} Hz sine: eq. 31's damping at each duty commanded\n"
+                 + _table(drows, ("V [m/s]", "duty", "commanded", "reach", "delivered", "vs commanded [%]",
+                                  "vs reported [%]", "eq. 31 alone [%]"))
+                 + f"\ndelivered vs commanded, commands within reach: at most "
+                   f"{delivered['max_abs_delivered_vs_commanded_pct_within_reach']:.2f} %; delivered vs "
+                   f"reported (TargetDamping): at most {delivered['max_abs_delivered_vs_reported_pct']:.3f} %; "
+                   f"eq. 31 alone: up to {delivered['max_abs_uncompensated_pct']:.1f} %")
+    write_duty_figure(out, payload, delivered)
+    _emit(args, payload, text + f"\nfigures and CSV in {out}")
+    return 0
+
+
+def _seeds(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds must be comma-separated integers >= 0, got {text!r}") from None
+    if not seeds or any(x < 0 for x in seeds):
+        raise argparse.ArgumentTypeError(f"--seeds must be comma-separated integers >= 0, got {text!r}")
+    return seeds
+
+
+def _weights(text: str) -> tuple[float, ...]:
+    try:
+        weights = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--weights must be comma-separated numbers in [0, 1], got {text!r}") from None
+    if not weights or any(not 0.0 <= w <= 1.0 for w in weights):
+        raise argparse.ArgumentTypeError(f"--weights must be comma-separated numbers in [0, 1], got {text!r}")
+    return weights
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from bench import tuning
+
+    settings = tuning.Settings(tuning.parse_roads(args.roads), args.seeds, args.duration_s, args.configuration,
+                               args.rate_hz, args.jobs)
+    if args.check == (args.law is not None) and not args.pareto:
+        raise ConfigError("give either --law NAME (tune it) or --check (every law against the baselines)",
+                          key="--law")
+    if args.pareto and (args.check or args.law is None):
+        raise ConfigError("--pareto needs --law NAME (the law whose harvest weight is swept), not --check",
+                          key="--pareto")
+    laws = [x.strip() for x in args.laws.split(",") if x.strip()] if args.laws else None
+    out = _out(args)
+
+    def say(msg: str) -> None:
+        print(f"[tune] {msg}", file=sys.stderr if args.json else sys.stdout, flush=True)
+
+    with tuning.Evaluator(settings, say) as evaluator:
+        if args.pareto:
+            payload = tuning.pareto(args.law, evaluator, out, args.weights)
+            rows = [(road, p["weight"], p["sprung_acc"], p["harvested_power_w"], p["dynamic_load"], p["deflection"])
+                    for road, pts in payload["points"].items() for p in pts]
+            text = (f"{args.law} with regeneration: RMS sprung acceleration against mean harvested power\n"
+                    + _table(rows, ("road", "weight", "a_s [m/s^2]", "power [W]", "load [-]", "defl [m]"))
+                    + "\nwithout regeneration: " + ", ".join(
+                        f"{road} {f['sprung_acc']:.4g} m/s^2" for road, f in payload["without_regen"].items())
+                    + f"\nfigures and JSON in {out}")
+        elif args.check:
+            from controller.laws import LAW_NAMES
+
+            payload = tuning.check(laws or list(LAW_NAMES), evaluator, out, fixed_maxfev=args.fixed_maxfev,
+                                   fixed_c=args.fixed_c)
+            text = (f"each law at its shipped gains against the best fixed damper (c = "
+                    f"{payload['baseline']['gains']['c']:.0f} N*s/m); means over seeds "
+                    f"{','.join(map(str, settings.seeds))}, {settings.duration_s:g} s, {settings.configuration}\n"
+                    + _table(tuning.check_table(payload), ("law", "road", "a_s [%]", "load [%]", "defl [%]",
+                                                           "stops [+n]", "of active [%]"))
+                    + f"\nfigure and JSON in {out}")
+        else:
+            payload = tuning.tune(args.law, evaluator, out, maxfev=args.maxfev, fixed_maxfev=args.fixed_maxfev)
+            ch = payload["tuned"]["change_pct"]
+            rows = [(road, c["sprung_acc"], c["dynamic_load"], c["deflection"], c["stop_engagements"])
+                    for road, c in ch.items()]
+            text = (f"{args.law}: objective {payload['tuned']['objective']:.4f}"
+                    f"{'' if payload['tuned']['feasible'] else ' (constraints not met)'} after "
+                    f"{payload['tuned']['evaluations']} evaluations; against the best fixed damper (c = "
+                    f"{payload['baseline']['gains']['c']:.0f} N*s/m)\n"
+                    + _table(rows, ("road", "a_s [%]", "load [%]", "defl [%]", "stops [+n]"))
+                    + f"\n\n{payload['toml']}\n\nJSON in {out}")
     _emit(args, payload, text)
     return 0
 
@@ -278,8 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_simulate)
     sp = common("calibrate", "fit the unknown parameters to the study's figures", velocity=True)
     sp.add_argument("--check", action="store_true", help="only compare the shipped defaults with the targets")
-    sp.add_argument("--maxiter", type=int, default=150, help="differential evolution generations")
-    sp.add_argument("--seed", type=int, default=1)
+    sp.add_argument("--maxiter", type=_int_in("--maxiter", 1, 100_000), default=150,
+                    help="differential evolution generations (1..100000)")
+    sp.add_argument("--seed", type=_int_in("--seed", 0, 2**32 - 1), default=1, help="fit seed (0..2**32-1)")
     sp.add_argument("--write-to", metavar="DIR", help="write suspension.toml and calibration.toml here "
                                                       "(default: over the shipped files)")
     sp.set_defaults(func=cmd_calibrate)
@@ -291,7 +397,30 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--velocity-amplitude-mps", type=_positive("--velocity-amplitude-mps"), default=0.2)
     sp.add_argument("--freq-hz", type=_positive("--freq-hz"), default=2.0)
     sp.add_argument("--ideal-diodes", action="store_true", help="measure with ideal diodes (no forward drop)")
+    sp.add_argument("--delivered", action="store_true",
+                    help="also: eq. 31's damping at each duty commanded through the controller's mapping")
+    sp.add_argument("--amplitudes-mps", type=_parse_values, metavar="A,B,C",
+                    help="with --delivered: velocity amplitudes (default 0.05,0.063,0.1,0.2,0.251,0.5)")
+    sp.add_argument("--rate-hz", type=_positive("--rate-hz"), default=500.0, help="with --delivered: control rate")
     sp.set_defaults(func=cmd_duty_sweep)
+    sp = common("tune", "tune a control law on the one-process closed loop against the best fixed damper")
+    sp.add_argument("--law", help="law to tune (fixed: the baseline; active: the upper bound)")
+    sp.add_argument("--check", action="store_true", help="every law at its shipped gains against the baselines")
+    sp.add_argument("--laws", help="with --check: comma-separated laws (default all)")
+    sp.add_argument("--roads", default="D60,E40,F20", help="CLASS+km/h, comma-separated (default D60,E40,F20)")
+    sp.add_argument("--seeds", type=_seeds, default=(1, 2, 3), help="road and noise seeds (default 1,2,3)")
+    sp.add_argument("--duration-s", type=_positive("--duration-s"), default=20.0, help="road length [s]")
+    sp.add_argument("--configuration", default="sbds", help="sbds or original")
+    sp.add_argument("--rate-hz", type=_positive("--rate-hz"), default=500.0, help="control rate")
+    sp.add_argument("--maxfev", type=int, default=80, help="evaluations at most (each: every road and seed)")
+    sp.add_argument("--fixed-maxfev", type=int, default=25, help="evaluations of the fixed damper's search")
+    sp.add_argument("--fixed-c", type=_positive("--fixed-c"),
+                    help="with --check: judge against this fixed damping [N*s/m] instead of searching it")
+    sp.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
+    sp.add_argument("--pareto", action="store_true", help="with --law: sweep its harvest weight, regeneration on")
+    sp.add_argument("--weights", type=_weights, default=(0.0, 0.25, 0.5, 0.75, 1.0),
+                    help="with --pareto: harvest weights (default 0,0.25,0.5,0.75,1)")
+    sp.set_defaults(func=cmd_tune)
     return parser
 
 

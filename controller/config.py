@@ -42,14 +42,30 @@ def default_config_path() -> Path:
 
 @dataclasses.dataclass(frozen=True)
 class EstimatorConfig:
-    """Filter settings of :class:`controller.estimator.Estimator`."""
+    """Filter settings of :class:`controller.estimator.Estimator` and, for a model-based
+    law, of :class:`controller.observer.StateObserver`."""
 
     sprung_velocity_corner_hz: float = bounded(DEFAULT_SPRUNG_VELOCITY_CORNER_HZ, lo=0.01, hi=1.0, unit="Hz",
                                                doc="corner of the leaky integration of a_s")
     relative_velocity_bandwidth_hz: float = bounded(DEFAULT_RELATIVE_VELOCITY_BANDWIDTH_HZ, lo=1.0, hi=1000.0,
                                                     unit="Hz", doc="low-pass of the travel derivative")
-    motor_speed_weight: float = bounded(0.0, lo=0.0, hi=1.0,
-                                        doc="weight of the motor speed in v_rel (0: travel only)")
+    road_velocity_psd_m2_per_s: float = bounded(
+        0.01797, lo=1e-6, hi=10.0, unit="m^2/s",
+        doc="observer: one-sided road velocity PSD it expects (derived: ISO 8608 class E geometric mean "
+            "at 40 km/h, (2 pi n0)^2 Gd(n0) u, the middle bench road)")
+    model_force_noise_n: float = bounded(
+        1000.0, lo=0.0, hi=1e6, unit="N",
+        doc="observer: RMS of a white force per node and period for what its model leaves out "
+            "(assumed: a trade between the wheel and the sprung velocity estimates)")
+    travel_noise_m: float = bounded(2.0e-5, lo=0.0, hi=1.0, lo_open=True, unit="m",
+                                    doc="observer: travel noise (assumed: the wire sensor's 20 um)")
+    stroke_noise_m: float = bounded(2.0e-5, lo=0.0, hi=1.0, lo_open=True, unit="m",
+                                    doc="observer: rocker angle noise over k_theta (assumed: 5e-5 rad / 2.5 rad/m)")
+    absorber_velocity_noise_m_s: float = bounded(
+        4.2e-4, lo=0.0, hi=10.0, lo_open=True, unit="m/s",
+        doc="observer: motor speed noise over i_g k_theta (assumed: 0.05 rad/s / 120 rad/m)")
+    sprung_acc_noise_m_s2: float = bounded(0.02, lo=0.0, hi=100.0, lo_open=True, unit="m/s^2",
+                                           doc="observer: accelerometer noise (assumed: a MEMS sensor's 0.02)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,8 +78,9 @@ class ModeConfig:
         ``regen_soc_low`` not below ``regen_soc_high``.
     """
 
-    allow_regen: bool = bounded(False, doc="request REGEN when the storage can take charge (off by default: "
-                                           "the default loop commands energy-consumption mode)")
+    allow_regen: bool = bounded(True, doc="request REGEN when the storage can take charge and the target lies in "
+                                          "its range (measured: the same damping as ENERGY, the energy stored "
+                                          "instead of burnt in Rh; false: ENERGY only, as the study's load box)")
     regen_soc_high: float = bounded(0.95, lo=0.0, hi=1.0, doc="REGEN stops at or above this state of charge")
     regen_soc_low: float = bounded(0.90, lo=0.0, hi=1.0, doc="REGEN allowed again at or below this")
 
@@ -88,6 +105,7 @@ class LawTables:
     groundhook: _laws.Groundhook = _law_default("groundhook")
     hybrid: _laws.Hybrid = _law_default("hybrid")
     add: _laws.AccelerationDriven = _law_default("add")
+    lqr: _laws.ClippedLqr = _law_default("lqr")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,7 +121,7 @@ class ControllerConfig:
     rate_hz: float = bounded(500.0, lo=50.0, hi=1000.0, unit="Hz", doc="control loop rate (1 kHz keeps the DBC frame set within half of 1 Mbit/s)")
     clock: str = bounded("realtime", choices=CLOCKS,
                          doc="realtime: own absolute deadlines; lockstep: the plant is time master")
-    law: str = bounded("skyhook", choices=_laws.LAW_NAMES, doc="control law used")
+    law: str = bounded("lqr", choices=_laws.LAW_NAMES, doc="control law used")
     laws: LawTables = dataclasses.field(default_factory=LawTables)
     estimator: EstimatorConfig = dataclasses.field(default_factory=EstimatorConfig)
     modes: ModeConfig = dataclasses.field(default_factory=ModeConfig)
@@ -119,6 +137,9 @@ class ControllerConfig:
     warmup_periods: int = bounded(25, lo=0, hi=100_000,
                                   doc="usable samples after an estimator reset before the law is used")
     actuator_model: str = bounded("", doc="actuator model TOML; empty: the shipped controller/actuator_model.toml")
+    plant_model: str = bounded("", doc="plant model TOML; empty: the shipped controller/plant_model.toml")
+    sbds: bool = bounded(True, doc="the SBDS is fitted (the absorber's lower node is the SBDS node); "
+                                   "false: the original suspension")
     heartbeat_period_s: float = bounded(0.1, lo=0.01, hi=10.0, unit="s", doc="ControllerHeartbeat period")
     log_interval_s: float = bounded(1.0, lo=0.0, hi=3600.0, unit="s",
                                     doc="at most one log record per kind and interval")
@@ -158,6 +179,13 @@ class ControllerConfig:
             return Path(self.actuator_model)
         from controller.damping import default_model_path  # lazy: damping pulls numpy
         return default_model_path()
+
+    def plant_model_path(self) -> Path:
+        """The plant model file to load."""
+        if self.plant_model:
+            return Path(self.plant_model)
+        from controller.plant_model import default_plant_model_path  # lazy: pulls scipy
+        return default_plant_model_path()
 
 
 # --- building from sources ----------------------------------------------------------
@@ -294,8 +322,8 @@ def load_config(path: str | Path | None = None, *, environ: Mapping[str, str] | 
     Returns
     -------
     ControllerConfig
-        The validated configuration. A relative ``actuator_model`` from the file is taken
-        relative to the file's folder.
+        The validated configuration. A relative ``actuator_model`` or ``plant_model`` from
+        the file is taken relative to the file's folder.
 
     Raises
     ------
@@ -312,9 +340,10 @@ def load_config(path: str | Path | None = None, *, environ: Mapping[str, str] | 
     if path is not None:
         data, text = load_toml(path)
         _check_layer(data, file=str(path), text=text)
-        model = data.get("actuator_model")
-        if isinstance(model, str) and model and not Path(model).is_absolute():
-            data = {**data, "actuator_model": str(Path(path).parent / model)}
+        for key in ("actuator_model", "plant_model"):
+            model = data.get(key)
+            if isinstance(model, str) and model and not Path(model).is_absolute():
+                data = {**data, key: str(Path(path).parent / model)}
         merged = _merge(merged, data)
     env_data = env_overrides(env)
     if env_data:

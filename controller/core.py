@@ -19,18 +19,27 @@ firmware inhibit REGEN):
   ``actuator_status_timeout_s``, or reporting over-current/over-voltage;
 - anything the caller adds through ``StepInputs.extra_faults`` (e.g. CONFIG_ERROR).
 
-After the estimator restarts (first sample, or after a sensor fault) the core stays in
-PASSIVE for ``warmup_periods`` usable samples, so the law never acts on filter transients.
-The duty is within [0, 1] whatever the input.
+After the estimator restarts (first sample, after a sensor fault, or after a gap between
+usable samples longer than ``sensor_timeout_s``, which would be differentiated as a jump)
+the core stays in PASSIVE for ``warmup_periods`` usable samples, so the law never acts on
+filter transients. The duty is within [0, 1] whatever the input.
+
+Every departure from RUN is logged with its reason (the fault bits, the estimator
+restart and its gap, or the stop) and counted in :attr:`ControlCore.departures`, which
+the daemon's stop line reports: the log is rate-limited, the counts are complete.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import math
 from collections.abc import Iterable
 from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+import numpy.typing as npt
 
 from controller.config import ControllerConfig
 from controller.estimator import Estimate, Estimator, SensorSample
@@ -43,6 +52,8 @@ from protocols.value_tables import ControllerFaultBits, ControllerState, Mode
 
 if TYPE_CHECKING:
     from controller.damping import ActuatorModel
+    from controller.observer import StateObserver
+    from controller.plant_model import PlantModel
 
 __all__ = ["COMMANDABLE_MODES", "CommandOut", "ControlCore", "Heartbeat", "StepInputs", "run_offline"]
 
@@ -178,47 +189,90 @@ class ControlCore:
         the highest damping the absorber can give).
     """
 
-    def __init__(self, config: ControllerConfig, actuator_model: ActuatorModel) -> None:
+    def __init__(self, config: ControllerConfig, actuator_model: ActuatorModel,
+                 plant_model: PlantModel | None = None) -> None:
         self.config = config
         self.period_s = config.period_s
         self.sensor_timeout_s = config.sensor_timeout_s
         self._actuator_timeout_s = config.actuator_status_timeout_s
         self.bus_error_hold_s = config.bus_error_hold_periods * self.period_s
         self.modes = ModeManager(config.modes, actuator_model)
-        self.law = self._resolve_law(config, self.modes.semi_active_range())
+        self.actuator_model = actuator_model
+        self.law = self._resolve_law(config, self.modes.semi_active_range(), plant_model,
+                                     actuator_model.damping_range(Mode.REGEN).max_n_s_per_m)
         est = config.estimator
         self.estimator = Estimator(est.sprung_velocity_corner_hz, est.relative_velocity_bandwidth_hz,
                                    motion_ratio_rad_per_m=actuator_model.motion_ratio,
-                                   motor_speed_weight=est.motor_speed_weight)
+                                   k_theta_rad_per_m=actuator_model.k_theta)
+        self.observer = self._observer(config, plant_model) if self.law.needs_state else None
         self._now_s = 0.0
         self._log = RateLimitedLog(logger, interval_s=config.log_interval_s, clock=lambda: self._now_s)
+        #: Departures from RUN since construction, by reason (``reset`` keeps them): a fault
+        #: combination's name (``SENSOR_TIMEOUT|OVERRUNS``), ``estimator_restart`` or ``stop``.
+        self.departures: collections.Counter[str] = collections.Counter()
         self.reset()
 
     @staticmethod
-    def _resolve_law(config: ControllerConfig, c_range: tuple[float, float]) -> Law:
+    def _resolve_law(config: ControllerConfig, c_range: tuple[float, float], plant: PlantModel | None,
+                     harvest_n_s_per_m: float) -> Law:
+        law = config.law_params()
         try:
-            law = config.law_params().with_range(*c_range)
+            law = law.with_range(*c_range, harvest_n_s_per_m)
             law.bounds()
         except ConfigError as exc:
             raise ConfigError(f"{exc.message} (actuator range [{c_range[0]:g}, {c_range[1]:g}] N*s/m)",
                               key=f"laws.{config.law}.{exc.key or 'c_min'}") from exc
+        if law.needs_state:
+            if plant is None:
+                raise ConfigError(f"law {config.law!r} needs the controller's plant model; none was given",
+                                  key="plant_model")
+            try:
+                law = law.with_plant(plant, sbds=config.sbds, period_s=config.period_s)
+            except ConfigError as exc:
+                raise ConfigError(exc.message, key=f"laws.{config.law}.{exc.key or 'r_force'}") from exc
         return law
+
+    def _observer(self, config: ControllerConfig, plant: PlantModel | None) -> StateObserver:
+        from controller.observer import MeasurementNoise, StateObserver  # lazy: scipy
+
+        assert plant is not None  # _resolve_law has checked
+        est = config.estimator
+        c_base = float(getattr(self.law, "c_base", 0.0))
+        regimes = (0, 1, -1) if config.sbds else (0,)
+        plants = {r: plant.linear(sbds=config.sbds, c_base_n_s_per_m=c_base, regime=r) for r in regimes}
+        noise = MeasurementNoise(est.travel_noise_m, est.stroke_noise_m, est.absorber_velocity_noise_m_s,
+                                 est.sprung_acc_noise_m_s2)
+        #: The observer's force input is the damper force on top of its base damping.
+        self._observer_c_base = c_base
+        return StateObserver(plants, config.period_s, noise, stroke_m=plant.Mh,
+                             road_velocity_psd_m2_per_s=est.road_velocity_psd_m2_per_s,
+                             model_force_noise_n=est.model_force_noise_n)
 
     @classmethod
     def from_config(cls, config: ControllerConfig) -> ControlCore:
-        """Build with the actuator model file the config names.
+        """Build with the actuator model file the config names (and its plant model file,
+        for a law that needs one).
 
         Raises
         ------
         ConfigError
-            Bad actuator model file or law bounds.
+            Bad actuator or plant model file, law bounds or law design.
         """
         from controller.damping import load_actuator_model  # lazy: another concern's module
-        return cls(config, load_actuator_model(config.actuator_model_path()))
+
+        plant = None
+        if config.law_params().needs_state:
+            from controller.plant_model import load_plant_model  # lazy: scipy
+
+            plant = load_plant_model(config.plant_model_path())
+        return cls(config, load_actuator_model(config.actuator_model_path()), plant)
 
     def reset(self) -> None:
         """Back to the start state: INIT, estimator cleared, no faults, not stopping."""
         self.estimator.reset()
+        if self.observer is not None:
+            self.observer.reset()
+        self._v_abs_prev = 0.0
         self.modes.reset()
         self._start_s: float | None = None
         self._last_sample_s: float | None = None
@@ -227,6 +281,9 @@ class ControlCore:
         self._estimate: Estimate | None = None
         self._warm_samples = 0
         self._restart_estimator = True
+        #: The gap that last restarted the estimator [s] (None: it restarted for a first
+        #: sample or after a sensor fault).
+        self._restart_gap_s: float | None = None
         self._bus_error_until_s = -math.inf
         self._stopping = False
         self.faults = _NO_FAULT
@@ -291,11 +348,16 @@ class ControlCore:
             gap_s = None if self._last_sample_s is None else now_s - self._last_sample_s
             if self._restart_estimator or gap_s is None or not 0.0 < gap_s <= self.sensor_timeout_s:
                 # A gap longer than the timeout would be differentiated as a jump.
+                self._restart_gap_s = None if self._restart_estimator else gap_s
                 self.estimator.reset()
+                if self.observer is not None:
+                    self.observer.reset()
                 self._warm_samples = 0
                 self._restart_estimator = False
                 gap_s = self.period_s
             est = self.estimator.update(sample, gap_s)
+            if self.observer is not None and est.is_finite():
+                est = est._replace(state=self._observe(sample, est.v_abs))
             self._last_sample_s = now_s
             self._ever_valid = True
             if est.is_finite():
@@ -318,6 +380,35 @@ class ControlCore:
             self._restart_estimator = True
         return faults
 
+    def _observe(self, sample: SensorSample, v_abs: float) -> npt.NDArray[np.float64] | None:
+        """Feed the observer this sample and the damper force of the last command.
+
+        The force over the period that ends now is the last command's at the velocity
+        it started from and at the one now (their mean); the accelerometer sees the one
+        now. Both on top of the observer's base damping. With the SBDS fitted a sample
+        without its AbsorberFrame gives no state (None) and restarts the observer: travel
+        and acceleration alone cannot tell an end-stop contact (tests/test_observer.py).
+        """
+        last = self.last_command
+        model = self.actuator_model
+        c_base = self._observer_c_base
+
+        def force(v: float) -> float:
+            return (model.damping_n_s_per_m(last.duty, last.mode, v) - c_base) * v
+
+        now = force(v_abs)
+        held = 0.5 * (force(self._v_abs_prev) + now)
+        self._v_abs_prev = v_abs
+        full = sample.rocker_angle_rad is not None and sample.motor_speed_rad_s is not None
+        assert self.observer is not None
+        if self.config.sbds and not full:
+            self.observer.reset()
+            return None
+        return self.observer.update(
+            sample.x_rel, sample.a_s, now, held,
+            stroke_m=sample.rocker_angle_rad / model.k_theta if full else None,  # type: ignore[operator]
+            absorber_velocity_m_s=v_abs if full else None)
+
     def _decide(self, faults: ControllerFaultBits, status: ActuatorStatus | None, plant_step: int | None) -> CommandOut:
         warming = self._estimate is None or self._warm_samples <= self.config.warmup_periods
         if self._stopping or faults or warming or self._estimate is None:
@@ -331,7 +422,8 @@ class ControlCore:
                 state = ControllerState.PASSIVE if self._ever_ran else ControllerState.INIT
         else:
             target = self.law.target_damping(self._estimate)
-            decision = self.modes.decide(target, fault_active=False, status=status)
+            decision = self.modes.decide(target, fault_active=False, status=status,
+                                         velocity_m_s=self._estimate.v_abs)
             state = ControllerState.RUN
             self._ever_ran = True
         mode, duty, damping = decision.mode, decision.duty, decision.damping_n_s_per_m
@@ -345,9 +437,29 @@ class ControlCore:
         raised = command.faults & ~self.faults
         if raised:
             self._log(f"fault:{int(raised)}", logging.WARNING, "controller fault %s -> PASSIVE", raised)
-        if command.state is not self.state:
+        if command.state is self.state:
+            return
+        if self.state is not ControllerState.RUN:
             self._log(f"state:{command.state.name}", logging.INFO, "controller state %s -> %s",
                       self.state.name, command.state.name)
+            return
+        reason, detail = self._departure(command)
+        self.departures[reason] += 1
+        self._log(f"state:{command.state.name}:{reason}", logging.INFO, "controller state RUN -> %s: %s",
+                  command.state.name, detail)
+
+    def _departure(self, command: CommandOut) -> tuple[str, str]:
+        """Why ``command`` leaves RUN: a short key (:attr:`departures`) and a log text."""
+        if command.state is ControllerState.STOPPING:
+            return "stop", "stop requested"
+        if command.faults:
+            name = ControllerFaultBits(command.faults).name or str(int(command.faults))
+            return name, f"fault {name}"
+        gap = self._restart_gap_s
+        since = f"{gap * 1e3:.1f} ms without a usable sample" if gap is not None else "a sensor fault"
+        return "estimator_restart", (f"estimator restart after {since} (sensor timeout "
+                                     f"{self.sensor_timeout_s * 1e3:g} ms); warm-up of "
+                                     f"{self.config.warmup_periods} samples")
 
     # -- health ----------------------------------------------------------------------------
 

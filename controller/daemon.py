@@ -2,9 +2,10 @@
 
 Real time: one :meth:`~controller.core.ControlCore.step` per tick of a
 :class:`~controller.scheduler.LoopScheduler` on absolute deadlines, with the latest
-sensor frame. Lockstep: one step per SensorFrame, answering its PlantStep; when no frame
-comes the core still steps once per period of wall time, so a vanished plant is a
-SENSOR_TIMEOUT within ``sensor_timeout_periods`` and the commands turn PASSIVE.
+sensor frame. Lockstep (:class:`LockstepController`): one step per SensorFrame,
+answering its PlantStep, on the plant's clock; when no frame comes for
+:data:`LOCKSTEP_GRACE_S` the core steps once per period of wall time, so a vanished plant
+is a SENSOR_TIMEOUT within ``sensor_timeout_periods`` and the commands turn PASSIVE.
 
 SIGTERM/SIGINT: the core is told to stop, a PASSIVE command goes out, exit code 0.
 """
@@ -42,13 +43,13 @@ from controller.laws import LAW_NAMES
 from controller.modes import ActuatorStatus
 from controller.scheduler import LoopScheduler, PhaseLock, Tick
 from protocols.can_codec import Codec
-from protocols.e2e import E2EConfig, E2EState
+from protocols.e2e import OK_STATUSES, E2EConfig, E2EState
 from protocols.errors import ConfigError
 from runtime.bus import add_bus_arguments, open_bus
 from runtime.cli import (ArgumentParser, StopFlag, add_debug_argument, add_parent_watch_argument, run_main,
                          stop_on_signals, watch_parent)
 from runtime.logfmt import get_logger, install_logging
-from runtime.realtime import realtime_setup
+from runtime.realtime import realtime_setup, startup_heap_frozen
 
 log = get_logger("controller")
 
@@ -57,10 +58,11 @@ MAX_TARGET_DAMPING = 100000.0
 #: PlantStep sent while no SensorFrame has been seen.
 NO_PLANT_STEP = 0xFFFF
 #: Lockstep: the plant is the time master and may run slower than real time; only after
-#: this much wall-clock silence does the controller step on its own clock (once a period),
-#: so a vanished plant faults within this grace + ``sensor_timeout_periods`` periods [s]
-#: (assumed; equals the E2E no-data timeout).
-LOCKSTEP_GRACE_S = 0.05
+#: this much wall-clock silence is it gone and the controller steps on its own clock (once
+#: a period), so a vanished plant faults within this grace + ``sensor_timeout_periods``
+#: periods [s] (assumed: far beyond what a loaded machine delays a process, as the
+#: firmware's LOCKSTEP_LOST_S; the fault trials set it tight).
+LOCKSTEP_GRACE_S = 2.0
 #: A bus stamp older than this, or ahead of the clock by more than ARRIVAL_AHEAD_S, is
 #: not taken as a frame's arrival time (not on this machine's wall clock) [s] (assumed).
 ARRIVAL_PLAUSIBLE_S = 1.0
@@ -107,9 +109,14 @@ class ControllerLink:
         self.commands_sent = 0
         self._plant_step_base = 0
         self._last_plant_step: int | None = None
+        self._run_plant_step: int | None = None
         self.plant_period_index = -1
-        #: Set when the plant (re)starts: its first frame, or PlantStep jumping back (not a wrap).
+        #: Set when the plant (re)starts (see :meth:`_plant_run`).
         self.plant_restarted = False
+        #: The newest SensorFrame had a fresh E2E counter (OK or OK_SOME_LOST, any state).
+        self.sample_fresh = False
+        #: The newest fresh SensorFrame carried the PlantStep of the one before (sent again).
+        self.sample_repeated = False
         #: Lockstep: frames are stamped in plant time (period index x this) instead of the
         #: wall clock, so frame ages mean the same however fast the plant runs.
         self.plant_period_s: float | None = None
@@ -154,16 +161,17 @@ class ControllerLink:
                 return False  # WRONG_CRC: not even its PlantStep can be trusted
             s = frame.signals
             step = int(s["PlantStep"])
-            # Unwrap the 16-bit plant step into a continuous period index; a step far
-            # behind the last one is a wrap, a small step back a new plant run.
-            last = self._last_plant_step
-            if last is None or (step < last and last - step < 0x8000):
-                self._plant_step_base = 0
-                self.plant_restarted = True
-            elif step < last:
-                self._plant_step_base += 0x10000
             self._last_plant_step = step
-            self.plant_period_index = self._plant_step_base + step
+            # Fresh (INIT included): a replayed or out-of-order frame says nothing of the run.
+            self.sample_fresh = frame.status in OK_STATUSES
+            if self.sample_fresh and self._plant_run(step) and self.plant_period_s is not None:
+                # Lockstep: a new plant run's receive streams start with its first frame,
+                # whatever came before it (how long this controller listened to an idle rig).
+                for name in RECEIVES:
+                    self.codec.receiver(name).reset(self.codec.clock())
+                frame = self.codec.decode(msg)
+                if frame is None:
+                    return False
             if frame.usable:
                 angle = speed = None
                 if self.absorber is not None and self.absorber[0] == step:
@@ -188,6 +196,39 @@ class ControllerLink:
                                          float(s["AppliedDuty"]), float(s["MotorSpeed"]))
             self.status_s = self._stamp()
         return False
+
+    def _plant_run(self, step: int) -> bool:
+        """Follow the plant's run by the PlantStep of a fresh SensorFrame.
+
+        The plant sends one sample per period with PlantStep + 1 (16 bits, wrapping): the
+        next period; the same PlantStep again: the same sample resent; anything else: a
+        new plant run (a first frame, a restarted firmware, a drive's START at PlantStep
+        0), which starts :attr:`plant_period_index` at its PlantStep and, in lockstep,
+        forgets the last run's sample, absorber frame and actuator status. (A real-time
+        plant skips periods when late; only lockstep acts on :attr:`plant_restarted`.)
+
+        Returns
+        -------
+        bool
+            Whether a new plant run began.
+        """
+        last = self._run_plant_step
+        self._run_plant_step = step
+        self.sample_repeated = step == last
+        if self.sample_repeated:
+            return False
+        restart = last is None or step != (last + 1) & 0xFFFF
+        if restart:
+            self._plant_step_base = 0
+            self.plant_restarted = True
+            if self.plant_period_s is not None:  # lockstep: the last run's frames are the past
+                self.status, self.status_s = None, -math.inf
+                self.sample, self.sample_s = None, -math.inf
+                self.absorber = None
+        elif step == 0:
+            self._plant_step_base += 0x10000
+        self.plant_period_index = self._plant_step_base + step
+        return restart
 
     def drain(self, timeout_s: float = 0.0, *, until_sample: bool = False) -> bool:
         """Read frames for up to ``timeout_s``; stop early at a new sample if asked."""
@@ -305,13 +346,16 @@ HEARTBEAT_FIRST_COST_FRACTION = 0.6
 HEARTBEAT_MARGIN = 0.1
 HEARTBEAT_MAX_DELAY_S = 0.01
 #: Every this many heartbeats the collector runs over all generations, the young ones at
-#: every heartbeat (10 s and 0.1 s at the default heartbeat period).
+#: every heartbeat (10 s and 0.1 s at the default heartbeat period). The full one is cheap
+#: only because the daemon's loops run with the start-up heap frozen
+#: (:func:`runtime.realtime.startup_heap_frozen`); over the whole heap it outlasted the
+#: sensor timeout and restarted the estimator every 10 s.
 FULL_GC_EVERY = 100
 
 
 def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: StopFlag,
                  run_s: float = math.inf, trace: TimingTrace | None = None,
-                 sleep: Callable[[float], object] = time.sleep) -> LoopScheduler:
+                 sleep: Callable[[float], object] = time.sleep, stats_every_s: float = math.inf) -> LoopScheduler:
     """Fixed-rate loop on absolute deadlines: drain, step, send; heartbeat every 100 ms.
 
     With ``config.phase_lock`` (and a loop period that is a whole multiple of the
@@ -321,7 +365,11 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
     half a period) past its deadline. The loop runs on ``link.clock`` and ``sleep``.
     The heartbeat waits for a tick with room for it (:data:`HEARTBEAT_MARGIN`), at most
     :data:`HEARTBEAT_MAX_DELAY_S`; the garbage collector is off in the loop and runs right
-    after each heartbeat instead (:data:`FULL_GC_EVERY`).
+    after each heartbeat instead (:data:`FULL_GC_EVERY`). Every ``stats_every_s`` (a
+    soak's window; default never) the heartbeat's tick also logs ``event=loop_stats``:
+    ticks, overruns and missed periods since start, the period error of the statistics
+    window, the codec's counters and the departures from RUN (counters only: no per-tick
+    record grows, so a long run's memory stays what is measured).
     """
     sched = LoopScheduler(config.period_s, link.clock, sleep, overrun_limit=config.overrun_limit,
                           overrun_recovery_ticks=config.overrun_recovery_periods, stats_window=config.stats_window)
@@ -347,6 +395,7 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
         sched.start()
         start = link.clock()
         next_hb = start
+        next_stats = start + stats_every_s
         while not stop.requested and link.clock() - start < run_s:
             tick = sched.wait_next()
             link.drain(0.0)
@@ -381,6 +430,12 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
                 link.send_heartbeat(core, sched)
                 link.sync_clocks()
                 next_hb = tick.now + config.heartbeat_period_s
+                if tick.now >= next_stats:
+                    next_stats += stats_every_s
+                    stats = sched.stats.snapshot()
+                    log.info("loop_stats", ticks=stats.ticks, overruns=stats.overruns, missed=stats.missed,
+                             p99_us=round(stats.p99_s * 1e6, 1), max_us=round(stats.max_s * 1e6, 1),
+                             codec=dict(link.codec.counters), departures=dict(core.departures))
                 gc.collect(2 if heartbeats % FULL_GC_EVERY == 0 else 1)
                 heartbeats += 1
                 hb_cost_s += 0.25 * (link.clock() - now - hb_cost_s)
@@ -390,39 +445,106 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
     return sched
 
 
+class LockstepController:
+    """The controller's side of one lockstep period, written once: on sample k, step the
+    core on the plant's clock and send command k.
+
+    The daemon waits for the samples (:func:`run_lockstep`); the one-process reference
+    loop (``bench.reference_loop``) calls :meth:`on_sample` right after the plant sent one.
+    Frames are stamped, and the receive streams' E2E checks run, on the plant's clock
+    (:meth:`clock`: periods stepped), so what a step does depends only on the frames.
+
+    Parameters
+    ----------
+    core : ControlCore
+    link : ControllerLink
+    config : ControllerConfig
+    """
+
+    def __init__(self, core: ControlCore, link: ControllerLink, config: ControllerConfig) -> None:
+        self.core = core
+        self.link = link
+        self.period_s = config.period_s
+        self.heartbeat_period_s = config.heartbeat_period_s
+        #: Period on the plant's time axis the core steps at.
+        self.index = 0
+        #: Periods stepped since the start: the clock of the receive streams.
+        self.periods = 0
+        self._next_heartbeat_s = 0.0
+        self._last: CommandOut | None = None
+        link.plant_period_s = self.period_s
+        link.codec.clock = self.clock
+        for name in RECEIVES:
+            link.codec.receiver(name).reset(self.clock())
+
+    def clock(self) -> float:
+        """The plant's clock as the controller counts it [s]."""
+        return self.periods * self.period_s
+
+    @property
+    def seen_plant(self) -> bool:
+        """Whether a plant has sent a sample yet."""
+        return self.link.plant_period_index >= 0
+
+    def on_sample(self) -> CommandOut | None:
+        """A SensorFrame came (the link's drain said so): answer it.
+
+        A new plant run starts the core afresh at its PlantStep (what the controller did
+        before does not carry over); a sample sent again (already answered) and a replayed
+        frame are not answered.
+        """
+        link = self.link
+        if not link.sample_fresh or (link.sample_repeated and self._last is not None):
+            return None
+        if link.plant_restarted:
+            link.plant_restarted = False
+            self.core.reset()
+            self.index = link.plant_period_index
+            self._next_heartbeat_s = self.index * self.period_s
+        else:
+            self.index = max(self.index, link.plant_period_index)
+        return self._step()
+
+    def on_silence(self) -> CommandOut:
+        """No sample for the grace: step on our own clock, so the core sees the silence."""
+        self.index += 1
+        return self._step()
+
+    def _step(self) -> CommandOut:
+        now_s = self.index * self.period_s
+        cmd = self.core.step(self.link.inputs(now_s), now_s)
+        self.link.send_command(cmd)
+        self._last = cmd
+        self.periods += 1
+        if now_s >= self._next_heartbeat_s:
+            self.link.send_heartbeat(self.core, None)
+            self._next_heartbeat_s = now_s + self.heartbeat_period_s
+        return cmd
+
+
 def run_lockstep(core: ControlCore, link: ControllerLink, config: ControllerConfig, stop: StopFlag,
                  run_s: float = math.inf, grace_s: float = LOCKSTEP_GRACE_S) -> None:
-    """One step per SensorFrame (plant time); without frames for :data:`LOCKSTEP_GRACE_S`,
-    one step per wall-clock period (so the core sees the silence and faults)."""
-    period = config.period_s
-    link.plant_period_s = period
+    """One step per SensorFrame (:class:`LockstepController`); after ``grace_s`` of wall-clock
+    silence from a plant seen before, one step per period of wall time (a vanished plant
+    faults). Before the first sample only a heartbeat every heartbeat period: no command,
+    there is nothing to answer."""
+    lockstep = LockstepController(core, link, config)
     start = link.clock()
-    next_hb = start
-    index = 0
     last_frame_s = start
+    next_presence_s = start
     while not stop.requested and link.clock() - start < run_s:
-        got = link.drain(period, until_sample=True)
-        now_wall = link.clock()
+        got = link.drain(config.period_s, until_sample=True)
+        now_s = link.clock()
         if got:
-            last_frame_s = now_wall
-        elif now_wall - last_frame_s < grace_s and link.plant_period_index >= 0:
-            continue  # a slow plant period, not a vanished plant: keep waiting
-        if got and link.plant_restarted:
-            # The plant is the time master: a new plant run starts the controller afresh
-            # at plant time 0 (what it did while waiting for the plant does not carry over).
-            link.plant_restarted = False
-            core.reset()
-            index = link.plant_period_index
-        elif got:
-            index = max(index, link.plant_period_index)
-        else:
-            # No plant frame this period: step on our own time so the core sees the silence.
-            index += 1
-        cmd = core.step(link.inputs(index * period), index * period)
-        link.send_command(cmd)
-        if now_wall >= next_hb:
+            last_frame_s = now_s
+            lockstep.on_sample()
+        elif lockstep.seen_plant:
+            if now_s - last_frame_s >= grace_s:
+                lockstep.on_silence()
+        elif now_s >= next_presence_s:
+            # No plant yet: a heartbeat says we listen (a plain lockstep run starts on it).
             link.send_heartbeat(core, None)
-            next_hb = now_wall + config.heartbeat_period_s
+            next_presence_s = now_s + config.heartbeat_period_s
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -443,6 +565,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: wall-clock silence before stepping on its own clock [s]")
     p.add_argument("--no-data-timeout-s", type=float, default=E2EConfig().no_data_timeout_s,
                    help="E2E: silence after which a receive stream counts NO_NEW_DATA [s]")
+    p.add_argument("--stats-every-s", type=float, default=math.inf, metavar="S",
+                   help="real time: log the loop's counters (event=loop_stats) every S seconds (soak benchmarks)")
     add_parent_watch_argument(p)
     add_debug_argument(p)
     return p
@@ -475,7 +599,25 @@ def _flags(args: argparse.Namespace) -> dict[str, Any]:
     return flags
 
 
+def _check_args(args: argparse.Namespace) -> None:
+    """The flags the config loader does not see, before anything is opened or installed.
+
+    Raises
+    ------
+    ConfigError
+        A flag out of its range (one line naming the flag and the range).
+    """
+    for name in ("lockstep_grace_s", "no_data_timeout_s"):
+        if not 0 < getattr(args, name) <= 60:
+            raise ConfigError(f"--{name.replace('_', '-')} {getattr(args, name)}; allowed: (0, 60] s")
+    if not args.run_s > 0:  # NaN too
+        raise ConfigError(f"--run-s {args.run_s}; allowed: > 0 s (default: until SIGTERM)")
+    if not args.stats_every_s >= 1:
+        raise ConfigError(f"--stats-every-s {args.stats_every_s}; allowed: >= 1 s (default: never)")
+
+
 def _body(args: argparse.Namespace) -> int:
+    _check_args(args)
     install_logging(log.proc)
     config = load_config(args.config, flags=_flags(args))
     core = ControlCore.from_config(config)
@@ -485,9 +627,6 @@ def _body(args: argparse.Namespace) -> int:
         if args.realtime_setup:
             for line in realtime_setup().lines():
                 log.info("realtime_setup", detail=line)
-        for name in ("lockstep_grace_s", "no_data_timeout_s"):
-            if not 0 < getattr(args, name) <= 60:
-                raise ConfigError(f"--{name.replace('_', '-')} {getattr(args, name)}; allowed: (0, 60] s")
         e2e_config = E2EConfig(no_data_timeout_s=args.no_data_timeout_s)
         with open_bus(args) as bus:
             link = ControllerLink(bus, Codec(receives=RECEIVES, e2e_config=e2e_config))
@@ -495,15 +634,17 @@ def _body(args: argparse.Namespace) -> int:
             log.info("start", law=config.law, rate_hz=config.rate_hz, clock=config.clock, bus=bus.channel_info)
             sched = None
             try:
-                if config.clock == "lockstep":
-                    run_lockstep(core, link, config, stop, args.run_s, args.lockstep_grace_s)
-                else:
-                    trace = TimingTrace() if args.timing_npz else None
-                    try:
-                        sched = run_realtime(core, link, config, stop, args.run_s, trace)
-                    finally:
-                        if trace is not None:
-                            trace.save(args.timing_npz)
+                with startup_heap_frozen():
+                    if config.clock == "lockstep":
+                        run_lockstep(core, link, config, stop, args.run_s, args.lockstep_grace_s)
+                    else:
+                        trace = TimingTrace() if args.timing_npz else None
+                        try:
+                            sched = run_realtime(core, link, config, stop, args.run_s, trace,
+                                             stats_every_s=args.stats_every_s)
+                        finally:
+                            if trace is not None:
+                                trace.save(args.timing_npz)
             finally:
                 core.stop()
                 # Fail safe on the way out: PASSIVE, answering the last plant step.
@@ -511,7 +652,7 @@ def _body(args: argparse.Namespace) -> int:
                 link.send_command(cmd)
                 stats = sched.stats.snapshot() if sched is not None else None
                 log.info("stop", mode=cmd.mode.name, commands=link.commands_sent, frames=link.frames,
-                         codec=dict(link.codec.counters),
+                         codec=dict(link.codec.counters), departures=dict(core.departures),
                          **({"p99_us": round(stats.p99_s * 1e6, 1), "max_us": round(stats.max_s * 1e6, 1),
                              "overruns": stats.overruns} if stats else {}))
     return 0

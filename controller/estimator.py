@@ -2,7 +2,8 @@
 
 Inputs (SensorFrame of the DBC): sprung mass acceleration ``a_s`` [m/s^2] from the
 accelerometer and suspension travel ``x_rel = z_s - z_u`` [m] (positive = extension)
-from the wire displacement sensor; optionally the motor speed.
+from the wire displacement sensor; from the AbsorberFrame of the same PlantStep, when it
+came, the rocker angle and the motor speed.
 
 - Sprung absolute velocity ``v_s``: leaky integration of ``a_s``,
   ``V_s(s) = A_s(s) / (s + w_c)`` (an integrator behind a first-order high-pass at
@@ -13,6 +14,12 @@ from the wire displacement sensor; optionally the motor speed.
   low-pass at ``relative_velocity_bandwidth_hz`` (the travel's 1e-5 m quantisation
   differentiated at 500 Hz is 5 mm/s of noise without it).
 - Lower-node velocity ``v_u = v_s - v_rel``.
+- Absorber velocity ``v_abs`` (its upper minus its lower node: what the damping
+  multiplies): the motor speed over ``i_g k_theta`` when the AbsorberFrame came, else
+  ``v_rel``. Without the SBDS the two are the same; with it the absorber works between
+  the sprung mass and the SBDS node, and the travel rate is not its velocity.
+- SBDS deformation ``zh - zu`` = travel minus the absorber's stroke (rocker angle over
+  ``k_theta``), and its rate ``v_rel - v_abs``; 0 without the AbsorberFrame.
 
 Both filters use the exact (matched) pole ``exp(-w dt)``, so they stay stable and
 meaningful for any step ``dt`` (missed periods, other rates), not only the nominal one.
@@ -29,6 +36,9 @@ from __future__ import annotations
 
 import math
 from typing import NamedTuple
+
+import numpy as np
+import numpy.typing as npt
 
 #: Default corner of the leaky integrator [Hz] (bias 0.05 m/s^2 -> 0.053 m/s offset).
 DEFAULT_SPRUNG_VELOCITY_CORNER_HZ = 0.15
@@ -80,13 +90,23 @@ class Estimate(NamedTuple):
     v_s : float
         Sprung mass absolute velocity [m/s].
     v_rel : float
-        Relative velocity ``v_s - v_u`` [m/s], positive = extension.
+        Travel rate ``v_s - v_u`` [m/s], positive = extension.
     v_u : float
         Lower-node (unsprung side) absolute velocity [m/s].
     a_s : float
         Sprung mass acceleration, as measured [m/s^2].
     x_rel : float
         Suspension travel, as measured [m].
+    v_abs : float
+        Absorber velocity, upper minus lower node [m/s]: the damping force is
+        ``c * v_abs``.
+    sbds_deformation : float
+        SBDS deformation ``zh - zu`` [m] (0 when unknown or without the SBDS).
+    sbds_rate : float
+        Its rate [m/s] (0 when unknown).
+    state : ndarray or None
+        The observer's estimate of the plant model's state (``controller.plant_model``
+        order), when the core runs one (a model-based law).
     """
 
     v_s: float
@@ -94,15 +114,21 @@ class Estimate(NamedTuple):
     v_u: float
     a_s: float
     x_rel: float
+    v_abs: float
+    sbds_deformation: float = 0.0
+    sbds_rate: float = 0.0
+    state: npt.NDArray[np.float64] | None = None
 
     def is_finite(self) -> bool:
-        """Whether every field is a finite number."""
+        """Whether every field is a finite number (the state's: its sum is, which a NaN or
+        an infinity in it never leaves finite)."""
         isfinite = math.isfinite
         return (isfinite(self.v_s) and isfinite(self.v_rel) and isfinite(self.v_u) and isfinite(self.a_s)
-                and isfinite(self.x_rel))
+                and isfinite(self.x_rel) and isfinite(self.v_abs) and isfinite(self.sbds_deformation)
+                and isfinite(self.sbds_rate) and (self.state is None or isfinite(self.state.sum())))
 
 
-_NAN_ESTIMATE = Estimate(math.nan, math.nan, math.nan, math.nan, math.nan)
+_NAN_ESTIMATE = Estimate(math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)
 
 
 class Estimator:
@@ -116,33 +142,33 @@ class Estimator:
     relative_velocity_bandwidth_hz : float
         Low-pass bandwidth of the travel derivative [Hz].
     motion_ratio_rad_per_m : float or None
-        Motor angle per travel (``i_g * k_theta``); needed to use the motor speed.
-    motor_speed_weight : float
-        Weight in [0, 1] of ``motor_speed / motion_ratio`` in ``v_rel`` when a sample
-        carries the motor speed (0: travel derivative only).
+        Motor angle per absorber travel (``i_g * k_theta``); None: the motor speed is not
+        used (``v_abs = v_rel``).
+    k_theta_rad_per_m : float or None
+        Rocker angle per absorber travel; None: the rocker angle is not used (no SBDS
+        deformation).
 
     Raises
     ------
     ValueError
-        Non-positive or non-finite frequency, weight outside [0, 1], or a weight above
-        0 without a positive motion ratio.
+        Non-positive or non-finite frequency or ratio.
     """
 
     def __init__(self, sprung_velocity_corner_hz: float = DEFAULT_SPRUNG_VELOCITY_CORNER_HZ,
                  relative_velocity_bandwidth_hz: float = DEFAULT_RELATIVE_VELOCITY_BANDWIDTH_HZ, *,
-                 motion_ratio_rad_per_m: float | None = None, motor_speed_weight: float = 0.0) -> None:
+                 motion_ratio_rad_per_m: float | None = None, k_theta_rad_per_m: float | None = None) -> None:
         for name, value in (("sprung_velocity_corner_hz", sprung_velocity_corner_hz),
                             ("relative_velocity_bandwidth_hz", relative_velocity_bandwidth_hz)):
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} {value!r} must be a positive finite frequency in Hz")
-        if not 0.0 <= motor_speed_weight <= 1.0:
-            raise ValueError(f"motor_speed_weight {motor_speed_weight!r} must be in [0, 1]")
-        if motor_speed_weight > 0.0 and not (motion_ratio_rad_per_m and motion_ratio_rad_per_m > 0.0):
-            raise ValueError("motor_speed_weight > 0 needs a positive motion_ratio_rad_per_m")
+        for name, ratio in (("motion_ratio_rad_per_m", motion_ratio_rad_per_m),
+                            ("k_theta_rad_per_m", k_theta_rad_per_m)):
+            if ratio is not None and not (math.isfinite(ratio) and ratio > 0.0):
+                raise ValueError(f"{name} {ratio!r} must be a positive finite ratio in rad/m, or None")
         self.sprung_velocity_corner_hz = float(sprung_velocity_corner_hz)
         self.relative_velocity_bandwidth_hz = float(relative_velocity_bandwidth_hz)
         self.motion_ratio_rad_per_m = motion_ratio_rad_per_m
-        self.motor_speed_weight = float(motor_speed_weight)
+        self.k_theta_rad_per_m = k_theta_rad_per_m
         self._w_c = 2.0 * math.pi * self.sprung_velocity_corner_hz
         self._w_d = 2.0 * math.pi * self.relative_velocity_bandwidth_hz
         self.reset()
@@ -197,7 +223,11 @@ class Estimator:
             self._v_rel += self._smooth * ((x_rel - self._x_prev) / dt - self._v_rel)
         self._a_prev, self._x_prev = a_s, x_rel
         v_rel = self._v_rel
-        w = self.motor_speed_weight
-        if w > 0.0 and sample.motor_speed_rad_s is not None:
-            v_rel = (1.0 - w) * v_rel + w * sample.motor_speed_rad_s / self.motion_ratio_rad_per_m  # type: ignore[operator]
-        return Estimate(self._v_s, v_rel, self._v_s - v_rel, a_s, x_rel)
+        v_abs, deformation, rate = v_rel, 0.0, 0.0
+        speed, angle = sample.motor_speed_rad_s, sample.rocker_angle_rad
+        if speed is not None and self.motion_ratio_rad_per_m is not None:
+            v_abs = speed / self.motion_ratio_rad_per_m
+            if angle is not None and self.k_theta_rad_per_m is not None:
+                deformation = x_rel - angle / self.k_theta_rad_per_m
+                rate = v_rel - v_abs
+        return Estimate(self._v_s, v_rel, self._v_s - v_rel, a_s, x_rel, v_abs, deformation, rate)

@@ -3,8 +3,10 @@
 Each law is a small frozen dataclass holding its parameters; ``target_damping(est)``
 returns the damping coefficient it asks for [N*s/m], always finite and within
 ``[c_min, c_max]`` (the fixed law: its ``c``). Velocities follow the estimator's
-convention: ``v_rel = v_s - v_u`` (positive = extension), and the absorber pushes the
-sprung mass with ``-c * v_rel``.
+convention: ``v_abs`` is the absorber's velocity, upper minus lower node (positive =
+extension), and the absorber pushes the sprung mass with ``-c * v_abs`` and its lower
+node (the SBDS node when fitted, else the wheel) with ``+c * v_abs``. The classical laws
+compare the sign of that force with the velocity they damp.
 
 Non-finite inputs: an estimate with any NaN or infinite field gives ``c_max``. The law
 knows only its bounds; any ``c`` in range keeps the semi-active absorber passive (it can
@@ -13,20 +15,24 @@ travel smallest until the core, which also sees the bad estimate, commands PASSI
 
 ``c_min``/``c_max`` may be left out of the config: the core fills them with the
 actuator model's semi-active range (:meth:`Law.with_range`), so a law never asks for
-what the absorber cannot give.
+what the absorber cannot give. A model-based law is also bound to the controller's plant
+model and rate (:meth:`Law.with_plant`), which computes its gains once.
 
 Laws by name (:data:`LAWS`, :func:`make_law`):
 
 ==============  ===========================================================================
 fixed           ``c``, whatever the state
-skyhook_onoff   ``c_max`` if ``v_s * v_rel > 0`` else ``c_min``
-skyhook         ``c_sky * v_s / v_rel`` where ``v_s * v_rel > 0`` (else ``c_min``), clipped
-groundhook      ``c_ground * (-v_u) / v_rel`` where ``-v_u * v_rel > 0`` (else ``c_min``)
-hybrid          ``(alpha * skyhook force + (1 - alpha) * groundhook force) / v_rel``, clipped
-add             acceleration-driven damper: ``c_max`` if ``a_s * v_rel > 0`` else ``c_min``
+skyhook_onoff   ``c_max`` if ``v_s * v_abs > 0`` else ``c_min``
+skyhook         ``c_sky * v_s / v_abs`` where ``v_s * v_abs > 0`` (else ``c_min``), clipped
+groundhook      ``c_ground * (-v_u) / v_abs`` where ``-v_u * v_abs > 0`` (else ``c_min``)
+hybrid          ``(alpha * skyhook force + (1 - alpha) * groundhook force) / v_abs``, clipped
+add             acceleration-driven damper: ``c_max`` if ``a_s * v_abs > 0`` else ``c_min``
+lqr             clipped-optimal: the force of an LQR on the observer's full state (inertial
+                mass and SBDS included) over ``v_abs`` where it dissipates, clipped; near
+                an SBDS end stop the damping that pulls the SBDS back (:class:`ClippedLqr`)
 ==============  ===========================================================================
 
-The continuous laws divide by ``max(|v_rel|, v_guard_m_s)``: near ``v_rel = 0`` the ratio
+The continuous laws divide by ``max(|v_abs|, v_guard_m_s)``: near ``v_abs = 0`` the ratio
 would be huge and flip sign with sensor noise; the guard bounds it (it then clips to
 ``c_max`` anyway).
 """
@@ -36,11 +42,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from controller.estimator import Estimate
 from protocols.errors import ConfigError
 from runtime.config import TomlLines, bounded, from_mapping
+
+if TYPE_CHECKING:  # the plant model pulls scipy; only a model-based law needs it, at bind time
+    from controller.plant_model import PlantModel
 
 #: Largest damping any law may ask for [N*s/m] (the DBC's TargetDamping range).
 C_LIMIT_N_S_PER_M = 100_000.0
@@ -54,7 +63,7 @@ def _damping_field(default: float | None, doc: str) -> Any:
 
 
 def _guard_field() -> Any:
-    return bounded(DEFAULT_V_GUARD_M_S, lo=0.0, hi=1.0, lo_open=True, unit="m/s", doc="smallest |v_rel| divided by")
+    return bounded(DEFAULT_V_GUARD_M_S, lo=0.0, hi=1.0, lo_open=True, unit="m/s", doc="smallest |v_abs| divided by")
 
 
 def _same_sign(a: float, b: float) -> bool:
@@ -63,14 +72,14 @@ def _same_sign(a: float, b: float) -> bool:
     return (a > 0.0 and b > 0.0) or (a < 0.0 and b < 0.0)
 
 
-def _hook_force(gain: float, v_ref: float, v_rel: float) -> float:
+def _hook_force(gain: float, v_ref: float, v_abs: float) -> float:
     """Magnitude of the force ``-gain * v_ref`` the absorber can give (its force on the
-    node of ``v_ref`` is ``-c * v_rel``: only when the signs agree), else 0."""
-    return gain * abs(v_ref) if _same_sign(v_ref, v_rel) else 0.0
+    node of ``v_ref`` is ``-c * v_abs``: only when the signs agree), else 0."""
+    return gain * abs(v_ref) if _same_sign(v_ref, v_abs) else 0.0
 
 
-def _per_velocity(force: float, v_rel: float, guard: float) -> float:
-    return force / max(abs(v_rel), guard)
+def _per_velocity(force: float, v_abs: float, guard: float) -> float:
+    return force / max(abs(v_abs), guard)
 
 
 def _clip(c: float, lo: float, hi: float) -> float:
@@ -85,9 +94,24 @@ class Law:
     """Base of every law: the NaN-safe frame around the law's own rule."""
 
     name: ClassVar[str] = ""
+    #: Whether the law acts on the observer's full state (``Estimate.state``): the core
+    #: then runs a :class:`~controller.observer.StateObserver`.
+    needs_state: ClassVar[bool] = False
 
-    def with_range(self, c_min: float, c_max: float) -> Law:
-        """A copy with unset bounds taken from ``[c_min, c_max]`` [N*s/m]."""
+    def with_range(self, c_min: float, c_max: float, harvest_n_s_per_m: float | None = None) -> Law:
+        """A copy with unset bounds taken from ``[c_min, c_max]`` [N*s/m] (and, for a law
+        that harvests, the harvest damping)."""
+        return self
+
+    def with_plant(self, plant: PlantModel, *, sbds: bool, period_s: float) -> Law:
+        """A copy bound to the controller's plant model and control period (a model-based
+        law computes its gains here); the others are returned as they are.
+
+        Raises
+        ------
+        ConfigError
+            The law's parameters give no stabilising design for this plant.
+        """
         return self
 
     def bounds(self) -> tuple[float, float]:
@@ -131,10 +155,19 @@ class FixedDamping(Law):
 class BoundedLaw(Law):
     """A law switching or varying within ``[c_min, c_max]``.
 
+    A harvest weight ``w`` trades comfort for energy: the law's damping ``c`` becomes
+    ``c + w (c_harvest - c)``, ``c_harvest`` the damping that puts the most power into the
+    storage (the top of the REGEN range, where the converter presents its lowest input
+    resistance), then clipped: 0 is the law as designed, 1 the harvester alone.
+
     Attributes
     ----------
     c_min, c_max : float or None
         Damping bounds [N*s/m]; None until :meth:`with_range` fills them.
+    harvest_weight : float
+        ``w`` in [0, 1].
+    harvest_n_s_per_m : float or None
+        ``c_harvest`` [N*s/m]; None until :meth:`with_range` fills it (else ``c_max``).
 
     Raises
     ------
@@ -144,22 +177,46 @@ class BoundedLaw(Law):
 
     c_min: float | None = _damping_field(None, "lowest damping asked for (default: actuator range)")
     c_max: float | None = _damping_field(None, "highest damping asked for (default: actuator range)")
+    harvest_weight: float = bounded(0.0, lo=0.0, hi=1.0, doc="0: the law as designed; 1: the harvester alone "
+                                                             "(assumed: off by default)")
+    harvest_n_s_per_m: float | None = _damping_field(None, "damping the harvest weight pulls toward "
+                                                           "(default: the top of the REGEN range)")
 
     def __post_init__(self) -> None:
         if self.c_min is not None and self.c_max is not None and self.c_min > self.c_max:
             raise ConfigError(f"c_min {self.c_min:g} exceeds c_max {self.c_max:g}; allowed: c_min <= c_max",
                               key="c_min")
 
-    def with_range(self, c_min: float, c_max: float) -> Law:
-        """A copy with unset bounds taken from ``[c_min, c_max]`` (set ones are kept).
+    def with_range(self, c_min: float, c_max: float, harvest_n_s_per_m: float | None = None) -> Law:
+        """A copy with unset bounds taken from ``[c_min, c_max]`` and an unset harvest
+        damping from ``harvest_n_s_per_m`` (set ones are kept).
 
         Raises
         ------
         ConfigError
             The result has ``c_min > c_max``.
         """
+        harvest = self.harvest_n_s_per_m if self.harvest_n_s_per_m is not None else harvest_n_s_per_m
         return dataclasses.replace(self, c_min=float(c_min) if self.c_min is None else self.c_min,
-                                   c_max=float(c_max) if self.c_max is None else self.c_max)
+                                   c_max=float(c_max) if self.c_max is None else self.c_max,
+                                   harvest_n_s_per_m=None if harvest is None else float(harvest))
+
+    def target_damping(self, est: Estimate) -> float:
+        """The law's damping (:meth:`Law.target_damping`), pulled toward the harvest
+        damping by the harvest weight.
+
+        Raises
+        ------
+        ConfigError
+            Bounds unset.
+        """
+        c = super().target_damping(est)
+        w = self.harvest_weight
+        if w > 0.0:
+            lo, hi = self.bounds()
+            goal = self.harvest_n_s_per_m if self.harvest_n_s_per_m is not None else hi
+            c = _clip(c + w * (goal - c), lo, hi)
+        return c
 
     def bounds(self) -> tuple[float, float]:
         """``(c_min, c_max)`` [N*s/m].
@@ -181,7 +238,7 @@ class SkyhookOnOff(BoundedLaw):
     name: ClassVar[str] = "skyhook_onoff"
 
     def _damping(self, est: Estimate, lo: float, hi: float) -> float:
-        return hi if _same_sign(est.v_s, est.v_rel) else lo
+        return hi if _same_sign(est.v_s, est.v_abs) else lo
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,7 +251,7 @@ class Skyhook(BoundedLaw):
     v_guard_m_s: float = _guard_field()
 
     def _damping(self, est: Estimate, lo: float, hi: float) -> float:
-        return _per_velocity(_hook_force(self.c_sky, est.v_s, est.v_rel), est.v_rel, self.v_guard_m_s)
+        return _per_velocity(_hook_force(self.c_sky, est.v_s, est.v_abs), est.v_abs, self.v_guard_m_s)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -207,9 +264,10 @@ class Groundhook(BoundedLaw):
     v_guard_m_s: float = _guard_field()
 
     def _damping(self, est: Estimate, lo: float, hi: float) -> float:
-        # The absorber pushes the lower node with +c * v_rel: seen from -v_u it is the
-        # skyhook rule, damping v_u when v_u and v_rel have opposite signs.
-        return _per_velocity(_hook_force(self.c_ground, -est.v_u, est.v_rel), est.v_rel, self.v_guard_m_s)
+        # The absorber pushes its lower node with +c * v_abs (with the SBDS that force
+        # reaches the wheel through it): seen from -v_u it is the skyhook rule, damping
+        # v_u when v_u and v_abs have opposite signs.
+        return _per_velocity(_hook_force(self.c_ground, -est.v_u, est.v_abs), est.v_abs, self.v_guard_m_s)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,25 +282,139 @@ class Hybrid(BoundedLaw):
     v_guard_m_s: float = _guard_field()
 
     def _damping(self, est: Estimate, lo: float, hi: float) -> float:
-        sky = _hook_force(self.c_sky, est.v_s, est.v_rel)
-        ground = _hook_force(self.c_ground, -est.v_u, est.v_rel)
+        sky = _hook_force(self.c_sky, est.v_s, est.v_abs)
+        ground = _hook_force(self.c_ground, -est.v_u, est.v_abs)
         force = self.alpha * sky + (1.0 - self.alpha) * ground  # sum of non-negatives: no inf-inf
-        return _per_velocity(force, est.v_rel, self.v_guard_m_s)
+        return _per_velocity(force, est.v_abs, self.v_guard_m_s)
 
 
 @dataclasses.dataclass(frozen=True)
 class AccelerationDriven(BoundedLaw):
-    """Acceleration-driven damper (ADD): firm while ``a_s`` and ``v_rel`` agree in sign."""
+    """Acceleration-driven damper (ADD): firm while ``a_s`` and ``v_abs`` agree in sign."""
 
     name: ClassVar[str] = "add"
 
     def _damping(self, est: Estimate, lo: float, hi: float) -> float:
-        return hi if _same_sign(est.a_s, est.v_rel) else lo
+        return hi if _same_sign(est.a_s, est.v_abs) else lo
+
+
+def _weight_field(default: float, doc: str, unit: str) -> Any:
+    return bounded(default, lo=0.0, hi=1e12, unit=unit, doc=doc)
+
+
+@dataclasses.dataclass(frozen=True)
+class ClippedLqr(BoundedLaw):
+    """Clipped-optimal control on the full state, aware of the SBDS end stops.
+
+    Design (once, in :meth:`with_plant`): the continuous-time LQR of the controller's
+    linear plant model (inertial mass and, when fitted, the SBDS; ``c_base`` folded in)
+    for the cost ``E[a_s^2 + q_load L^2 + q_deflection (zs - zu)^2 + q_sbds (zh - zu)^2
+    + r_force F^2]``, ``L`` the relative dynamic load and ``F`` the damper force on top of
+    ``c_base v_abs``. Each step the wanted force ``c_base v_abs - K x`` (``x`` the
+    observer's state) becomes the damping that gives it where it dissipates (same sign
+    as ``v_abs``), ``c_min`` where it would have to push; then clipped.
+
+    Without a state (no observer, or an SBDS sample without its AbsorberFrame) the law
+    asks for ``c_base``, the passive damping its design is made around.
+
+    End stops: when the SBDS deformation, ``stop_lookahead_s`` ahead at its present rate,
+    comes within ``stop_margin`` of the stroke ``Mh`` and is still moving out, the law
+    takes the damping whose force pulls the SBDS node back: the absorber pushes that node
+    with ``+c v_abs``, so ``c_max`` when ``v_abs`` points away from the stop, ``c_min``
+    (the least push) when toward it. On this plant the force through the SBDS is the
+    absorber's (inertial force included), so firmer is not always safer.
+
+    Attributes
+    ----------
+    q_load, q_deflection, q_sbds, r_force : float
+        Weights relative to ``a_s^2``.
+    c_base : float
+        Damping around which the design is made [N*s/m].
+    stop_margin : float
+        Share of ``Mh`` where the end-stop rule starts (above 1: only when the extrapolated
+        deformation is already past the stroke, in or just before a contact).
+    stop_lookahead_s : float
+        How far ahead the deformation is extrapolated [s].
+    v_guard_m_s : float
+        Smallest ``|v_abs|`` the force is divided by [m/s].
+    """
+
+    name: ClassVar[str] = "lqr"
+    needs_state: ClassVar[bool] = True
+
+    q_load: float = _weight_field(0.0, "weight of the relative dynamic load^2 (assumed: see default.toml)",
+                                  "(m/s^2)^2")
+    q_deflection: float = _weight_field(12_358.2, "weight of the deflection^2 (tuned: see default.toml)",
+                                        "(1/s^2)^2")
+    q_sbds: float = _weight_field(73_339.2, "weight of the SBDS deformation^2 (tuned: see default.toml)",
+                                  "(1/s^2)^2")
+    r_force: float = bounded(4.24937e-8, lo=1e-14, hi=1.0, unit="(m/s^2/N)^2",
+                             doc="weight of the damper force^2 (tuned: see default.toml)")
+    c_base: float = _damping_field(37_900.0, "damping the design is made around (tuned: see default.toml)")
+    stop_margin: float = bounded(1.47, lo=0.0, hi=10.0, doc="share of Mh where the end-stop rule starts "
+                                                           "(tuned: see default.toml; > 1: within a contact)")
+    stop_lookahead_s: float = bounded(0.01, lo=0.0, hi=0.1, unit="s",
+                                      doc="extrapolation of the SBDS deformation (assumed: see default.toml)")
+    v_guard_m_s: float = _guard_field()
+    #: Set by :meth:`with_plant`: the gain on the plant model's state, the rows giving the
+    #: SBDS deformation and its rate from that state, and Mh (inf without the SBDS).
+    gain: Any = dataclasses.field(default=None, init=False, compare=False, repr=False)
+    sbds_rows: Any = dataclasses.field(default=None, init=False, compare=False, repr=False)
+    stroke_m: float = dataclasses.field(default=math.inf, init=False, compare=False, repr=False)
+
+    def with_plant(self, plant: PlantModel, *, sbds: bool, period_s: float) -> Law:
+        """A copy with the LQR gain of ``plant`` (see the class docstring). The design is
+        continuous-time (the plant's fastest mode, 21 Hz, is far below the control rate), so
+        ``period_s`` does not enter it.
+
+        Raises
+        ------
+        ConfigError
+            The Riccati equation has no stabilising solution for these weights.
+        """
+        import numpy as np  # lazy: the classical laws need neither numpy nor scipy
+        import scipy.linalg
+
+        lin = plant.linear(sbds=sbds, c_base_n_s_per_m=self.c_base)
+        rows = [lin.row(n) for n in ("sprung_acc", "dynamic_load", "deflection", "sbds_deformation")]
+        w = np.diag([1.0, self.q_load, self.q_deflection, self.q_sbds if sbds else 0.0])
+        c = np.array([r.state for r in rows])
+        d = np.array([r.force for r in rows])
+        q = c.T @ w @ c
+        q, n_cross, r = 0.5 * (q + q.T), (c.T @ w @ d).reshape(-1, 1), np.array([[d @ w @ d + self.r_force]])
+        b = lin.b_force.reshape(-1, 1)
+        try:
+            p = scipy.linalg.solve_continuous_are(lin.A, b, q, r, s=n_cross)
+            k = np.linalg.solve(r, b.T @ p + n_cross.T).ravel()
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise ConfigError(f"no stabilising LQR design for these weights ({exc}); allowed: weights that "
+                              "leave the plant detectable, e.g. the defaults", key="r_force") from exc
+        if not np.all(np.linalg.eigvals(lin.A - b @ k.reshape(1, -1)).real < 0):
+            raise ConfigError("the LQR design is not stabilising; allowed: other weights", key="r_force")
+        bound = dataclasses.replace(self)
+        object.__setattr__(bound, "gain", k)
+        object.__setattr__(bound, "sbds_rows", np.array([lin.row("sbds_deformation").state,
+                                                          lin.row("sbds_rate").state]))
+        object.__setattr__(bound, "stroke_m", plant.Mh if sbds else math.inf)
+        return bound
+
+    def _damping(self, est: Estimate, lo: float, hi: float) -> float:
+        x, v = est.state, est.v_abs
+        if x is None or self.gain is None:
+            return self.c_base  # no state (or unbound): the passive damping of the design
+        # The end-stop rule first: it overrides the optimum near the stroke (the observer's
+        # deformation and rate: it follows the plant through a contact).
+        d, rate = (self.sbds_rows @ x).tolist()
+        ahead = d + self.stop_lookahead_s * rate
+        if abs(ahead) > self.stop_margin * self.stroke_m and _same_sign(ahead, rate):
+            return hi if _same_sign(d, -v) else lo
+        force = self.c_base * v - float(self.gain @ x)
+        return _per_velocity(abs(force), v, self.v_guard_m_s) if _same_sign(force, v) else lo
 
 
 #: Laws by config name.
 LAWS: Mapping[str, type[Law]] = {cls.name: cls for cls in (
-    FixedDamping, SkyhookOnOff, Skyhook, Groundhook, Hybrid, AccelerationDriven)}
+    FixedDamping, SkyhookOnOff, Skyhook, Groundhook, Hybrid, AccelerationDriven, ClippedLqr)}
 #: The allowed config names, in documentation order.
 LAW_NAMES: tuple[str, ...] = tuple(LAWS)
 

@@ -12,8 +12,8 @@ Per step, for a target damping ``c`` [N*s/m] (:meth:`ModeManager.decide`):
    ActuatorStatus below ``regen_soc_high``, with hysteresis down to ``regen_soc_low``;
    unknown SOC or STORAGE_FULL: no) and ``c`` lies within the REGEN range of the
    actuator model;
-3. ENERGY otherwise, with the duty from the model's inverse ``du(c)`` (clamped to the
-   achievable range).
+3. ENERGY otherwise, with the duty from the model's inverse ``du(c, v)`` at the
+   absorber velocity estimate (clamped to the achievable range).
 
 OPEN (friction only) is a diagnostic mode: the manager never requests it.
 """
@@ -145,7 +145,7 @@ class ModeManager:
         return ModeDecision(Mode.PASSIVE, 0.0, self.passive_damping_n_s_per_m, 0, desired)
 
     def decide(self, target_n_s_per_m: float, *, fault_active: bool,
-               status: ActuatorStatus | None) -> ModeDecision:
+               status: ActuatorStatus | None, velocity_m_s: float | None = None) -> ModeDecision:
         """Mode and duty to request for ``target_n_s_per_m`` this step.
 
         Parameters
@@ -157,6 +157,10 @@ class ModeManager:
         status : ActuatorStatus or None
             Latest actuator status (its mode for the edge check, its SOC for REGEN);
             None when none has arrived.
+        velocity_m_s : float, optional
+            Absorber velocity estimate: the duty then makes up for the rectifier's diode
+            drops (:meth:`controller.damping.ActuatorModel.duty_for_damping`); None (or
+            not finite): eq. 31 alone.
 
         Returns
         -------
@@ -181,7 +185,9 @@ class ModeManager:
                 current = Mode.PASSIVE
         if not edge_allowed(current, desired):
             return self._passive(desired)  # e.g. OPEN -> ENERGY: via PASSIVE
-        duty, clamped, damping = self.model.duty_of(target, desired)
+        if velocity_m_s is not None and not math.isfinite(velocity_m_s):
+            velocity_m_s = None
+        duty, clamped, damping = self.model.duty_for_damping(target, desired, velocity_m_s)
         if not 0.0 <= duty <= 1.0:  # defensive: the model clips, but a NaN must not pass
             return self._passive(desired)
         self.last_requested = desired

@@ -18,4 +18,6 @@ SHARED_ACTUATOR_SPECS: dict[str, QuantitySpec] = {
     "converter_r_min_ohm": QuantitySpec("ohm", 0.0, 1e4, doc="converter input resistance, lowest"),
     "converter_r_max_ohm": QuantitySpec("ohm", 0.0, 1e4, doc="converter input resistance, highest"),
     "converter_efficiency": QuantitySpec("1", 0.0, 1.0, doc="converter efficiency"),
+    "diode_drop_v": QuantitySpec("V", 0.0, 5.0, lo_open=False, doc="forward drop of one rectifier diode"),
+    "max_current_a": QuantitySpec("A", 0.0, 1e5, doc="peak DC-side current"),
 }

@@ -5,6 +5,7 @@ Deterministic and fast: synthetic signals, no clock, no sleeps.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -40,6 +41,9 @@ def model() -> ActuatorModel:
 
 
 def make_core(model: ActuatorModel, **overrides: object) -> ControlCore:
+    """A core on ``model`` alone: a classical law (skyhook) unless told otherwise, as the
+    model-based default needs a plant model these tests of the core do not build."""
+    overrides.setdefault("law", "skyhook")
     return ControlCore(ControllerConfig(**overrides), model)  # type: ignore[arg-type]
 
 
@@ -108,12 +112,19 @@ def test_estimator_nan_resets_and_returns_nan() -> None:
     assert not est.update(SensorSample(1.0, 0.01), 0.0).is_finite()  # dt <= 0 is as bad
 
 
-def test_estimator_motor_speed_blend_and_validation() -> None:
-    est = Estimator(motion_ratio_rad_per_m=100.0, motor_speed_weight=1.0)
+def test_estimator_takes_the_absorber_velocity_and_sbds_deformation_from_the_absorber_frame() -> None:
+    est = Estimator(motion_ratio_rad_per_m=100.0, k_theta_rad_per_m=2.0)
     est.update(SensorSample(0.0, 0.0), DT_S)
-    assert est.update(SensorSample(0.0, 0.0, motor_speed_rad_s=50.0), DT_S).v_rel == pytest.approx(0.5)
+    # Travel 10 mm, stroke 0.01 rad / 2 = 5 mm: the SBDS is 5 mm deformed; the motor
+    # speed gives the absorber velocity, the travel's derivative the travel rate.
+    e = est.update(SensorSample(0.0, 0.01, motor_speed_rad_s=50.0, rocker_angle_rad=0.01), DT_S)
+    assert e.v_abs == pytest.approx(0.5) and e.v_rel != e.v_abs
+    assert e.sbds_deformation == pytest.approx(0.005)
+    assert e.sbds_rate == pytest.approx(e.v_rel - e.v_abs)
+    without = est.update(SensorSample(0.0, 0.01), DT_S)  # no AbsorberFrame: travel rate, no SBDS reading
+    assert without.v_abs == without.v_rel and without.sbds_deformation == 0.0
     with pytest.raises(ValueError):
-        Estimator(motor_speed_weight=0.5)
+        Estimator(motion_ratio_rad_per_m=-1.0)
     with pytest.raises(ValueError):
         Estimator(sprung_velocity_corner_hz=0.0)
 
@@ -124,7 +135,7 @@ C_MIN, C_MAX = 500.0, 40_000.0
 
 
 def est(v_s: float = 0.0, v_rel: float = 0.0, v_u: float | None = None, a_s: float = 0.0) -> Estimate:
-    return Estimate(v_s, v_rel, v_s - v_rel if v_u is None else v_u, a_s, 0.0)
+    return Estimate(v_s, v_rel, v_s - v_rel if v_u is None else v_u, a_s, 0.0, v_rel)
 
 
 def bounded_law(name: str, **params: float) -> laws.Law:
@@ -177,8 +188,98 @@ def test_fixed_law_ignores_state_and_range() -> None:
     assert law.target_damping(est(1.0, -1.0)) == 9_000.0 and law.bounds() == (9_000.0, 9_000.0)
 
 
+@pytest.fixture(scope="module")
+def plant():
+    from controller.plant_model import load_plant_model
+
+    return load_plant_model()
+
+
+def lqr_law(plant, *, sbds: bool = True, **params: float) -> laws.ClippedLqr:
+    law = laws.make_law("lqr", params, c_range=(C_MIN, C_MAX)).with_plant(plant, sbds=sbds, period_s=DT_S)
+    assert isinstance(law, laws.ClippedLqr)
+    return law
+
+
+@pytest.mark.parametrize("sbds", [True, False])
+def test_lqr_gain_is_python_controls_lqr_of_the_plant_model(plant, sbds: bool) -> None:
+    import control
+
+    law = lqr_law(plant, sbds=sbds, q_load=30.0, q_deflection=5e3, q_sbds=2e4, r_force=3e-9, c_base=12_000.0)
+    lin = plant.linear(sbds=sbds, c_base_n_s_per_m=12_000.0)
+    rows = [lin.row(n) for n in ("sprung_acc", "dynamic_load", "deflection", "sbds_deformation")]
+    c = np.array([r.state for r in rows])
+    d = np.array([r.force for r in rows])
+    w = np.diag([1.0, 30.0, 5e3, 2e4 if sbds else 0.0])
+    q = c.T @ w @ c
+    k, _, poles = control.lqr(lin.A, lin.b_force.reshape(-1, 1), 0.5 * (q + q.T), d @ w @ d + 3e-9,
+                              (c.T @ w @ d).reshape(-1, 1))
+    np.testing.assert_allclose(law.gain, np.asarray(k).ravel(), rtol=1e-6)
+    assert np.all(np.real(poles) < 0)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_lqr_asks_for_the_damping_of_its_force_where_that_dissipates(plant, sign: float) -> None:
+    # Mirrored (state and velocity negated) the plant asks for the mirrored force: the
+    # same damping, so both signs of the velocity must give the same answers.
+    law = lqr_law(plant, c_base=12_000.0, stop_margin=2.0)
+    k = law.gain
+    along = sign * k / (k @ k)  # K @ (t * along) = sign t: a state that asks for force sign (c_base |v| - t)
+    v = sign * 0.2
+    assert law.target_damping(est_state(plant, 0.0 * along, v)) == pytest.approx(12_000.0)
+    assert law.target_damping(est_state(plant, -1000.0 * along, v)) == pytest.approx(12_000.0 + 1000.0 / 0.2)
+    assert law.target_damping(est_state(plant, 2400.0 * along, v)) == C_MIN   # no force at all: c_min
+    assert law.target_damping(est_state(plant, 5000.0 * along, v)) == C_MIN   # it would have to push
+    assert law.target_damping(est_state(plant, -1e6 * along, v)) == C_MAX    # clipped
+    assert law.target_damping(est(0.1, 0.2)) == 12_000.0                    # no state: its base damping
+
+
+def est_state(plant, x: np.ndarray, v_abs: float) -> Estimate:
+    return Estimate(0.0, v_abs, 0.0, 0.0, 0.0, v_abs, state=np.asarray(x, dtype=float))
+
+
+@pytest.mark.parametrize(("deformation", "rate", "v_abs", "expected"), [
+    (0.95, 0.1, -0.2, C_MAX),   # near +Mh, moving out; firm pulls the SBDS node back
+    (0.95, 0.1, 0.2, C_MIN),    # ... a firm force would push it in: the least push
+    (-0.95, -0.1, 0.2, C_MAX),  # the same at -Mh
+    (-0.95, -0.1, -0.2, C_MIN),
+    (0.95, -0.5, -0.2, None),   # moving back in: the optimum rules
+    (0.5, 0.1, -0.2, None),     # far from the stop
+])
+def test_lqr_end_stop_rule_pulls_the_sbds_back_before_the_stop(plant, deformation: float, rate: float,
+                                                               v_abs: float, expected: float | None) -> None:
+    law = lqr_law(plant, c_base=12_000.0, stop_margin=0.9, stop_lookahead_s=0.01)
+    # State with that SBDS deformation (share of Mh) and rate: zh - zu and vh - vu.
+    x = np.zeros(6)
+    x[2] = deformation * plant.Mh
+    x[5] = rate
+    c = law.target_damping(est_state(plant, x, v_abs))
+    off = lqr_law(plant, c_base=12_000.0, stop_margin=10.0).target_damping(est_state(plant, x, v_abs))
+    assert c == (off if expected is None else expected)
+    # Without the SBDS there is no stop to mind.
+    assert lqr_law(plant, sbds=False, stop_margin=0.9).stroke_m == math.inf
+
+
+@pytest.mark.parametrize("name", ["skyhook", "add", "lqr"])
+def test_harvest_weight_pulls_the_damping_toward_the_harvest_damping(name: str, model: ActuatorModel,
+                                                                     plant) -> None:
+    regen_top = model.damping_range(Mode.REGEN).max_n_s_per_m
+    cores = {w: ControlCore(ControllerConfig(law=name, warmup_periods=0,
+                                             laws=dataclasses.replace(ControllerConfig().laws, **{
+                                                 name: dataclasses.replace(getattr(ControllerConfig().laws, name),
+                                                                           harvest_weight=w)})), model, plant)
+             for w in (0.0, 0.5, 1.0)}
+    assert cores[1.0].law.harvest_n_s_per_m == pytest.approx(regen_top)  # the core fills it in
+    e = est(0.1, -0.2, a_s=1.0)
+    c = {w: core.law.target_damping(e) for w, core in cores.items()}
+    assert c[1.0] == pytest.approx(regen_top)
+    assert c[0.5] == pytest.approx(0.5 * (c[0.0] + regen_top))
+    lo, hi = cores[0.5].law.bounds()
+    assert lo <= cores[0.5].law.target_damping(est(math.nan)) <= hi
+
+
 def test_make_law_errors_name_allowed_values() -> None:
-    with pytest.raises(ConfigError, match="allowed: fixed, skyhook_onoff, skyhook, groundhook, hybrid, add"):
+    with pytest.raises(ConfigError, match="allowed: fixed, skyhook_onoff, skyhook, groundhook, hybrid, add, lqr"):
         laws.make_law("pid")
     with pytest.raises(ConfigError, match=r"laws\.skyhook\.gain: unknown key; allowed: c_max, c_min, c_sky"):
         laws.make_law("skyhook", {"gain": 1.0}, prefix="laws.skyhook")
@@ -193,12 +294,12 @@ def test_make_law_errors_name_allowed_values() -> None:
 ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True)
 
 
-@settings(max_examples=300, deadline=None, derandomize=True)
+@settings(max_examples=300, deadline=None)
 @given(name=st.sampled_from(laws.LAW_NAMES), v_s=ANY_FLOAT, v_rel=ANY_FLOAT, v_u=ANY_FLOAT, a_s=ANY_FLOAT)
 def test_laws_always_finite_and_within_bounds(name: str, v_s: float, v_rel: float, v_u: float, a_s: float) -> None:
     law = laws.make_law(name, c_range=(C_MIN, C_MAX))
     lo, hi = law.bounds()
-    e = Estimate(v_s, v_rel, v_u, a_s, 0.0)
+    e = Estimate(v_s, v_rel, v_u, a_s, 0.0, v_rel)
     c = law.target_damping(e)
     assert math.isfinite(c) and lo <= c <= hi
     if not e.is_finite():
@@ -245,6 +346,17 @@ def test_energy_duty_inverts_the_model(manager: ModeManager, model: ActuatorMode
     assert float(model.damping_n_s_per_m(d.duty, Mode.ENERGY)) == pytest.approx(20_000.0, rel=1e-9)
     top = manager.decide(1e6, fault_active=False, status=None)
     assert (top.duty, top.clamped) == (1.0, 1)
+
+
+def test_duty_makes_up_for_the_diode_drops_at_the_absorber_velocity(manager: ModeManager,
+                                                                     model: ActuatorModel) -> None:
+    plain = manager.decide(20_000.0, fault_active=False, status=None)
+    d = manager.decide(20_000.0, fault_active=False, status=None, velocity_m_s=-0.08)
+    assert d.mode is Mode.ENERGY and d.clamped == 0 and d.duty > plain.duty
+    assert float(model.damping_n_s_per_m(d.duty, Mode.ENERGY, -0.08)) == pytest.approx(20_000.0, rel=1e-9)
+    assert d.damping_n_s_per_m == pytest.approx(20_000.0, rel=1e-9)
+    # A velocity that is no number is no velocity: eq. 31 alone.
+    assert manager.decide(20_000.0, fault_active=False, status=None, velocity_m_s=math.nan) == plain
 
 
 def test_regen_soc_hysteresis(manager: ModeManager, model: ActuatorModel) -> None:
@@ -301,6 +413,28 @@ def test_sensor_missing_faults_in_the_timeout_period_and_recovers(model: Actuato
     assert out[4].mode is Mode.PASSIVE and out[4].duty == 0.0 and out[4].state is ControllerState.FAULT
     back = run_valid(core, 3, start=16)
     assert back[0].faults == ControllerFaultBits(0) and back[-1].state is ControllerState.RUN
+
+
+def test_a_stalled_loop_leaves_run_for_the_warm_up_with_its_reason_logged(model: ActuatorModel, caplog) -> None:
+    # The loop itself stalled (no tick ran, so no period without a sample was seen): the
+    # next sample comes 26 periods after the last one (the 5-period timeout is 10 ms). The gap would be differentiated as
+    # a jump, so the estimator restarts and the core warms up in PASSIVE, with no fault.
+    core = make_core(model, warmup_periods=25, sensor_timeout_periods=5)
+    run_valid(core, 40)
+    assert core.state is ControllerState.RUN and not core.departures
+    with caplog.at_level("INFO", logger="controller.core"):
+        out = run_valid(core, 30, start=65)
+    assert all(o.state is ControllerState.PASSIVE and o.mode is Mode.PASSIVE and not o.faults for o in out[:25])
+    assert out[25].state is ControllerState.RUN
+    assert core.departures == {"estimator_restart": 1}
+    line = next(r.getMessage() for r in caplog.records if "RUN -> PASSIVE" in r.getMessage())
+    assert "estimator restart after 52.0 ms without a usable sample" in line and "10 ms" in line
+    # A fault and the stop are departures too, each under its own name.
+    core.step(StepInputs(body_sample(95), overrun=True), 95 * core.period_s)
+    run_valid(core, 30, start=96)
+    core.stop()
+    run_valid(core, 1, start=126)
+    assert core.departures == {"estimator_restart": 1, "OVERRUNS": 1, "stop": 1}
 
 
 def test_no_sensor_from_start_faults_after_timeout(model: ActuatorModel) -> None:
@@ -378,9 +512,12 @@ def test_regen_in_the_loop_with_a_status(model: ActuatorModel) -> None:
     core = make_core(model, warmup_periods=0, law="fixed", modes=ModeConfig(allow_regen=True))
     out = run_valid(core, 5, actuator=status(0.3))
     assert all(o.mode is Mode.REGEN for o in out)  # 12 kN*s/m is inside the converter's range
-    # By default the loop stays in energy-consumption mode.
+    # By default it regenerates too; without regeneration allowed it stays in ENERGY.
     default = run_valid(make_core(model, warmup_periods=0, law="fixed"), 5, actuator=status(0.3))
-    assert all(o.mode is Mode.ENERGY for o in default)
+    assert all(o.mode is Mode.REGEN for o in default)
+    off = run_valid(make_core(model, warmup_periods=0, law="fixed", modes=ModeConfig(allow_regen=False)), 5,
+                    actuator=status(0.3))
+    assert all(o.mode is Mode.ENERGY for o in off)
     assert out[-1].target_damping == pytest.approx(12_000.0, rel=1e-9)
 
 
@@ -391,7 +528,7 @@ INPUTS = st.builds(StepInputs, SAMPLES, st.booleans(), ANY_FLOAT, st.booleans(),
                    ANY_FLOAT, st.booleans(), st.booleans())
 
 
-@settings(max_examples=200, deadline=None, derandomize=True)
+@settings(max_examples=200, deadline=None)
 @given(steps=st.lists(INPUTS, min_size=1, max_size=40))
 def test_core_commands_are_always_safe(model: ActuatorModel, steps: list[StepInputs]) -> None:
     core = make_core(model, warmup_periods=0)
@@ -403,6 +540,61 @@ def test_core_commands_are_always_safe(model: ActuatorModel, steps: list[StepInp
         assert out.mode in (Mode.PASSIVE, Mode.ENERGY, Mode.REGEN)
         if out.faults:
             assert (out.mode, out.duty) == (Mode.PASSIVE, 0.0)  # never REGEN with a fault
+
+
+def absorber_sample(k: int, freq_hz: float = 1.5) -> SensorSample:
+    """:func:`body_sample` with its AbsorberFrame: the SBDS takes a third of the travel."""
+    base = body_sample(k, freq_hz)
+    w = 2 * math.pi * freq_hz
+    v_abs = (2.0 / 3.0) * w * (0.02 * math.cos(w * k * DT_S) - 0.01 * math.cos(w * k * DT_S - 1.0))
+    return base._replace(motor_speed_rad_s=120.0 * v_abs, rocker_angle_rad=2.5 * (2.0 / 3.0) * base.x_rel)
+
+
+def lqr_core(model: ActuatorModel, plant, **overrides: object) -> ControlCore:
+    return ControlCore(ControllerConfig(law="lqr", **overrides), model, plant)  # type: ignore[arg-type]
+
+
+def test_core_with_the_lqr_law_observes_and_acts(model: ActuatorModel, plant) -> None:
+    core = lqr_core(model, plant, warmup_periods=5)
+    out = run_offline(core, [absorber_sample(k) for k in range(300)])
+    assert core.observer is not None and core._estimate is not None and core._estimate.state is not None
+    lo, hi = core.law.bounds()
+    assert all(o.state is ControllerState.RUN and o.mode is Mode.ENERGY for o in out[6:])
+    assert all(lo * (1 - 1e-9) <= o.target_damping <= hi * (1 + 1e-9) for o in out)
+    # The law is acting: its target follows the state (on this synthetic motion the tuned
+    # weights mostly ask for the ends of the range, so the duty alone says less).
+    assert len({round(o.target_damping) for o in out[6:]}) >= 10 and len({o.duty for o in out[6:]}) >= 2
+    # A sample without its AbsorberFrame: no state, the design's base damping.
+    cmd = core.step(StepInputs(body_sample(300)), 300 * core.period_s)
+    assert core._estimate.state is None and cmd.target_damping == pytest.approx(core.law.c_base, rel=1e-6)
+    core.reset()
+    assert np.all(core.observer.state == 0.0)
+    assert run_offline(core, [absorber_sample(k) for k in range(300)]) == out  # deterministic
+
+
+def test_a_model_based_law_without_a_plant_model_is_a_config_error(model: ActuatorModel) -> None:
+    with pytest.raises(ConfigError, match="plant_model: law 'lqr' needs the controller's plant model"):
+        ControlCore(ControllerConfig(law="lqr"), model)
+    assert ControlCore.from_config(ControllerConfig(law="lqr")).observer is not None
+    assert ControlCore.from_config(ControllerConfig(law="skyhook")).observer is None
+
+
+ABSORBER_SAMPLES = st.one_of(st.none(), st.builds(SensorSample, ANY_FLOAT, ANY_FLOAT, st.one_of(st.none(), ANY_FLOAT),
+                                                  st.booleans(), st.none(), st.one_of(st.none(), ANY_FLOAT)))
+
+
+@settings(max_examples=100, deadline=None)
+@given(steps=st.lists(st.builds(StepInputs, ABSORBER_SAMPLES, st.booleans(), ANY_FLOAT, st.booleans(), STATUSES),
+                      min_size=1, max_size=40))
+def test_lqr_core_commands_are_always_safe(model: ActuatorModel, plant, steps: list[StepInputs]) -> None:
+    core = lqr_core(model, plant, warmup_periods=0)
+    run_offline(core, [absorber_sample(k) for k in range(3)])
+    for k, inputs in enumerate(steps, start=3):
+        out = core.step(inputs, k * core.period_s)
+        assert 0.0 <= out.duty <= 1.0 and math.isfinite(out.target_damping)
+        assert 0.0 <= out.target_damping <= laws.C_LIMIT_N_S_PER_M
+        if out.faults:
+            assert (out.mode, out.duty) == (Mode.PASSIVE, 0.0)
 
 
 def test_heartbeat_encodes_through_the_dbc(model: ActuatorModel) -> None:
@@ -488,6 +680,6 @@ def test_relative_actuator_model_is_next_to_the_config(tmp_path: Path) -> None:
 
 
 def test_law_bounds_outside_actuator_range_rejected(model: ActuatorModel) -> None:
-    cfg = load_config(None, environ={}, flags={"laws.skyhook.c_min": 90_000.0})
+    cfg = load_config(None, environ={}, flags={"law": "skyhook", "laws.skyhook.c_min": 90_000.0})
     with pytest.raises(ConfigError, match=r"laws\.skyhook\.c_min: .*actuator range"):
         ControlCore(cfg, model)

@@ -179,12 +179,102 @@ def test_controller_does_not_import_firmware_sim() -> None:
 
 
 @settings(max_examples=300, deadline=None)
-@given(target=st.floats(0.0, 80_000.0), mode=st.sampled_from(list(Mode)))
-def test_scalar_fast_path_equals_the_array_path(target: float, mode: Mode) -> None:
-    # duty_for_damping(float) runs in plain float arithmetic (the loop's hot path); an
-    # array of one element takes the numpy path: both must agree, flags included.
-    scalar = MODEL.duty_for_damping(target, mode)
-    array = MODEL.duty_for_damping(np.array([target]), mode)
-    assert scalar.duty.shape == () and int(scalar.clamped) == int(array.clamped[0])
-    assert float(scalar.duty) == pytest.approx(float(array.duty[0]), rel=1e-12, abs=1e-15)
-    assert float(scalar.damping_n_s_per_m) == pytest.approx(float(array.damping_n_s_per_m[0]), rel=1e-12)
+@given(target=st.floats(0.0, 80_000.0), mode=st.sampled_from(list(Mode)),
+       velocity=st.one_of(st.none(), st.floats(-2.0, 2.0)))
+def test_a_float_and_an_array_of_one_map_alike(target: float, mode: Mode, velocity: float | None) -> None:
+    one = MODEL.duty_for_damping(target, mode, velocity)
+    many = MODEL.duty_for_damping(np.array([target]), mode, velocity)
+    assert isinstance(one.duty, float) and isinstance(one.clamped, int)
+    assert (one.duty, one.clamped, one.damping_n_s_per_m) == (many.duty[0], many.clamped[0],
+                                                                many.damping_n_s_per_m[0])
+
+
+def _circuit_damping(mode: Mode, duty: float, velocity: float) -> float:
+    """Force over velocity of the firmware's circuit (the truth) at one constant speed."""
+    from firmware_sim.actuator.circuit import Actuator
+    from firmware_sim.actuator.datasheet import load_datasheet
+
+    act = Actuator(load_datasheet(), mode=mode, duty=duty, soc=0.5)
+    return act.step(velocity, 1e-4).force_n / velocity
+
+
+@settings(max_examples=200, deadline=None)
+@given(frac=st.floats(0.0, 1.0), mode=controlled, speed=st.floats(0.02, 2.0), sign=st.sampled_from([-1.0, 1.0]))
+def test_with_the_velocity_the_circuit_delivers_the_target_where_it_can(frac: float, mode: Mode, speed: float,
+                                                                        sign: float) -> None:
+    # The diode drops take v_d / |v| off the electromagnetic damping; given the velocity
+    # the mapping asks for more conductance, so the circuit's force over velocity is the
+    # target wherever the mode's range reaches it, and the reachable end otherwise; the
+    # damping the model expects is what the circuit gives in both cases.
+    v = sign * speed
+    reach = MODEL.damping_range(mode, v)
+    nominal = MODEL.damping_range(mode)
+    target = nominal.min_n_s_per_m + frac * (nominal.max_n_s_per_m - nominal.min_n_s_per_m)
+    result = MODEL.duty_for_damping(target, mode, v)
+    truth = _circuit_damping(mode, result.duty, v)
+    assert truth == pytest.approx(result.damping_n_s_per_m, rel=1e-9)
+    if reach.min_n_s_per_m <= target <= reach.max_n_s_per_m:
+        assert Clamp(result.clamped) is Clamp.NONE
+        assert truth == pytest.approx(target, rel=1e-9)
+    else:
+        assert Clamp(result.clamped) is (Clamp.HIGH if target > reach.max_n_s_per_m else Clamp.LOW)
+
+
+@pytest.mark.parametrize("mode", [Mode.ENERGY, Mode.REGEN])
+@pytest.mark.parametrize("speed", [0.5, 1.0, 2.0, 3.0])
+def test_at_speed_the_mapping_keeps_the_current_within_its_share_of_the_limit(mode: Mode, speed: float) -> None:
+    # The firmware's ECU trips to PASSIVE above max_current_a: asked for the most damping,
+    # the mapping gives the duty whose current (the circuit's, the truth) stays within
+    # CURRENT_SHARE of it, and flags the target HIGH where that is below the mode's range.
+    from controller.damping import CURRENT_SHARE
+    from firmware_sim.actuator.circuit import Actuator
+    from firmware_sim.actuator.datasheet import load_datasheet
+
+    result = MODEL.duty_for_damping(1e6, mode, speed)
+    act = Actuator(load_datasheet(), mode=mode, duty=float(result.duty), soc=0.5)
+    current = abs(act.step(speed, 1e-4).current_a)
+    assert current <= CURRENT_SHARE * MODEL.max_current_a * (1 + 1e-9)
+    full = Actuator(load_datasheet(), mode=mode, duty=1.0, soc=0.5).step(speed, 1e-4).current_a
+    if abs(full) > CURRENT_SHARE * MODEL.max_current_a:  # the cap binds: the current is at it
+        assert current == pytest.approx(CURRENT_SHARE * MODEL.max_current_a, rel=1e-6)
+        assert result.damping_n_s_per_m == pytest.approx(MODEL.damping_range(mode, speed).max_n_s_per_m)
+    assert Clamp(result.clamped) is Clamp.HIGH
+
+
+def test_without_compensation_the_circuit_falls_short_by_the_diode_share() -> None:
+    # The issue's measurement: eq. 31 alone leaves the delivered damping 4-18 % low at low
+    # speed (v_d / |v| of the electromagnetic part).
+    vd = 2 * MODEL.diode_drop_v / (MODEL.ke * MODEL.i_g * MODEL.k_theta)
+    assert MODEL.dead_velocity_m_s == pytest.approx(vd, rel=1e-15)
+    for v in (0.05, 0.2):
+        duty = MODEL.duty_for_damping(20e3).duty
+        em = 20e3 - MODEL.c0
+        assert _circuit_damping(Mode.ENERGY, duty, v) == pytest.approx(MODEL.c0 + em * (1 - vd / v), rel=1e-9)
+        assert MODEL.damping_n_s_per_m(duty, Mode.ENERGY, v) == pytest.approx(MODEL.c0 + em * (1 - vd / v))
+
+
+def test_below_the_dead_velocity_only_friction_is_left_and_the_duty_stays_nominal() -> None:
+    v = 0.5 * MODEL.dead_velocity_m_s
+    result = MODEL.duty_for_damping(20e3, Mode.ENERGY, v)
+    assert result.duty == MODEL.duty_for_damping(20e3).duty
+    assert result.damping_n_s_per_m == MODEL.c0 and Clamp(result.clamped) is Clamp.HIGH
+    assert _circuit_damping(Mode.ENERGY, result.duty, v) == pytest.approx(MODEL.c0, rel=1e-12)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_bad_velocity_raises_naming_it(bad: float) -> None:
+    with pytest.raises(DampingDomainError, match="velocity"):
+        MODEL.duty_for_damping(1e4, Mode.ENERGY, bad)
+
+
+def test_largest_force_is_where_the_circuit_reports_over_current() -> None:
+    from firmware_sim.actuator.circuit import Actuator
+    from firmware_sim.actuator.datasheet import load_datasheet
+
+    assert MODEL.max_force_n == pytest.approx(MODEL.kt * MODEL.i_g * MODEL.k_theta * MODEL.max_current_a)
+    act = Actuator(load_datasheet(), mode=Mode.ENERGY, duty=1.0)
+    # The speed at which duty 1 drives the peak current, and 1 % either side of it.
+    v_peak = (MODEL.max_current_a * (MODEL.Rm + MODEL.Rh) + 2 * MODEL.diode_drop_v) / (MODEL.ke * MODEL.motion_ratio)
+    below, above = act.step(0.99 * v_peak, 1e-4), act.step(1.01 * v_peak, 1e-4)
+    assert not below.over_current and above.over_current
+    assert below.em_force_n < MODEL.max_force_n < above.em_force_n

@@ -76,33 +76,58 @@ def test_calibrate_check_lists_every_target(capsys, tmp_path):
     assert data["max_abs_residual"] == max(abs(t["residual"]) for t in data["targets"])
 
 
-BAD = [
-    ["freq", "--velocity-amplitude", "-1"],
-    ["freq", "--velocity-amplitude", "nan"],
-    ["table", "--params", "/nonexistent/params.toml"],
-    ["sweep", "--param", "stiffness", "--values", "1"],
-    ["sweep", "--param", "Mh", "--values", "a,b"],
-    ["sweep", "--param", "Mh", "--values", "-0.01"],
-    ["simulate", "--road", "Z"],
-    ["simulate", "--speed-kmh", "0"],
-    ["simulate", "--duration-s", "-3"],
-    ["simulate", "--seed", "x"],
-    ["calibrate", "--maxiter", "many"],
-    ["report", "--velocity-amplitude", "0"],
-    ["duty-sweep", "--freq-hz", "-2"],
-    ["nosuchcommand"],
-    [],
-]
+#: Bad input -> what the one line must name: the flag (or file) and what is allowed.
+BAD = {
+    "freq velocity -1": (["freq", "--velocity-amplitude", "-1"], ["--velocity-amplitude", "finite number > 0", "'-1'"]),
+    "freq velocity nan": (["freq", "--velocity-amplitude", "nan"], ["--velocity-amplitude", "finite number > 0"]),
+    "table params missing": (["table", "--params", "/nonexistent/params.toml"],
+                             ["/nonexistent/params.toml", "not found", "TOML"]),
+    "sweep param": (["sweep", "--param", "stiffness", "--values", "1"], ["--param", "'stiffness'", "'kh_ratio'"]),
+    "sweep values words": (["sweep", "--param", "Mh", "--values", "a,b"], ["--values", "numbers", "'a,b'"]),
+    "sweep values negative": (["sweep", "--param", "Mh", "--values", "-0.01"], ["--values", "positive", "'-0.01'"]),
+    "simulate road": (["simulate", "--road", "Z"], ["--road", "'Z'", "'E'"]),
+    "simulate speed": (["simulate", "--speed-kmh", "0"], ["--speed-kmh", "> 0", "'0'"]),
+    "simulate duration": (["simulate", "--duration-s", "-3"], ["--duration-s", "> 0", "'-3'"]),
+    "simulate seed": (["simulate", "--seed", "x"], ["--seed", "int", "'x'"]),
+    "calibrate maxiter words": (["calibrate", "--maxiter", "many"], ["--maxiter", "integer in 1..100000", "'many'"]),
+    "calibrate maxiter 0": (["calibrate", "--maxiter", "0"], ["--maxiter", "integer in 1..100000", "'0'"]),
+    "calibrate seed": (["calibrate", "--seed", "-1"], ["--seed", "integer in 0..4294967295", "'-1'"]),
+    "calibrate velocity": (["calibrate", "--velocity-amplitude", "0"], ["--velocity-amplitude", "> 0", "'0'"]),
+    "report velocity": (["report", "--velocity-amplitude", "0"], ["--velocity-amplitude", "> 0", "'0'"]),
+    "duty-sweep freq": (["duty-sweep", "--freq-hz", "-2"], ["--freq-hz", "> 0", "'-2'"]),
+    "duty-sweep points": (["duty-sweep", "--points", "1"], ["--points 1", "allowed: 2..1001"]),
+    "no such command": (["nosuchcommand"], ["command", "'nosuchcommand'", "'calibrate'"]),
+    "no command": ([], ["command", "required"]),
+}
 
 
-@pytest.mark.parametrize("argv", BAD, ids=lambda a: " ".join(a) or "empty")
-def test_bad_inputs_give_one_line_and_exit_2(argv, capsys, tmp_path):
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_inputs_give_one_line_naming_flag_and_allowed_and_exit_2(case, capsys, tmp_path):
+    argv, expected = BAD[case]
+    if argv[:1] == ["calibrate"]:
+        # Should the check ever let one through, the fit must not rewrite the shipped files.
+        argv = [*argv, "--write-to", str(tmp_path / "calibrated")]
     with pytest.raises(SystemExit) as ex:
         code = main(argv + ["--out", str(tmp_path)] if argv and argv[0] != "nosuchcommand" else argv)
         raise SystemExit(code)
     assert ex.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err and len(err.splitlines()) == 1, err
+    missing = [text for text in expected if text not in err]
+    assert not missing, f"{missing} not in: {err}"
+
+
+def test_calibrate_refuses_a_write_to_that_is_a_file_before_fitting(capsys, tmp_path, monkeypatch):
+    from firmware_sim.physics import calibration
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("the fit ran before --write-to was checked")
+    monkeypatch.setattr(calibration, "calibrate", no_fit)
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["calibrate", "--write-to", str(f), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(f) in err and "--write-to must be a directory" in err, err
 
 
 def test_bad_parameter_file_is_one_line(capsys, tmp_path):

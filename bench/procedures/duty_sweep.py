@@ -32,11 +32,16 @@ class DutySweepResult:
     measured_n_s_per_m, model_n_s_per_m : ndarray
         Measured on the rig, and ``controller.damping`` (eqs. 30-31).
     error_pct : ndarray
-        ``100 (measured / model - 1)``.
+        ``100 (measured / model - 1)``: delivered against commanded (the controller
+        commands the model's damping at each duty and makes up for the diode drops).
     velocity_amplitude_mps : ndarray
         Measured absorber velocity amplitude per point.
     mode : str
         Actuator mode of the sweep.
+    reach_n_s_per_m : ndarray
+        What duty 1 gives at the stretch's recorded velocity by the controller's model with
+        the diode drops (velocity-squared weighted, as the in-phase force is): a command
+        above it is beyond the absorber at that speed, whatever the duty.
     """
 
     duty: FloatArray
@@ -45,13 +50,20 @@ class DutySweepResult:
     error_pct: FloatArray
     velocity_amplitude_mps: FloatArray
     mode: str = "ENERGY"
+    reach_n_s_per_m: FloatArray = dataclasses.field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def within_reach(self) -> np.ndarray:
+        """Points whose command the absorber can give at their speed."""
+        return self.model_n_s_per_m <= self.reach_n_s_per_m
 
     def json_fields(self) -> dict[str, Any]:
         """This result as ``results.json`` fields."""
         return {"duty_sweep": {"duty": [json_number(x) for x in self.duty],
                                "measured_n_s_per_m": [json_number(x) for x in self.measured_n_s_per_m],
                                "model_n_s_per_m": [json_number(x) for x in self.model_n_s_per_m],
-                               "error_pct": [json_number(x) for x in self.error_pct], "mode": self.mode}}
+                               "error_pct": [json_number(x) for x in self.error_pct], "mode": self.mode,
+                               "reach_n_s_per_m": [json_number(x) for x in self.reach_n_s_per_m]}}
 
 
 def _duty_segments(test: TestData, settle_s: float) -> list[tuple[float, float, float]]:
@@ -100,7 +112,9 @@ def duty_sweep(test: TestData, model: ActuatorModel | None = None, settle_s: flo
     if mode_name not in Mode.__members__:
         raise RecordError(f"{test.name}: meta mode {mode_name!r} unknown; allowed: {', '.join(Mode.__members__)}")
     mode = Mode[mode_name]
-    duties, measured, amp = [], [], []
+    duties, measured, amp, reach = [], [], [], []
+    share = np.vectorize(m.delivery, otypes=[float])
+    top = m.damping_range(mode)
     for t0, t1, duty in _duty_segments(test, s0):
         sl = slice(int(round(t0 * test.rate_hz)), min(int(round(t1 * test.rate_hz)), test.n_samples))
         v, fc, a = v_all[sl], f_all[sl], dvdt[sl]
@@ -112,10 +126,13 @@ def duty_sweep(test: TestData, model: ActuatorModel | None = None, settle_s: flo
         duties.append(duty)
         measured.append(float(coef[0]))
         amp.append(float(np.sqrt(2.0 * np.mean(v[ok] ** 2))))
+        sq = v[ok] ** 2
+        reach.append(m.c0 + (top.max_n_s_per_m - m.c0) * float(np.sum(share(v[ok]) * sq) / np.sum(sq)))
     d = np.asarray(duties)
     model_c = np.asarray(m.damping_n_s_per_m(d, mode), dtype=float)
     meas = np.asarray(measured)
-    return DutySweepResult(d, meas, model_c, 100.0 * (meas / model_c - 1.0), np.asarray(amp), mode.name)
+    return DutySweepResult(d, meas, model_c, 100.0 * (meas / model_c - 1.0), np.asarray(amp), mode.name,
+                           np.asarray(reach))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,20 +218,25 @@ class DutySweep(Procedure):
             return []
         blocks = [Block("h2", "Damping against duty"),
                   Block("p", "Measured: in-phase absorber force over velocity per duty (least squares on "
-                             "F = c v + m dv/dt + F0). Model: controller/damping.py, eqs. 30-31 (no diode drops).")]
+                             "F = c v + m dv/dt + F0). Commanded: the controller's model at that duty "
+                             "(controller/damping.py, eq. 31), which the controller delivers by making up for the "
+                             "rectifier's diode drops at the absorber velocity it is told. Reach: what duty 1 gives "
+                             "at the stretch's speed (diode drops included); a command above it is beyond the "
+                             "absorber whatever the duty.")]
         for a in sweeps:
             ds: DutySweepResult = a.result
-            rows = tuple((num(d, 3), num(m), num(c), signed_pct(e), num(v, 3)) for d, m, c, e, v in
-                         zip(ds.duty, ds.measured_n_s_per_m, ds.model_n_s_per_m, ds.error_pct,
-                             ds.velocity_amplitude_mps))
+            rows = tuple((num(d, 3), num(m), num(c), signed_pct(e), num(v, 3), num(r), "yes" if c <= r else "no")
+                         for d, m, c, e, v, r in zip(ds.duty, ds.measured_n_s_per_m, ds.model_n_s_per_m,
+                                                     ds.error_pct, ds.velocity_amplitude_mps, ds.reach_n_s_per_m))
             path = plots.xy(section.fig_dir / f"duty_{a.name}.png",
                             {"measured": (ds.duty, ds.measured_n_s_per_m / 1e3),
                              "model (eq. 31)": (ds.duty, ds.model_n_s_per_m / 1e3)},
                             title=f"damping against duty, {a.name} ({ds.mode})", xlabel="duty [-]",
                             ylabel="damping [kN*s/m]", styles={"measured": "o", "model (eq. 31)": "-"})
             blocks += [Block("h3", a.name),
-                       Block("table", header=("duty", "measured [N*s/m]", "model [N*s/m]", "error %",
-                                              "velocity amplitude [m/s]"), rows=rows),
+                       Block("table", header=("duty", "measured [N*s/m]", "commanded [N*s/m]", "error %",
+                                              "velocity amplitude [m/s]", "reach [N*s/m]", "within reach"),
+                             rows=rows),
                        Block("img", f"{a.name}: damping against duty, measured against model", path=path)]
         return blocks
 

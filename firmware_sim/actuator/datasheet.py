@@ -22,14 +22,13 @@ from runtime.config import Quantity, QuantitySpec, load_parsed, parse_quantities
 DATASHEET_SPECS: dict[str, QuantitySpec] = {
     **SHARED_ACTUATOR_SPECS,
     "J": QuantitySpec("kg*m^2", 0.0, 10.0, doc="rotor + gear inertia at the motor shaft"),
-    "diode_drop_v": QuantitySpec("V", 0.0, 5.0, lo_open=False, doc="forward drop of one diode"),
     "pwm_freq_hz": QuantitySpec("Hz", 0.0, 1e6, doc="PWM frequency of switch Dh"),
     "inductance_h": QuantitySpec("H", 0.0, 1.0, doc="motor inductance in the conduction path"),
     "dc_link_capacitance_f": QuantitySpec("F", 0.0, 10.0, doc="rectifier output capacitor"),
     "storage_capacity_j": QuantitySpec("J", 0.0, 1e10, doc="usable storage energy"),
     "storage_v_min_v": QuantitySpec("V", 0.0, 1e4, doc="storage voltage when empty"),
     "storage_v_max_v": QuantitySpec("V", 0.0, 1e4, doc="storage voltage when full"),
-    "max_current_a": QuantitySpec("A", 0.0, 1e5, doc="peak DC-side current"),
+    "max_dc_link_voltage_v": QuantitySpec("V", 0.0, 1e5, doc="DC-link voltage rating of the power stage"),
 }
 
 
@@ -68,7 +67,9 @@ class Datasheet:
     storage_v_min_v, storage_v_max_v : float
         Storage voltage when empty and when full [V].
     max_current_a : float
-        Peak DC-side current [A].
+        Peak DC-side current [A]: the ECU's over-current trip limit.
+    max_dc_link_voltage_v : float
+        DC-link voltage rating of the bridge and switches [V]: the ECU's over-voltage trip limit.
     provenance : mapping
         For every field, its :class:`~runtime.config.Quantity` (unit, source, note).
     """
@@ -93,6 +94,7 @@ class Datasheet:
     storage_v_min_v: float
     storage_v_max_v: float
     max_current_a: float
+    max_dc_link_voltage_v: float
     provenance: Mapping[str, Quantity] = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
