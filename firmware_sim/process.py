@@ -2,20 +2,23 @@
 
 Two clocks (SYSTEM.md):
 
-- ``lockstep`` (default for tests and campaigns): the plant is time master. Each control
-  period it sends the SensorFrame of period k and advances only when the command for k
-  arrives (or the watchdog trips: then it goes on in PASSIVE at wall-clock pace).
+- ``lockstep`` (default for tests and campaigns): the plant is time master
+  (:class:`LockstepPlant`). Each control period it sends the SensorFrame of period k and
+  advances only when the command for k arrives. The ECU's watchdog and the E2E checks run
+  on the plant's clock there, so a slow or descheduled controller changes nothing; one
+  that leaves a sample unanswered for :data:`LOCKSTEP_LOST_S` of wall time is gone: the
+  ECU trips to PASSIVE and the plant goes on at wall-clock pace until a controller answers.
 - ``realtime``: the plant runs at wall-clock speed; SensorFrames go out every 1 ms and the
-  latest valid command applies.
-
-In both the ECU watchdog runs on the wall clock (50 ms command timeout -> PASSIVE latched).
+  latest valid command applies; the watchdog runs on the wall clock (50 ms command
+  timeout -> PASSIVE latched).
 
 Rig mode (``--rig-port`` and/or ``--daq-port``): the process is the rig as an instrument
 (SYSTEM.md): the exciter's SCPI server and the DAQ's block server on ``--rig-host``
 (127.0.0.1), their bound ports printed on stdout as one line ``rig=HOST:PORT daq=HOST:PORT``.
 The rig waits IDLE with the plant at rest, still sending SensorFrames (the controller sees
 a VALID stream), idle periods paced at wall-clock speed; START plays the uploaded drive in
-the chosen clock and streams DAQ blocks; the drive's end is DONE. It runs until SIGTERM.
+the chosen clock and streams DAQ blocks as a new test (in lockstep PlantStep restarts at 0,
+see :class:`LockstepPlant`); the drive's end is DONE. It runs until SIGTERM.
 
 ``--load-box DUTY``: no controller; the ECU holds ENERGY at a fixed duty (the study's
 load-resistance box) and ignores the bus, so in lockstep the plant runs free, as fast as
@@ -36,6 +39,7 @@ if __name__ == "__main__":
 import argparse
 import array
 import contextlib
+import dataclasses
 import math
 import sys
 import time
@@ -45,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from firmware_sim.actuator.datasheet import load_datasheet
 from firmware_sim.exciter import Exciter
 from firmware_sim.instruments import RigStation
 from firmware_sim.physics.parameters import load_parameters
@@ -59,12 +64,24 @@ from runtime.bus import add_bus_arguments, open_bus
 from runtime.cli import (ArgumentParser, StopFlag, add_debug_argument, add_parent_watch_argument, run_main,
                          stop_on_signals, watch_parent)
 from runtime.logfmt import get_logger, install_logging
-from runtime.realtime import FIRMWARE_FIFO_PRIORITY, realtime_setup
+from runtime.realtime import FIRMWARE_FIFO_PRIORITY, realtime_setup, startup_heap_frozen
 
 #: ActuatorStatus period [s] (DBC cycle time).
 STATUS_PERIOD_S = 0.01
 #: SensorFrame period in real time [s] (DBC cycle time).
 SENSOR_PERIOD_S = 0.001
+#: Lockstep: a controller that leaves a sample of a running plant unanswered this long
+#: (wall clock) is gone, not slow: the ECU trips to PASSIVE [s] (assumed: far beyond what
+#: a loaded machine delays a process, short enough that a lost controller does not stall
+#: a campaign; the fault trials set it tight with --lockstep-lost-ms).
+LOCKSTEP_LOST_S = 2.0
+#: Lockstep without a rig: how long the first sample waits for a controller to announce
+#: itself (its heartbeat), so that the run starts with the controller listening [s]
+#: (assumed: a cold Python start on a loaded machine).
+LOCKSTEP_STARTUP_S = 30.0
+#: Smallest plant step ``--dt-s`` takes [s] (assumed: the road generator's 1 MHz limit;
+#: the default 1e-4 s is the physics' own, firmware_sim.physics.timedomain.DEFAULT_DT_S).
+MIN_DT_S = 1e-6
 
 log = get_logger("firmware")
 
@@ -83,9 +100,13 @@ def build_sim(args: argparse.Namespace) -> FirmwareSim:
     sensors = Sensors(rate_hz=1.0 / SENSOR_PERIOD_S, seed=args.seed, noise=not args.no_noise)
     # In rig mode the exciter loads the drive on START; until then the plant rests at zr = 0.
     road = np.zeros(2) if rig_mode(args) else _road(args)
+    # The ECU's trip limits: the datasheet's, or the bench's own (a prototype protected lower).
+    limits = {k: v for k, v in (("max_current_a", args.max_current_a),
+                                ("max_dc_link_voltage_v", args.max_dc_link_v)) if v is not None}
+    datasheet = dataclasses.replace(load_datasheet(), **limits)
     return FirmwareSim(road, params=params, configuration=args.suspension, dt_s=args.dt_s,
                        repeat=not args.once, sensors=sensors, log=bool(args.log_npz), soc0=args.soc,
-                       command_timeout_s=args.command_timeout_ms / 1000.0)
+                       command_timeout_s=args.command_timeout_ms / 1000.0, datasheet=datasheet)
 
 
 def rig_mode(args: argparse.Namespace) -> bool:
@@ -123,6 +144,9 @@ class FirmwareLink:
         self.latency: array.array | None = None
         self.sensors_sent = 0
         self.status_sent = 0
+        #: Authentic ControllerHeartbeats received (a lockstep controller announces itself so).
+        self.heartbeats = 0
+        self._first_command_pending = False
         self._latency_step = -1
         self._epoch_offset_s = time.time() - time.monotonic()
 
@@ -131,6 +155,36 @@ class FirmwareLink:
         now = self.codec.clock()
         for name in ("ControllerCommand", "ControllerHeartbeat"):
             self.codec.receiver(name).reset(now)
+
+    def new_test(self, seed: np.random.SeedSequence) -> None:
+        """A test begins: the rig from its defined state (:meth:`FirmwareSim.new_test`,
+        the sensors seeded with ``seed``).
+
+        The command stream's E2E check starts again with the test's first command (its
+        answer to the test's first sample, :meth:`drain`), so what came before (another
+        controller's counters, late answers to idle samples still queued) cannot decide
+        when this test's commands count; a load box takes the actuator again.
+        """
+        self.sim.new_test(seed)
+        self._first_command_pending = True
+        if self.load_box_duty is not None:
+            apply_load_box(self.sim, self.load_box_duty)
+
+    def wait_for_controller(self, timeout_s: float, stop: StopFlag) -> bool:
+        """Receive until a controller's heartbeat came (at most ``timeout_s``): whether one did."""
+        deadline = time.monotonic() + timeout_s
+        while not self.heartbeats and not stop.requested and time.monotonic() < deadline:
+            self.drain(min(0.05, deadline - time.monotonic()), expect_step=-1)
+        return self.heartbeats > 0
+
+    def controller_lost(self, waited_s: float) -> None:
+        """Lockstep: no answer to a sample for ``waited_s`` of wall time: fail safe at once."""
+        ecu = self.sim.ecu
+        if ecu.latched:
+            return
+        ecu.trip(ecu.clock())
+        log.warning("watchdog", mode="PASSIVE", latched=True, plant_time_s=round(self.sim.time_s, 4),
+                    silent_ms=round(waited_s * 1e3, 2), reason="no answer")
 
     def drain(self, timeout_s: float, expect_step: int | None = None) -> bool:
         """Receive frames until ``timeout_s`` passes or a command arrives.
@@ -154,11 +208,20 @@ class FirmwareLink:
             if msg is None:
                 break
             frame = self.codec.decode(msg)
+            if frame is not None and frame.name == "ControllerHeartbeat" and frame.signals:
+                self.heartbeats += 1
             if frame is None or frame.name != "ControllerCommand":
                 continue
             if (expect_step is not None and frame.signals
                     and int(frame.signals.get("PlantStep", -1)) != expect_step):
                 continue
+            if self._first_command_pending and frame.signals:
+                # A test's first command: its stream's check starts from it, afresh.
+                self._first_command_pending = False
+                self.codec.receiver("ControllerCommand").reset(self.codec.clock())
+                frame = self.codec.decode(msg)
+                if frame is None:
+                    continue
             was_latched = self.sim.ecu.latched
             answered = None
             if self.realtime and frame.signals:
@@ -186,13 +249,13 @@ class FirmwareLink:
                 self.sim.ecu.on_stream_invalid()
         if self.sim.ecu.tick():
             ecu = self.sim.ecu
-            silent = ecu.last_valid_s if not ecu.lockstep else ecu.pending_since_s
+            silent = ecu.last_valid_s
             log.warning("watchdog", mode="PASSIVE", latched=True, plant_time_s=round(self.sim.time_s, 4),
                         silent_ms=round((ecu.passive_since_s - silent) * 1e3, 2) if silent is not None else "n/a")
         return got
 
-    def send_sensors(self, plant_step: int, *, request: bool = False) -> None:
-        """Send the SensorFrame of ``plant_step``; ``request``: lockstep, a command is owed."""
+    def send_sensors(self, plant_step: int) -> None:
+        """Sample the sensors and send the AbsorberFrame and SensorFrame of ``plant_step``."""
         frames = self.sim.sensor_frames(plant_step)
         absorber = self.codec.encode("AbsorberFrame", frames["AbsorberFrame"], saturate=True)
         sensor = self.codec.encode("SensorFrame", frames["SensorFrame"], saturate=True)
@@ -205,8 +268,6 @@ class FirmwareLink:
             self.sent_s[plant_step & 0xFFFF] = time.monotonic()
         self.bus.send(sensor)
         self.sensors_sent += 1
-        if request and self.load_box_duty is None:
-            self.sim.ecu.request_sent()
 
     def send_status(self) -> None:
         self.bus.send(self.codec.encode("ActuatorStatus", self.sim.status_signals(self.codec.counters),
@@ -219,38 +280,166 @@ def _more(sim: FirmwareSim, run_s: float, station: RigStation | None) -> bool:
     return station is not None or (sim.time_s < run_s and not sim.finished)
 
 
-def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: StopFlag,
-                 station: RigStation | None = None) -> None:
-    """Plant as time master: sensors k -> wait for command k -> advance one period.
+#: PlantSteps an idle or holding rig does not send: a drive's first sample (PlantStep 0)
+#: must read as a new run to the controller, never as the one after the sample before it
+#: (0xFFFF) nor as that sample again (0).
+_RESERVED_IDLE_STEPS = (0x0000, 0xFFFF)
 
-    With a ``station`` (rig mode) the period plays the exciter's drive and streams the DAQ;
-    idle periods are paced at wall-clock speed. With a load box nothing is awaited.
+
+class LockstepPlant:
+    """The firmware's side of one lockstep period, written once: sample k out, command k
+    in, the plant advances one period.
+
+    The daemon waits for each command (:func:`run_lockstep`); the one-process reference
+    loop (``bench.reference_loop``) calls the same three steps with the controller's
+    answer already on its in-process bus. The ECU's watchdog and the command stream's
+    E2E checks run on :meth:`clock` (the plant's clock: periods since the start), so what
+    happens in a period depends only on the frames of that period.
+
+    With a ``station`` (rig mode) the period plays the exciter's drive and streams the
+    DAQ. A START does not play at once: the rig holds (samples of the plant at rest, no
+    step) until a controller has answered one (:meth:`begin_test`); then the test begins
+    from its defined state (:meth:`FirmwareLink.new_test`) and PlantStep restarts at 0,
+    which the controller takes for a new plant run. Idle and held samples never carry
+    PlantStep 0 or 0xFFFF, so the restart is unambiguous.
+
+    Parameters
+    ----------
+    link : FirmwareLink
+    period_s : float
+        Control period [s].
+    station : RigStation, optional
+        The rig's exciter and servers.
     """
-    sim = link.sim
-    steps = max(1, int(round(period_s / sim.dt_s)))
-    status_every = max(1, int(round(STATUS_PERIOD_S / period_s)))
-    k = 0
-    while not stop.requested and _more(sim, run_s, station):
+
+    def __init__(self, link: FirmwareLink, period_s: float, station: RigStation | None = None) -> None:
+        self.link = link
+        self.sim = link.sim
+        self.station = station
+        self.period_s = period_s
+        self.steps = max(1, round(period_s / self.sim.dt_s))
+        self.status_every = max(1, round(STATUS_PERIOD_S / period_s))
+        #: Period of the plant run (PlantStep: its low 16 bits).
+        self.k = 0
+        #: Periods since the start: the plant's clock (:meth:`clock`).
+        self.periods = 0
+        #: Rig mode: the drive STARTed plays (a test began, :meth:`begin_test`).
+        self.begun = False
+        self._starts = station.starts if station is not None else 0
+        link.codec.clock = self.clock
+        self.sim.ecu.clock = self.clock
+        link.start()  # the receive streams' clocks, now on the plant's
+
+    def clock(self) -> float:
+        """The plant's clock [s]: one period per period run, whatever the wall clock did."""
+        return self.periods * self.period_s
+
+    @property
+    def plant_step(self) -> int:
+        """The PlantStep of this period's sample (and of the command it waits for)."""
+        return self.k & 0xFFFF
+
+    @property
+    def running(self) -> bool:
+        """True when the plant moves this period (a plain run, or a drive playing)."""
+        return self.station is None or (self.begun and self.station.running)
+
+    @property
+    def holding(self) -> bool:
+        """Rig mode: a drive was STARTed and waits for a controller to answer (:meth:`begin_test`)."""
+        return self.station is not None and self.station.running and not self.begun
+
+    def send_sample(self) -> None:
+        """Sample the sensors and send this period's frames (and the status every 10 ms)."""
+        self.link.send_sensors(self.k)
+        if self.k % self.status_every == 0:
+            self.link.send_status()
+
+    def take_command(self, timeout_s: float) -> bool:
+        """Receive until the command answering this period's sample came (at most ``timeout_s``)."""
+        if self.link.load_box_duty is not None:
+            self.link.drain(timeout_s)
+            return False
+        return self.link.drain(timeout_s, expect_step=self.plant_step)
+
+    def begin_test(self) -> None:
+        """The STARTed drive plays from the next period on, as a new test from PlantStep 0."""
+        assert self.station is not None
+        self.link.new_test(self.station.exciter.test_seed)
+        self.begun = True
+        self.k = 0
+
+    def advance(self) -> int:
+        """End the period: the plant advances one period (or the rig plays it, unless it
+        holds); returns the plant steps run."""
+        if self.station is None:
+            ran = self.sim.advance(self.steps)
+        else:
+            ran = self.station.period(self.steps if self.running else 0)
+            if self.station.starts != self._starts or not self.station.running:
+                self._starts = self.station.starts
+                self.begun = False  # a new START holds; a drive that ended or stopped idles
+        self.periods += 1
+        self.k += 1
+        if not self.running:
+            while self.k & 0xFFFF in _RESERVED_IDLE_STEPS:
+                self.k += 1
+        return ran
+
+
+def run_lockstep(link: FirmwareLink, period_s: float, run_s: float, stop: StopFlag,
+                 station: RigStation | None = None, lost_s: float = LOCKSTEP_LOST_S) -> None:
+    """Plant as time master: sample k -> wait for command k -> advance one period.
+
+    While the plant runs each command is waited for up to ``lost_s`` of wall time; past it
+    the controller is gone: the ECU trips and the plant goes on at wall-clock pace
+    (waiting a period for each command) until a controller answers again. Idle rig
+    periods wait up to the command timeout and are paced at wall-clock speed; a STARTed
+    drive holds until a controller answered a held sample (at most
+    :data:`LOCKSTEP_STARTUP_S`; then it plays without one). Without a rig the
+    first sample waits until a controller announced itself (:data:`LOCKSTEP_STARTUP_S`),
+    so that it is there to hear it. With a load box nothing is awaited.
+    """
+    plant = LockstepPlant(link, period_s, station)
+    if link.load_box_duty is not None:
+        lost = False
+    elif station is None:
+        lost = not link.wait_for_controller(LOCKSTEP_STARTUP_S, stop)
+    else:
+        lost = False  # a rig idles first; each drive begins once a controller answers
+    hold_since: float | None = None
+    while not stop.requested and _more(link.sim, run_s, station):
         period_start = time.monotonic()
-        link.send_sensors(k, request=True)
-        if k % status_every == 0:
-            link.send_status()
-        want = k & 0xFFFF
-        # Wait for command k; bounded by the watchdog (wall clock); once latched, at most one
-        # period so the rig goes on in PASSIVE at real-time pace.
-        limit = time.monotonic() + (period_s if sim.ecu.latched and link.commands else sim.ecu.command_timeout_s)
-        while not stop.requested and link.load_box_duty is None:
-            got = link.drain(limit - time.monotonic(), expect_step=want)
-            if got:
-                break
-            if time.monotonic() >= limit:
-                break
-        if station is None:
-            sim.advance(steps)
-        elif not station.period(steps):
+        plant.send_sample()
+        if link.load_box_duty is not None:
+            plant.take_command(0.0)
+            answered = True
+        elif plant.holding:
+            answered = plant.take_command(lost_s)  # the plant stands: waiting costs nothing
+        elif lost:
+            answered = plant.take_command(period_s)  # at wall-clock pace; back when it answers
+            lost = not answered
+        elif plant.running:
+            answered = plant.take_command(lost_s)
+            if not answered and not stop.requested:
+                link.controller_lost(time.monotonic() - period_start)
+                lost = True
+        else:
+            # Idle: a slow controller gets the command timeout (its answers are not late at
+            # a drive's START); a silent one leaves the rig at wall-clock pace, where the
+            # watchdog, on the plant's clock, trips as soon as in real time.
+            answered = plant.take_command(link.sim.ecu.command_timeout_s)
+            lost = not answered
+        ran = plant.advance()
+        if plant.holding:
+            # A STARTed drive plays once a controller answers (it then hears its first sample).
+            hold_since = period_start if hold_since is None else hold_since
+            if answered or period_start - hold_since >= LOCKSTEP_STARTUP_S:
+                plant.begin_test()
+                lost, hold_since = not answered, None
+        if not ran and station is not None:
             while not stop.requested and time.monotonic() < period_start + period_s:
                 link.drain(period_start + period_s - time.monotonic())
-        k += 1
 
 
 def run_realtime(link: FirmwareLink, run_s: float, stop: StopFlag, station: RigStation | None = None) -> None:
@@ -278,7 +467,10 @@ def run_realtime(link: FirmwareLink, run_s: float, stop: StopFlag, station: RigS
         if station is None:
             sim.advance(steps)
         else:
+            starts = station.starts
             station.period(steps)
+            if station.starts != starts:
+                link.new_test(station.exciter.test_seed)
         k += 1
         deadline = start + k * SENSOR_PERIOD_S
         now = time.monotonic()
@@ -312,6 +504,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--soc", type=float, default=0.5, help="initial storage state of charge")
     p.add_argument("--no-noise", action="store_true", help="ideal sensors (quantisation only)")
     p.add_argument("--command-timeout-ms", type=float, default=50.0)
+    p.add_argument("--max-current-a", type=float, metavar="A",
+                   help="the ECU's over-current trip limit (default: the datasheet's max_current_a)")
+    p.add_argument("--max-dc-link-v", type=float, metavar="V",
+                   help="the ECU's over-voltage trip limit (default: the datasheet's max_dc_link_voltage_v)")
+    p.add_argument("--lockstep-lost-ms", type=float, default=LOCKSTEP_LOST_S * 1000.0,
+                   help="lockstep: a command not come after this much wall time means the controller is gone")
     p.add_argument("--no-data-timeout-s", type=float, default=E2EConfig().no_data_timeout_s,
                    help="E2E: silence after which a receive stream counts NO_NEW_DATA [s]")
     p.add_argument("--log-npz", metavar="FILE", help="write the per-step channels here at exit")
@@ -336,14 +534,26 @@ def _check(args: argparse.Namespace) -> None:
         raise ConfigError(f"--rate-hz {args.rate_hz}; allowed: 50..1000 Hz")
     if not 0 < args.speed_kmh <= 150:
         raise ConfigError(f"--speed-kmh {args.speed_kmh}; allowed: (0, 150]")
+    for flag, value in (("--max-current-a", args.max_current_a), ("--max-dc-link-v", args.max_dc_link_v)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"{flag} {value}; allowed: a finite number > 0")
     if not 0 < args.command_timeout_ms <= 10000:
         raise ConfigError(f"--command-timeout-ms {args.command_timeout_ms}; allowed: (0, 10000]")
+    if not 0 < args.lockstep_lost_ms <= 60000:
+        raise ConfigError(f"--lockstep-lost-ms {args.lockstep_lost_ms}; allowed: (0, 60000]")
     if not 0 < args.no_data_timeout_s <= 60:
         raise ConfigError(f"--no-data-timeout-s {args.no_data_timeout_s}; allowed: (0, 60]")
     if not 0 <= args.soc <= 1:
         raise ConfigError(f"--soc {args.soc}; allowed: [0, 1]")
     if not args.run_s > 0:
         raise ConfigError(f"--run-s {args.run_s}; allowed: > 0")
+    if not MIN_DT_S <= args.dt_s <= SENSOR_PERIOD_S:
+        raise ConfigError(f"--dt-s {args.dt_s}; allowed: [{MIN_DT_S:g}, {SENSOR_PERIOD_S:g}] s "
+                          f"(at most the sensor period)")
+    if not 0 < args.road_duration_s < math.inf:
+        raise ConfigError(f"--road-duration-s {args.road_duration_s}; allowed: a finite number > 0 s")
+    if args.seed < 0:
+        raise ConfigError(f"--seed {args.seed}; allowed: an integer >= 0")
     if args.load_box is not None and not 0 <= args.load_box <= 1:
         raise ConfigError(f"--load-box {args.load_box}; allowed: a duty in [0, 1]")
     for flag, port in (("--rig-port", args.rig_port), ("--daq-port", args.daq_port)):
@@ -353,11 +563,23 @@ def _check(args: argparse.Namespace) -> None:
 
 def build_station(args: argparse.Namespace, sim: FirmwareSim) -> RigStation:
     """The rig's exciter and servers of the command line (not started)."""
-    exciter = Exciter(sim, buffer_noise=args.buffer_noise)
+    exciter = Exciter(sim, buffer_noise=args.buffer_noise, seed=args.seed)
     # Lockstep: the plant is time master and may wait for a slow bench; real time must not.
     overflow = "block" if args.clock == "lockstep" else "drop"
     return RigStation(exciter, host=args.rig_host, rig_port=args.rig_port, daq_port=args.daq_port,
                       daq_overflow=overflow)
+
+
+def compile_kernel() -> float:
+    """Compile the plant + circuit kernel's entry points now (numba caches them on disk
+    after the first time): on a fresh install a first call in the middle of a drive stalled
+    the rig link past its reply timeout for the ~7 s of the compile. Returns the seconds."""
+    t0 = time.monotonic()
+    warm = FirmwareSim(np.zeros(4), log=False, repeat=False)
+    warm.advance(2)                                              # advance_rig, measure
+    warm.plant.step(0.0)                                         # advance_forced (buffer bench)
+    warm.actuator.run(np.zeros(2), warm.dt_s)                    # run_circuit
+    return time.monotonic() - t0
 
 
 def _body(args: argparse.Namespace) -> int:
@@ -374,43 +596,59 @@ def _body(args: argparse.Namespace) -> int:
             for line in realtime_setup(fifo_priority=FIRMWARE_FIFO_PRIORITY, lock_memory=False).lines():
                 log.info("realtime_setup", detail=line)
         station = build_station(args, sim) if rig_mode(args) else None
-        with open_bus(args) as bus, (station or contextlib.nullcontext()):
-            codec = Codec(receives=("ControllerCommand", "ControllerHeartbeat"),
-                          e2e_config=E2EConfig(no_data_timeout_s=args.no_data_timeout_s))
-            link = FirmwareLink(sim, bus, codec, load_box_duty=args.load_box)
-            if args.latency_npz:
-                link.latency = array.array("d")
-            link.start()
-            if station is not None:
-                print(station.ports_line(), flush=True)
-            log.info("start", clock=args.clock, suspension=args.suspension, rate_hz=args.rate_hz,
-                     bus=f"{bus.channel_info}", rig=station.ports_line() if station else "off",
-                     load_box=args.load_box if args.load_box is not None else "off")
-            run_start = time.monotonic()
-            try:
-                if args.clock == "lockstep":
-                    run_lockstep(link, 1.0 / args.rate_hz, args.run_s, stop, station)
-                else:
-                    run_realtime(link, args.run_s, stop, station)
-            finally:
-                # Fail safe on the way out too.
-                sim.ecu.trip(time.monotonic(), timeout=False)
-                if args.log_npz and sim.log is not None:
-                    path = Path(args.log_npz)
-                    tmp = path.with_suffix(".tmp.npz")
-                    np.savez(tmp, **sim.log.arrays(), counters=np.array([sim.ecu.counters.applied,
-                                                                          sim.ecu.counters.rejected,
-                                                                          sim.ecu.counters.timeouts]))
-                    tmp.replace(path)
-                if args.latency_npz and link.latency is not None:
-                    pairs = np.frombuffer(link.latency, dtype=float).reshape(-1, 2)
-                    np.savez(args.latency_npz, stamp_s=pairs[:, 0], latency_s=pairs[:, 1],
-                             sensors_sent=link.sensors_sent, status_sent=link.status_sent, commands=link.commands,
-                             run_wall_s=time.monotonic() - run_start)
-                log.info("stop", plant_time_s=round(sim.time_s, 4), commands=link.commands,
-                         rejected=sim.ecu.counters.rejected, stale=sim.ecu.counters.stale,
-                         timeouts=sim.ecu.counters.timeouts, codec=dict(link.codec.counters))
+        with open_bus(args) as bus:
+            # After the bus opened (a bad bus flag is one line, not a 7 s compile first),
+            # before the rig servers start (a bench must not wait through it mid-drive).
+            compile_s = compile_kernel()
+            if compile_s > 1.0:
+                log.info("kernel_compiled", seconds=round(compile_s, 2))
+            with station or contextlib.nullcontext():
+                _serve(args, sim, bus, station, stop)
     return 0
+
+
+def _serve(args: argparse.Namespace, sim: FirmwareSim, bus: Any, station: RigStation | None,
+           stop: StopFlag) -> None:
+    """Run the link on an open bus (and the started rig servers) until the run ends."""
+    codec = Codec(receives=("ControllerCommand", "ControllerHeartbeat"),
+                  e2e_config=E2EConfig(no_data_timeout_s=args.no_data_timeout_s))
+    link = FirmwareLink(sim, bus, codec, load_box_duty=args.load_box)
+    if args.latency_npz:
+        link.latency = array.array("d")
+    link.start()
+    if station is not None:
+        print(station.ports_line(), flush=True)
+    log.info("start", clock=args.clock, suspension=args.suspension, rate_hz=args.rate_hz,
+             bus=f"{bus.channel_info}", rig=station.ports_line() if station else "off",
+             load_box=args.load_box if args.load_box is not None else "off")
+    run_start = time.monotonic()
+    try:
+        with startup_heap_frozen():
+            if args.clock == "lockstep":
+                run_lockstep(link, 1.0 / args.rate_hz, args.run_s, stop, station,
+                             args.lockstep_lost_ms / 1000.0)
+            else:
+                run_realtime(link, args.run_s, stop, station)
+    finally:
+        # Fail safe on the way out too.
+        sim.ecu.trip(time.monotonic(), timeout=False)
+        if args.log_npz and sim.log is not None:
+            path = Path(args.log_npz)
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(tmp, **sim.log.arrays(), counters=np.array([sim.ecu.counters.applied,
+                                                                  sim.ecu.counters.rejected,
+                                                                  sim.ecu.counters.timeouts]))
+            tmp.replace(path)
+        if args.latency_npz and link.latency is not None:
+            pairs = np.frombuffer(link.latency, dtype=float).reshape(-1, 2)
+            np.savez(args.latency_npz, stamp_s=pairs[:, 0], latency_s=pairs[:, 1],
+                     sensors_sent=link.sensors_sent, status_sent=link.status_sent, commands=link.commands,
+                     run_wall_s=time.monotonic() - run_start)
+        log.info("stop", plant_time_s=round(sim.time_s, 4), commands=link.commands,
+                 rejected=sim.ecu.counters.rejected, refused=sim.ecu.counters.refused,
+                 stale=sim.ecu.counters.stale,
+                 timeouts=sim.ecu.counters.timeouts, power_trips=sim.ecu.counters.power_trips,
+                 power_faults=sim.ecu.faults.name or "NONE", codec=dict(link.codec.counters))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,17 +1,21 @@
-"""Optional real-time measures for a daemon: SCHED_FIFO, mlockall, gc.freeze (RELIABILITY.md).
+"""Real-time measures for a daemon: SCHED_FIFO, mlockall, gc.freeze (RELIABILITY.md).
 
-Shared by ``sbds-controller`` and ``sbds-firmware`` (``--realtime-setup``). Each measure
-is tried where the platform permits it and reported either way; nothing here raises.
+Shared by ``sbds-controller`` and ``sbds-firmware``. :func:`realtime_setup`
+(``--realtime-setup``) tries the measures that need permissions and reports each; nothing
+there raises. :func:`startup_heap_frozen` needs none, and every daemon loop runs inside
+it: a full collection of a heap the size of the start-up imports stalls a loop for many
+periods.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import dataclasses
 import gc
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 #: SCHED_FIFO priority of the controller (1..99; cyclictest uses 80-99, a daemon beside
 #: other real-time work should stay in the middle).
@@ -127,3 +131,30 @@ def realtime_setup(*, fifo_priority: int | None = DEFAULT_FIFO_PRIORITY, lock_me
         except (AttributeError, RuntimeError) as exc:
             items.append(RealtimeItem("gc.freeze", False, str(exc)))
     return RealtimeReport(tuple(items))
+
+
+@contextlib.contextmanager
+def startup_heap_frozen() -> Iterator[int]:
+    """Collect once, then keep every object alive now out of the collector's sight
+    (``gc.freeze``) for the block; unfreeze on the way out.
+
+    A daemon's start-up (numpy, scipy, cantools, the DBC, the codec) leaves tens of
+    thousands of tracked objects and a full collection walks all of them: many periods of
+    a 1-2 ms loop (``scripts/bench_soak.py`` prints what one costs). The controller's
+    periodic full collection so outlasted its sensor timeout and restarted the estimator
+    (PASSIVE for the warm-up), and a firmware's automatic one could land inside a watchdog
+    window. Frozen, a collection sees only what the loop allocated.
+
+    Yields
+    ------
+    int
+        Objects frozen (``gc.get_freeze_count()`` after the freeze).
+    """
+    gc.collect()
+    gc.freeze()
+    try:
+        yield gc.get_freeze_count()
+    finally:
+        # Objects frozen before (realtime_setup's freeze) thaw too: at a daemon's exit that
+        # is moot, and an in-process caller (a test) gets its heap back as the collector had it.
+        gc.unfreeze()

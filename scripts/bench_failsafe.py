@@ -19,7 +19,12 @@ construction, tests/faultkit.py): one run with the firmware's npz log for the "n
 forged applied" verdict, one without (the log grows by design) for the RSS of both daemons.
 
 Prints one line per trial and a summary per bus and kind (min/median/p99/max vs the
-target, functional PASS/FAIL, timing PASS/FAIL); exit code 1 if anything failed.
+target, functional PASS/FAIL, timing PASS/FAIL); exit code 1 if anything failed. A trial
+over the target, or failed, leaves its evidence in ``--keep DIR`` (default
+out/bench_failsafe), one folder per trial: the trial line with its times, the
+firmware's watchdog and unlatch events of the trial (``silent_ms``: how long after the
+last sample a command answered the ECU tripped, so a late firmware and a lagging
+controller tell apart), the firmware and controller logs, and the monitor's frames.
 
     python scripts/bench_failsafe.py [--trials 100] [--bus all|remote|socketcan] [--fuzz 100000]
     scripts/uml-vcan.sh python scripts/bench_failsafe.py --trials 100
@@ -29,7 +34,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import csv
 import logging
+import shutil
 import sys
 import tempfile
 import time
@@ -62,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "between trip and unlatch (memory: ~100 MB per minute of plant time)")
     p.add_argument("--fuzz", type=int, default=0, metavar="N", help="also fuzz each bus with N frames (e.g. 100000)")
     p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
+    p.add_argument("--keep", default="out/bench_failsafe", metavar="DIR",
+                   help="where the logs of each trial over the target (or failed) are kept (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="fuzz seed")
     add_debug_argument(p)
     return p
@@ -73,9 +82,13 @@ def report(kind: str, bus: str, trials: Sequence[fk.Trial], target_s: float) -> 
     functional = all(t.passed for t in trials)
     timing = times.n == len(trials) and times.max <= target_s
     stayed = sum(t.stayed_passive for t in trials)
+    frames = fk.summary(t.frames_to_passive for t in trials if t.frames_to_passive >= 0)
     print(f"== {bus} {kind}: {len(trials)} trials; time to PASSIVE {times.line()} vs target "
           f"{target_s * 1e3:.0f} ms; within target {sum(t.time_to_passive_s <= target_s for t in trials)}"
           f"/{len(trials)}")
+    if frames.n:
+        print(f"== {bus} {kind}: SensorFrames from the last answered sample to the first latched status "
+              f"{frames.line(scale=1.0, unit='frames')}")
     extra = ""
     if kind == "freeze":
         fresh = fk.summary(t.fresh_commands for t in trials)
@@ -98,6 +111,25 @@ def npz_check(path: Path, spans: Sequence[tuple[float, float]]) -> bool:
     print(f"   npz: {len(spans)} trip-to-unlatch stretches, {bad} with a non-PASSIVE step "
           f"{'PASS' if not bad else 'FAIL'}")
     return not bad
+
+
+def keep_evidence(keep: Path, label: str, trial: fk.Trial, hil: Hil, watch: fk.BusWatch, fw_log: fk.LogTail) -> Path:
+    """Copy what a slow or failed trial leaves (see the module docstring) to ``keep/label``."""
+    out = keep / label
+    out.mkdir(parents=True, exist_ok=True)
+    events = [e for e in fw_log.all("watchdog") + fw_log.all("unlatch") if fk.mono(e) > trial.signal_s - fk.SETTLE_S]
+    lines = [trial.line(), f"signal mono {trial.signal_s:.6f}"]
+    lines += [" ".join(f"{k}={v}" for k, v in sorted(e.items())) for e in sorted(events, key=fk.mono)]
+    (out / "trial.txt").write_text("\n".join(lines) + "\n")
+    for child in hil.children.values():
+        shutil.copyfile(child.log_path, out / child.log_path.name)
+    with (out / "frames.csv").open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["rx_mono_s", "bus_stamp_s", "name", "counter", "sensors_before", "signals"])
+        for f in watch.frames:
+            writer.writerow([f"{f.rx_s:.6f}", f"{f.bus_s:.6f}", f.name, f.counter, f.sensors_before,
+                             " ".join(f"{k}={v}" for k, v in f.signals.items())])
+    return out
 
 
 #: Trials per HIL (and per bridge): a fresh HIL per batch keeps every trial in the same
@@ -128,20 +160,28 @@ def run_trials(bus: str, args: argparse.Namespace, root: Path) -> bool:
 def run_batch(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespace, kills: int, freezes: int,
               offset: int) -> tuple[dict[str, list[fk.Trial]], bool]:
     clock = fk.trial_clock(bus, args.clock)
-    fw_args = [*clock, *(["--log-npz", "fw.npz"] if args.npz else [])]
+    fw_args = [*fk.trial_clock(bus, args.clock, "firmware"), *(["--log-npz", "fw.npz"] if args.npz else [])]
     spans: list[tuple[float, float]] = []
     results: dict[str, list[fk.Trial]] = {"kill": [], "freeze": []}
     t_start = time.monotonic()
     with Hil(workdir, bus=choice, firmware_args=fw_args,
-             controller_args=[*clock, *fk.TOLERANT_CONTROLLER]) as hil:
+             controller_args=[*fk.trial_clock(bus, args.clock, "controller"), *fk.TOLERANT_CONTROLLER]) as hil:
         print(f"{bus}: HIL up in {time.monotonic() - t_start:.1f} s ({' '.join(hil.bus_args)}, {' '.join(clock)}); "
               f"logs in {workdir}")
         hil.filter_monitor(fk.TRIAL_STREAMS)
         watch = fk.BusWatch(hil.monitor, streams=fk.TRIAL_STREAMS)
         fw_log = fk.LogTail(hil.children["firmware"].log_path)
+        target_s = args.target_ms / 1e3
+
+        def keep_if_slow(kind: str, n: int, trial: fk.Trial) -> None:
+            if not trial.passed or not trial.time_to_passive_s <= target_s:
+                where = keep_evidence(Path(args.keep), f"{bus}-{kind}-{n:03d}", trial, hil, watch, fw_log)
+                print(f"   kept: {where}", flush=True)
+
         for i in range(kills):
             trial = fk.kill_trial(hil, watch, fw_log)
             results["kill"].append(trial)
+            keep_if_slow("kill", offset + i + 1, trial)  # before the restart: the dead one's log
             t0 = time.monotonic()
             end = fk.restart_controller(hil, watch, fw_log)
             spans.append((trial.trip_plant_time_s, end))
@@ -152,6 +192,7 @@ def run_batch(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespa
         for i in range(freezes):
             trial = fk.freeze_trial(hil, watch, fw_log, hold_s=args.hold_s)
             results["freeze"].append(trial)
+            keep_if_slow("freeze", offset + i + 1, trial)
             spans.append((trial.trip_plant_time_s, trial.unlatch_plant_time_s))
             print(f"{bus} freeze {offset + i + 1:3d}/{args.freeze_trials}: {trial.line()}", flush=True)
             watch.clear()
@@ -173,8 +214,9 @@ def run_fuzz(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespac
             print(f"   {n}/{args.fuzz} frames", flush=True)
     clock = fk.trial_clock(bus, args.clock)
     print(f"{bus} fuzz: {args.fuzz} frames, firmware npz log on (verdict), {' '.join(clock)}", flush=True)
-    with Hil(workdir / "fuzz", bus=choice, firmware_args=[*clock, "--log-npz", "fw.npz"],
-             controller_args=[*clock, *fk.TOLERANT_CONTROLLER]) as hil:
+    with Hil(workdir / "fuzz", bus=choice, firmware_args=[*fk.trial_clock(bus, args.clock, "firmware"), "--log-npz",
+                                                          "fw.npz"],
+             controller_args=[*fk.trial_clock(bus, args.clock, "controller"), *fk.TOLERANT_CONTROLLER]) as hil:
         watch = fk.BusWatch(hil.monitor)
         run = fk.fuzz_run(hil, watch, args.fuzz, seed=args.seed, progress=progress)
         codes = hil.stop()
@@ -188,8 +230,8 @@ def run_fuzz(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespac
     ok &= verdict.passed and survived
     print(f"{bus} fuzz: {args.fuzz} frames, no npz log (RSS), 1 in 2000 an error frame", flush=True)
     warmup = min(4000, max(1, args.fuzz // 5))
-    with Hil(workdir / "fuzz-rss", bus=choice, firmware_args=clock,
-             controller_args=[*clock, *fk.TOLERANT_CONTROLLER]) as hil:
+    with Hil(workdir / "fuzz-rss", bus=choice, firmware_args=fk.trial_clock(bus, args.clock, "firmware"),
+             controller_args=[*fk.trial_clock(bus, args.clock, "controller"), *fk.TOLERANT_CONTROLLER]) as hil:
         watch = fk.BusWatch(hil.monitor)
         run = fk.fuzz_run(hil, watch, args.fuzz, seed=args.seed + 1, warmup=warmup, error_share=0.0005,
                           progress=progress)

@@ -87,19 +87,29 @@ TOLERANT_CONTROLLER = ("--set", "sensor_timeout_periods=100", "--set", "actuator
 MAX_STD_ID, MAX_EXT_ID = 0x7FF, 0x1FFFFFFF
 
 
-def trial_clock(bus_kind: str, choice: str = "auto") -> list[str]:
+#: Lockstep trials judge a silent peer lost as soon as a real-time watchdog would: the
+#: firmware a controller after the command timeout, the controller a plant after the E2E
+#: no-data timeout (the defaults are generous, for deterministic campaigns on loaded
+#: machines).
+LOCKSTEP_TRIAL_FLAGS = {"firmware": ("--lockstep-lost-ms", "50"), "controller": ("--lockstep-grace-s", "0.05")}
+
+
+def trial_clock(bus_kind: str, choice: str = "auto", side: str | None = None) -> list[str]:
     """Clock flags (``--clock ...``) of a fault trial on a bus of ``bus_kind``.
 
     ``auto`` is real time, except for socketcan on a single CPU (user-mode Linux, the
     socketcan tier): the plant, the controller and the monitor then share one core and a
     real-time plant runs at about a quarter of real time (scripts/bench_loop.py --bus
     socketcan measures it), so a real-time trial would test the machine. There the trials
-    run in lockstep: the ECU watchdog still runs on the wall clock (it times the oldest
-    unanswered SensorFrame), so a killed or frozen controller trips it just the same.
+    run in lockstep: the firmware, waiting for each command, takes a controller that does
+    not answer within 50 ms of wall time as gone and trips the ECU, so a killed or frozen
+    controller trips it just the same. With ``side`` (``firmware`` or ``controller``) the
+    flags include that daemon's tight lockstep bound (:data:`LOCKSTEP_TRIAL_FLAGS`).
     """
     if choice == "auto":
         choice = "lockstep" if bus_kind == "socketcan" and (os.cpu_count() or 1) < 2 else "realtime"
-    return ["--clock", choice]
+    extra = LOCKSTEP_TRIAL_FLAGS[side] if side is not None and choice == "lockstep" else ()
+    return ["--clock", choice, *extra]
 
 
 # --- logs ------------------------------------------------------------------------------
@@ -170,14 +180,19 @@ def stop_fields(path: str | Path) -> dict[str, str]:
     return stops[-1] if stops else {}
 
 
-def codec_counters(fields: dict[str, str]) -> dict[str, int]:
-    """The ``codec={...}`` counters of a stop line (a dict literal of str -> int)."""
-    text = fields.get("codec", "{}").strip("{}")
+def counts_field(fields: dict[str, str], key: str) -> dict[str, int]:
+    """A ``KEY={...}`` field of a log line: a dict literal of str -> int ({} when absent)."""
+    text = fields.get(key, "{}").strip("{}")
     out: dict[str, int] = {}
     for item in filter(None, (p.strip() for p in text.split(","))):
-        key, _, value = item.partition(":")
-        out[key.strip().strip("'\"")] = int(value)
+        name, _, value = item.rpartition(":")
+        out[name.strip().strip("'\"")] = int(value)
     return out
+
+
+def codec_counters(fields: dict[str, str]) -> dict[str, int]:
+    """The ``codec={...}`` counters of a stop line."""
+    return counts_field(fields, "codec")
 
 
 # --- the monitor -----------------------------------------------------------------------
@@ -207,6 +222,9 @@ class Seen:
     signals: dict[str, Any]
     counter: int
     bus_s: float = math.nan
+    #: SensorFrames the monitor had read before this frame (an order on the bus, counted
+    #: whatever ``streams`` holds, as long as the monitor receives them).
+    sensors_before: int = 0
 
 
 class BusWatch:
@@ -235,10 +253,20 @@ class BusWatch:
         #: PlantStep of the newest SensorFrame on the bus, read raw whatever ``streams`` is:
         #: what a forged command answers so that a real-time ECU takes it as fresh.
         self.last_plant_step: int | None = None
+        #: SensorFrames read so far, and the count when each PlantStep's frame was read
+        #: (keyed by the 16-bit step, so bounded): frame counts between bus events.
+        self.sensors_seen = 0
+        self.sensors_at_step: dict[int, int] = {}
+        #: PlantStep the newest ControllerCommand answered, read raw (kept by clear()).
+        self.last_command_step: int | None = None
         sensor = self.codec.message("SensorFrame")
         step = sensor.get_signal_by_name("PlantStep")
         assert step.length == 16 and step.byte_order == "little_endian" and step.start % 8 == 0
         self._sensor_id, self._step_byte = sensor.frame_id, step.start // 8
+        command = self.codec.message("ControllerCommand")
+        step = command.get_signal_by_name("PlantStep")
+        assert step.length == 16 and step.byte_order == "little_endian" and step.start % 8 == 0
+        self._command_id, self._command_step_byte = command.frame_id, step.start // 8
 
     def clear(self) -> None:
         """Forget the frames seen so far (counters and E2E state stay)."""
@@ -249,15 +277,21 @@ class BusWatch:
         if msg.is_error_frame:
             self.error_frames += 1
             return
+        before = self.sensors_seen
         if msg.arbitration_id == self._sensor_id and len(msg.data) == 8:
             self.last_plant_step = int.from_bytes(msg.data[self._step_byte:self._step_byte + 2], "little")
+            self.sensors_at_step[self.last_plant_step] = before
+            self.sensors_seen += 1
+        elif msg.arbitration_id == self._command_id and len(msg.data) == 8:
+            self.last_command_step = int.from_bytes(
+                msg.data[self._command_step_byte:self._command_step_byte + 2], "little")
         if msg.arbitration_id not in self._ids:
             return
         frame = self.codec.decode(msg)
         if frame is None:
             return
         counter = msg.data[1] & 0x0F
-        self.frames.append(Seen(now, frame.name, frame.signals, counter, float(msg.timestamp)))
+        self.frames.append(Seen(now, frame.name, frame.signals, counter, float(msg.timestamp), before))
         if frame.signals:
             self.last_counter[frame.name] = counter
 
@@ -422,6 +456,13 @@ class Trial:
         What went wrong, for the report ("" when nothing did).
     unlatch_plant_time_s : float
         Freeze: plant time of the unlatch after SIGCONT (NaN otherwise) [s].
+    frames_to_passive : int
+        SensorFrames the plant sent after the newest one the lost controller answered, up
+        to the first latched ActuatorStatus, in bus order (-1 when the monitor does not
+        receive SensorFrames): the time to PASSIVE counted in the plant's own periods,
+        whatever the machine's load (:func:`frames_to_passive`).
+    signal_s : float
+        CLOCK_MONOTONIC time of the SIGKILL / SIGSTOP [s].
     """
 
     kind: str
@@ -433,6 +474,8 @@ class Trial:
     fresh_counters: bool = True
     detail: str = ""
     unlatch_plant_time_s: float = math.nan
+    frames_to_passive: int = -1
+    signal_s: float = math.nan
 
     @property
     def passed(self) -> bool:
@@ -444,6 +487,8 @@ class Trial:
         """One human-readable line."""
         ttp = f"{self.time_to_passive_s * 1e3:6.1f} ms" if math.isfinite(self.time_to_passive_s) else "   none  "
         extra = f" fresh_commands={self.fresh_commands}" if self.kind == "freeze" else ""
+        if self.frames_to_passive >= 0:
+            ttp += f" ({self.frames_to_passive} SensorFrames)"
         return (f"{self.kind:6s} to PASSIVE {ttp} statuses_after_trip={self.statuses_after_trip} "
                 f"stayed_passive={self.stayed_passive}{extra} {'PASS' if self.passed else 'FAIL ' + self.detail}")
 
@@ -456,6 +501,29 @@ def wait_active(watch: BusWatch, timeout_s: float = RECOVER_TIMEOUT_S, after: fl
     """
     check = hil.check_children if hil is not None else None
     return watch.wait_for("ActuatorStatus", active, timeout_s=timeout_s, after=after, check=check) is not None
+
+
+def frames_to_passive(watch: BusWatch, answered_step: int | None, after: float = -math.inf) -> int:
+    """SensorFrames from the one of PlantStep ``answered_step`` (exclusive) to the first
+    latched ActuatorStatus read after ``after``; -1 when either is unknown to the monitor.
+
+    The newest command a lost controller sent (``answered_step``: its PlantStep, read
+    before the trial's signal, or a later one still in flight) bounds what the ECU can
+    have applied; the ECU trips one command timeout after that sample went out, so the
+    count is the timeout in sensor periods plus the status cycle, on any load (a stalled
+    plant sends fewer frames, never more).
+    """
+    first = next((st for st in watch.statuses(after) if latched(st)), None)
+    if first is None or answered_step is None:
+        return -1
+    step = answered_step
+    for frame in watch.of("ControllerCommand", after):
+        if frame.rx_s > first.rx_s:
+            break
+        if frame.signals:
+            step = int(frame.signals["PlantStep"])
+    sent = watch.sensors_at_step.get(step)
+    return -1 if sent is None else first.sensors_before - sent - 1
 
 
 def _passive_run(statuses: Sequence[Seen]) -> tuple[int, bool]:
@@ -499,6 +567,7 @@ def kill_trial(hil: Hil, watch: BusWatch, fw_log: LogTail, *, watch_s: float = W
         The actuator did not become active first, or the firmware died.
     """
     proc, t_kill = _signal_active_controller(hil, watch, fw_log, signal.SIGKILL, "kill")
+    answered = watch.last_command_step  # read before the kill (nothing pumped since)
     proc.wait(REAP_TIMEOUT_S)
     watch.pump(lambda: fw_log.find("watchdog", t_kill) is not None, timeout_s=HANG_BOUND_S)
     watch.pump(timeout_s=watch_s)
@@ -511,7 +580,8 @@ def kill_trial(hil: Hil, watch: BusWatch, fw_log: LogTail, *, watch_s: float = W
         detail += f" unlatch at mono {mono(unlatched):.4f} with no controller"
     return Trial("kill", mono(trip) - t_kill if trip else math.nan,
                  float(trip["plant_time_s"]) if trip else math.nan, count, passive and not unlatched,
-                 detail=detail.strip())
+                 detail=detail.strip(), frames_to_passive=frames_to_passive(watch, answered, t_kill),
+                 signal_s=t_kill)
 
 
 def freeze_trial(hil: Hil, watch: BusWatch, fw_log: LogTail, *, hold_s: float = FREEZE_HOLD_S,
@@ -525,6 +595,7 @@ def freeze_trial(hil: Hil, watch: BusWatch, fw_log: LogTail, *, hold_s: float = 
         The actuator did not become active first, or a child died.
     """
     proc, t_stop = _signal_active_controller(hil, watch, fw_log, signal.SIGSTOP, "freeze")
+    answered = watch.last_command_step  # read before the freeze (nothing pumped since)
     try:
         watch.pump(timeout_s=hold_s)  # the freeze itself: keep reading the bus meanwhile
     finally:
@@ -567,7 +638,8 @@ def freeze_trial(hil: Hil, watch: BusWatch, fw_log: LogTail, *, hold_s: float = 
             details.append("left the latch before SIGCONT")
     return Trial("freeze", mono(trip) - t_stop if trip else math.nan,
                  float(trip["plant_time_s"]) if trip else math.nan, count, passive, fresh, fresh_ok,
-                 "; ".join(details), float(unlatch["plant_time_s"]) if unlatch else math.nan)
+                 "; ".join(details), float(unlatch["plant_time_s"]) if unlatch else math.nan,
+                 frames_to_passive(watch, answered, t_stop), t_stop)
 
 
 def _check_firmware(hil: Hil) -> None:
@@ -592,10 +664,10 @@ def restart_controller(hil: Hil, watch: BusWatch, fw_log: LogTail,
         No unlatch or no active actuator within ``timeout_s``, or a child died.
     """
     from bench.launch import HilError
-    hil.terminate("controller")  # reaps the dead one, closes its log
     t0 = time.monotonic()
-    # Hil has no public restart (yet): reuse its spawner so the child is its own again.
-    hil._spawn("controller", "controller.daemon", hil.controller_args)  # noqa: SLF001
+    # Reaps the dead one and keeps its log (controller-N.log: a slow trial's evidence).
+    hil.restart_controller(hil.controller_args, wait_valid=False)
+
     def unlatched() -> bool:
         hil.check_children()
         return fw_log.find("unlatch", t0) is not None

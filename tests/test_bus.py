@@ -294,8 +294,9 @@ def test_bridge_forgets_a_client_killed_mid_stream(server):
         relay(frames)
         growth = _rss_kib(bridge.pid) - before
     # A leaked queue holds every frame (~300 B each: ~9 MB per dead client here); without one the bridge
-    # stays flat within allocator noise.
-    assert growth < 3 * 1024, f"bridge grew {growth} KiB over {frames} frames after a client was killed"
+    # stays flat within allocator noise (3.1 MiB once, on a loaded machine: the bound is below one
+    # leaked client's queue, not at the noise).
+    assert growth < 6 * 1024, f"bridge grew {growth} KiB over {frames} frames after a client was killed"
 
 
 # --- the same exchange over every bus kind ----------------------------------------------

@@ -2,9 +2,12 @@
 
 Every multi-process test runs on both buses of ``tests.buses`` (the loopback bridge on the
 host, vcan0 inside UML) with both daemons on the real-time clock unless stated. The tests
-assert function -- states, orders on the bus, counts -- and print the times; the only time
-bounds are loose "did not hang" ones (:data:`tests.faultkit.HANG_BOUND_S`). The figures
-against the targets (60 ms, 100 trials) come from ``scripts/bench_failsafe.py``.
+assert function -- states, orders on the bus, counts -- and print the times; nothing is
+bounded by the wall clock (waits have "did not hang" limits, :data:`tests.faultkit.HANG_BOUND_S`,
+that end a wait, not a test). How soon is counted in the plant's own periods: the
+SensorFrames between the last sample the lost controller answered and the first latched
+ActuatorStatus (:func:`tests.faultkit.frames_to_passive`). The figures against the
+targets (60 ms, 100 trials) come from ``scripts/bench_failsafe.py``.
 
 1. SIGKILL the controller: the firmware's watchdog trips (``event=watchdog``) and the
    actuator stays PASSIVE: every ActuatorStatus from the first latched one on is PASSIVE +
@@ -40,7 +43,8 @@ from bench.launch import STARTUP_TIMEOUT_S, BusChoice, Hil
 from controller.config import load_config
 from controller.core import ControlCore
 from controller.daemon import RECEIVES, ControllerLink
-from firmware_sim.ecu import UNLATCH_FRAMES
+from firmware_sim.ecu import COMMAND_TIMEOUT_S, UNLATCH_FRAMES
+from firmware_sim.process import SENSOR_PERIOD_S, STATUS_PERIOD_S
 from protocols.can_codec import Codec
 from protocols.value_tables import ActuatorFaultBits, ControllerFaultBits, ControllerState, Mode
 from tests import faultkit as fk
@@ -62,26 +66,37 @@ FUZZ_FRAMES = 20_000
 FUZZ_WARMUP_FRAMES = 4_000
 #: Allowed RSS growth of a daemon over a fuzz run [KiB].
 RSS_GROWTH_LIMIT_KIB = 4 * 1024
-#: Lockstep firmware with wide watchdogs: the controller's reaction is under test there,
-#: and a slow machine must not trip the firmware before the kill (see tests/test_hil.py).
-LOCKSTEP_FIRMWARE = ["--clock", "lockstep", "--command-timeout-ms", "5000", "--no-data-timeout-s", "5"]
+#: Lockstep firmware for the plant-loss trial: the controller's reaction is under test
+#: there (the firmware's watchdogs run on the plant's clock and its lost-controller bound
+#: is generous by default, so a slow machine cannot trip it before the kill).
+LOCKSTEP_FIRMWARE = ["--clock", "lockstep"]
 #: Command cadence of the forged streams (the controller's default period) [s].
 FORGED_PERIOD_S = 0.002
+#: Controller periods a frame may take to get through a loaded bridge to the controller
+#: (assumed; 0-2 seen at uptime load 5-10, where the wall-clock bound this replaced
+#: allowed a whole second, 500 periods).
+TRANSPORT_PERIODS = 4
+#: Most SensorFrames from the last sample a lost controller answered to the first latched
+#: ActuatorStatus: the ECU trips once the command timeout has passed since that sample,
+#: at the first plant period after (one frame a period at most: a late plant skips
+#: periods, it never bunches them), and the next status goes out within one status
+#: cycle; +1 for the period the timeout ends in.
+FRAMES_TO_PASSIVE_LIMIT = (round(COMMAND_TIMEOUT_S / SENSOR_PERIOD_S) + round(STATUS_PERIOD_S / SENSOR_PERIOD_S)
+                           + 1)
 
 
-def trial_clock(bus_spec: BusSpec) -> list[str]:  # noqa: F811
+def trial_clock(bus_spec: BusSpec, side: str | None = None) -> list[str]:  # noqa: F811
     """The clock flags of a controller-loss, error-frame or fuzz trial (:func:`faultkit.trial_clock`)."""
-    flags = fk.trial_clock(bus_spec.kind)
-    if flags != REALTIME:
+    flags = fk.trial_clock(bus_spec.kind, side=side)
+    if flags[:2] != REALTIME:
         print(f"{bus_spec.kind}: {os.cpu_count()} CPU (user-mode Linux): trial in lockstep")
     return flags
 
 
 def hil(bus_spec: BusSpec, workdir, **kwargs) -> Hil:  # noqa: F811
     """A HIL on the bus of this parametrisation (:func:`trial_clock` unless the args say otherwise)."""
-    clock = trial_clock(bus_spec)
-    kwargs.setdefault("firmware_args", clock)
-    kwargs.setdefault("controller_args", [*clock, *fk.TOLERANT_CONTROLLER])
+    kwargs.setdefault("firmware_args", trial_clock(bus_spec, "firmware"))
+    kwargs.setdefault("controller_args", [*trial_clock(bus_spec, "controller"), *fk.TOLERANT_CONTROLLER])
     # Only what the trials watch: on the single-CPU socketcan tier a monitor handed every
     # frame of a lockstep plant falls behind the bus and its E2E view breaks down.
     kwargs.setdefault("monitor_messages", fk.STREAMS)
@@ -97,7 +112,7 @@ def tools(h: Hil) -> tuple[fk.BusWatch, fk.LogTail]:
 @pytest.mark.slow
 def test_killed_controller_leaves_the_actuator_passive(bus_spec, tmp_path):  # noqa: F811
     trials, spans = [], []
-    with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec), "--log-npz", "fw.npz"]) as h:
+    with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec, "firmware"), "--log-npz", "fw.npz"]) as h:
         watch, fw_log = tools(h)
         for i in range(KILL_TRIALS):
             trial = fk.kill_trial(h, watch, fw_log)
@@ -108,7 +123,7 @@ def test_killed_controller_leaves_the_actuator_passive(bus_spec, tmp_path):  # n
     assert codes == {"controller": 0, "firmware": 0}
     for trial in trials:
         assert trial.passed, trial.line()
-        assert trial.time_to_passive_s < fk.HANG_BOUND_S
+        assert 0 <= trial.frames_to_passive <= FRAMES_TO_PASSIVE_LIMIT, trial.line()
     log = dict(np.load(tmp_path / "fw.npz"))
     for start, end in spans:
         steps, not_passive = fk.passive_between(log, start, end)
@@ -118,9 +133,29 @@ def test_killed_controller_leaves_the_actuator_passive(bus_spec, tmp_path):  # n
 
 
 @pytest.mark.slow
+def test_killed_controller_in_lockstep_trips_on_the_unanswered_sample(bus_spec, tmp_path):  # noqa: F811
+    """Lockstep: the plant waits for each answer, so its own watchdog never runs out; a killed
+    controller leaves a sample unanswered and the firmware trips PASSIVE after
+    ``--lockstep-lost-ms`` of wall time (``FirmwareLink.controller_lost``). The socketcan tier
+    on one CPU runs every trial this way; this runs the lockstep path on every bus."""
+    firmware = [*fk.trial_clock(bus_spec.kind, "lockstep", "firmware"), "--log-npz", "fw.npz"]
+    controller = [*fk.trial_clock(bus_spec.kind, "lockstep", "controller"), *fk.TOLERANT_CONTROLLER]
+    with hil(bus_spec, tmp_path, firmware_args=firmware, controller_args=controller) as h:
+        watch, fw_log = tools(h)
+        trial = fk.kill_trial(h, watch, fw_log)
+        print(f"{bus_spec.kind} lockstep trial: {trial.line()}")
+        trip = fw_log.find("watchdog", trial.signal_s)
+        fk.restart_controller(h, watch, fw_log)
+        codes = h.stop()
+    assert codes == {"controller": 0, "firmware": 0}
+    assert trial.passed, trial.line()
+    assert trip is not None and trip.get("reason") == "no answer", trip
+
+
+@pytest.mark.slow
 def test_frozen_controller_trips_and_unlatches_only_on_fresh_counters(bus_spec, tmp_path):  # noqa: F811
     trials = []
-    with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec), "--log-npz", "fw.npz"]) as h:
+    with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec, "firmware"), "--log-npz", "fw.npz"]) as h:
         watch, fw_log = tools(h)
         for i in range(FREEZE_TRIALS):
             trial = fk.freeze_trial(h, watch, fw_log)
@@ -130,8 +165,8 @@ def test_frozen_controller_trips_and_unlatches_only_on_fresh_counters(bus_spec, 
     assert codes == {"controller": 0, "firmware": 0}
     log = dict(np.load(tmp_path / "fw.npz"))
     for trial in trials:
-        assert trial.passed, trial.line()
-        assert trial.time_to_passive_s < fk.FREEZE_HOLD_S  # inside the freeze, not after it
+        assert trial.passed, trial.line()  # passed: the trip came before SIGCONT, by the log
+        assert 0 <= trial.frames_to_passive <= FRAMES_TO_PASSIVE_LIMIT, trial.line()
         assert trial.fresh_commands >= UNLATCH_FRAMES
         steps, not_passive = fk.passive_between(log, trial.trip_plant_time_s, trial.unlatch_plant_time_s)
         assert steps > 0 and not_passive == 0
@@ -219,9 +254,10 @@ def test_lost_plant_faults_the_controller_within_five_periods(bus_spec, clock, t
         pytest.skip(f"{bus_spec.kind} on {os.cpu_count()} CPU: the real-time plant does not keep real time "
                     "there (see trial_clock); the lockstep variant runs")
     firmware = REALTIME if clock == "realtime" else LOCKSTEP_FIRMWARE
+    controller = ["--clock", clock, *(fk.LOCKSTEP_TRIAL_FLAGS["controller"] if clock == "lockstep" else ())]
     # Real time with the default 5-period timeout needs a loop on its deadlines: on a
     # loaded 2-core machine that takes SCHED_FIFO (where permitted; the check is by bus order).
-    with hil(bus_spec, tmp_path, firmware_args=firmware, controller_args=["--clock", clock],
+    with hil(bus_spec, tmp_path, firmware_args=firmware, controller_args=controller,
              realtime_setup=clock == "realtime") as h:
         watch = fk.BusWatch(h.monitor)
         loss = fk.plant_loss(h, watch)
@@ -234,7 +270,6 @@ def test_lost_plant_faults_the_controller_within_five_periods(bus_spec, clock, t
     # Real time: one command per period; lockstep: one per period after LOCKSTEP_GRACE_S of silence.
     assert loss.periods_to_fault <= SENSOR_TIMEOUT_PERIODS + IN_FLIGHT_COMMANDS
     assert loss.sensor_timeout
-    assert loss.wall_s < fk.HANG_BOUND_S
 
 
 # --- 5: error frames ------------------------------------------------------------------------------
@@ -284,7 +319,7 @@ def test_error_frame_degrades_the_next_step():
 @pytest.mark.slow
 def test_error_frame_over_the_bus_degrades_the_controller(bus_spec, tmp_path):  # noqa: F811
     # A hold longer than the heartbeat period, so the next heartbeat names the cause.
-    ct_args = [*trial_clock(bus_spec), *fk.TOLERANT_CONTROLLER, "--set", "bus_error_hold_periods=150"]
+    ct_args = [*trial_clock(bus_spec, "controller"), *fk.TOLERANT_CONTROLLER, "--set", "bus_error_hold_periods=150"]
     with hil(bus_spec, tmp_path, controller_args=ct_args) as h, bus_spec.open() as probe:
         watch = fk.BusWatch(h.monitor)
         running = watch.wait_for("ControllerCommand", lambda c: not c.signals["ControllerFault"]
@@ -292,7 +327,6 @@ def test_error_frame_over_the_bus_degrades_the_controller(bus_spec, tmp_path):  
                                  timeout_s=STARTUP_TIMEOUT_S, check=h.check_children)
         assert running is not None, "controller never in RUN"
         watch.clear()
-        t_send = time.monotonic()
         try:
             h.monitor.send(can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8)))  # BUSOFF
         except can.CanError as exc:
@@ -324,7 +358,11 @@ def test_error_frame_over_the_bus_degrades_the_controller(bus_spec, tmp_path):  
         print(f"{bus_spec.kind}: error frame on the bus; {len(late)} command(s) after it before the first "
               f"PASSIVE + fault one, {(fault.bus_s - delivered[0]) * 1e3:.2f} ms bus time; next heartbeat "
               f"FaultBits {bits!r}")
-    assert fault.rx_s - t_send < fk.HANG_BOUND_S
+        # RELIABILITY.md test 5 (degrade within one period) is the in-process test's; over a
+        # bus the frame also has to reach the controller: the command in flight plus what
+        # the transport's delay lets through.
+        limit = IN_FLIGHT_COMMANDS + TRANSPORT_PERIODS
+        assert len(late) <= limit, f"{len(late)} commands after the error frame before the fault (limit {limit})"
     assert bits is not None and bits & ControllerFaultBits.BUS_ERROR
 
 
@@ -339,7 +377,7 @@ def _fuzz_counters_reached(log_path, keys) -> dict[str, int]:
 
 @pytest.mark.slow
 def test_fuzz_applies_no_forged_frame(bus_spec, tmp_path):  # noqa: F811
-    with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec), "--log-npz", "fw.npz"]) as h:
+    with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec, "firmware"), "--log-npz", "fw.npz"]) as h:
         watch = fk.BusWatch(h.monitor)
         run = fk.fuzz_run(h, watch, FUZZ_FRAMES, seed=6)  # no error frames: each is 100 ms of PASSIVE
         codes = h.stop()

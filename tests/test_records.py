@@ -361,14 +361,22 @@ def _load_kill_bench(monkeypatch: pytest.MonkeyPatch) -> Any:
 
 
 @pytest.mark.slow
-def test_recorder_killed_at_random_points_loses_no_complete_record(tmp_path: Path,
-                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+def test_recorder_killed_at_random_points_loses_at_most_one_flush_interval(tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    # The writer runs on a fake clock moved only by the child's appends and pauses (no
+    # background thread), so the promise is exact whatever the machine's load: every
+    # acknowledged record older than one flush interval at the kill is on disk.
     bench = _load_kill_bench(monkeypatch)
     rng = random.Random(7)
-    results = [bench.run_trial(tmp_path / f"run{i}.rec", rng, flush_interval_s=0.1) for i in range(10)]
+    interval_s = 0.1
+    results = [bench.run_trial(tmp_path / f"run{i}.rec", rng, flush_interval_s=interval_s, fake_clock=True)
+               for i in range(10)]
     for r in results:
+        print(f"{'paced' if r.paced else 'burst'}: {r.appended_at_least} acknowledged, {r.recovered} recovered, "
+              f"lost {r.lost_acknowledged}, the oldest {r.oldest_lost_age_s * 1e3:.1f} ms old")
         assert r.intact, r.problem
-        # Nothing beyond what was appended (+1: appended, not yet reported). The loss window
-        # against the flush interval is a timing figure: the benchmark script measures it.
+        # Nothing beyond what was appended (+1: appended, not yet acknowledged) ...
         assert r.recovered <= r.appended_at_least + 1
+        # ... and nothing acknowledged more than a flush interval before the kill is missing.
+        assert bench.within_flush_bound(r, interval_s, margin_s=0.0), r
     assert {r.paced for r in results} == {True, False}
