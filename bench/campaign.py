@@ -14,10 +14,15 @@ A campaign is one TOML file::
     loop_rate_hz = 500.0                # controller loop rate [Hz]
     seed = 0                            # default of every procedure's ``seed``
     # damping_n_s_per_m = 7300.0        # fixed law's damping; left out: the suspension's cs
+    # regen = false                     # the controller may regenerate (default: the study's load box)
+    # harvest_weight = 0.0              # the law's harvest weight (bounded laws; 0: as designed)
 
     [campaign.targets]                  # what the run must show: the report's verdict (optional)
     sprung_acc_change_pct = -5.0        # RMS, SBDS against original, every test run both ways [%]
     key_frequency_error_pct = 10.0      # every key frequency a road finds, against theory [%]
+    # law = "lqr"                       # the law the control targets judge ('': the default)
+    # law_sprung_acc_change_pct = -15.0 # RMS, law against the fixed damper, every road with SBDS [%]
+    # ledger_residual_pct = 0.5         # |energy ledger residual| of every test [%]
 
     [[test]]
     protocol = "random_road"            # a procedure of bench.procedures.REGISTRY
@@ -38,11 +43,12 @@ A ``[test.matrix]`` table expands its test into every combination of its keys' v
     kh = {factors = [0.5, 0.75, 1.25, 1.5]}   # a suspension parameter: factors of the run's value
     Mh = [0.03, 0.05]                          # ... or its values [SI]
     seed = [1, 2, 3]                           # a procedure parameter: its values
-    control_law = ["fixed", "skyhook"]         # and control_law, damping_n_s_per_m
+    control_law = ["fixed", "skyhook"]         # and control_law, damping_n_s_per_m, regen, harvest_weight
 
 A key whose values are tables sets every key of each table together (its own name is only
 a label). Test names get a suffix per matrix key that the procedure's label does not show
-(``random_road_E40_kh0.5x_sbds``, ``..._seed2_...``, ``..._skyhook_...``).
+(``random_road_E40_kh0.5x_sbds``, ``..._seed2_...``, ``..._skyhook_...``, ``..._regen_...``,
+``..._harvest0.5_...``).
 
 Everything is validated before anything is written: unknown keys, wrong types, unknown
 road classes or procedures, negative durations, missing replay files, duplicate test names
@@ -73,9 +79,10 @@ from runtime.cli import ArgumentParser, add_debug_argument, run_main
 from runtime.config import TomlLines, bounded, from_mapping, load_toml
 
 #: Keys of a ``[[test]]`` table that are not procedure parameters.
-TEST_KEYS: tuple[str, ...] = ("protocol", "name", "configurations", "control_law", "damping_n_s_per_m", "matrix")
+TEST_KEYS: tuple[str, ...] = ("protocol", "name", "configurations", "control_law", "damping_n_s_per_m", "regen",
+                              "harvest_weight", "matrix")
 #: Keys of a ``[test.matrix]`` besides procedure and suspension parameters.
-MATRIX_RUN_KEYS: tuple[str, ...] = ("control_law", "damping_n_s_per_m")
+MATRIX_RUN_KEYS: tuple[str, ...] = ("control_law", "damping_n_s_per_m", "regen", "harvest_weight")
 
 #: Fields the ``out`` template may use.
 OUT_FIELDS: tuple[str, ...] = ("name", "timestamp")
@@ -105,6 +112,11 @@ class CampaignDefaults:
     damping_n_s_per_m : float, optional
         Damping the ``fixed`` law holds [N*s/m]; None: the suspension parameters' ``cs``
         (the damping the theory assumes).
+    regen : bool
+        The controller may regenerate (assumed false: the study's load box dissipated
+        everything, and its comparisons must not depend on the storage).
+    harvest_weight : float
+        The law's harvest weight (``controller.laws.BoundedLaw``; 0: the law as designed).
     """
 
     control_law: str = bounded("fixed", choices=LAW_NAMES, doc="controller law")
@@ -113,6 +125,8 @@ class CampaignDefaults:
     loop_rate_hz: float = bounded(500.0, lo=50.0, hi=1000.0, unit="Hz", doc="controller loop rate")
     seed: int = bounded(0, lo=0, hi=2**63 - 1, doc="default seed")
     damping_n_s_per_m: float | None = bounded(None, lo=0.0, hi=1e6, unit="N*s/m", doc="fixed law damping")
+    regen: bool = bounded(False, doc="the controller may regenerate")
+    harvest_weight: float = bounded(0.0, lo=0.0, hi=1.0, doc="the law's harvest weight")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,6 +143,14 @@ class CampaignTargets:
     key_frequency_error_pct : float, optional
         Largest ``|100 (test / theory - 1)|`` allowed of every key frequency a road test
         finds [%].
+    law : str
+        The law the control targets judge (default: the controller daemon's default law).
+    law_sprung_acc_change_pct, law_dynamic_load_change_pct, law_deflection_change_pct : float, optional
+        Largest RMS change allowed of ``law`` against the fixed damper, ``100 (law /
+        fixed - 1)``, means over the seeds of every road run with the SBDS and without
+        regeneration [%] (issue 13: -15, +5, +5).
+    ledger_residual_pct : float, optional
+        Largest ``|residual|`` of the energy ledger of every test that has one [%].
     """
 
     sprung_acc_change_pct: float | None = bounded(None, lo=-100.0, hi=1000.0, unit="%",
@@ -139,6 +161,15 @@ class CampaignTargets:
                                                   doc="largest deflection RMS change, SBDS against original")
     key_frequency_error_pct: float | None = bounded(None, lo=0.0, hi=1000.0, unit="%",
                                                     doc="largest key frequency error against theory")
+    law: str = bounded("", choices=("", *LAW_NAMES), doc="the law the control targets judge ('': the default)")
+    law_sprung_acc_change_pct: float | None = bounded(None, lo=-100.0, hi=1000.0, unit="%",
+                                                      doc="largest sprung acceleration RMS change, law against fixed")
+    law_dynamic_load_change_pct: float | None = bounded(None, lo=-100.0, hi=1000.0, unit="%",
+                                                        doc="largest dynamic load RMS change, law against fixed")
+    law_deflection_change_pct: float | None = bounded(None, lo=-100.0, hi=1000.0, unit="%",
+                                                      doc="largest deflection RMS change, law against fixed")
+    ledger_residual_pct: float | None = bounded(None, lo=0.0, hi=100.0, unit="%",
+                                                doc="largest |energy ledger residual| of a test")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,6 +210,10 @@ class TestSpec:
     control_law, clock : str
     rate_hz, loop_rate_hz : float
     damping_n_s_per_m : float or None
+    regen : bool
+        The controller may regenerate.
+    harvest_weight : float
+        The law's harvest weight.
     index : int
         Position of its ``[[test]]`` table (0-based).
     line : int or None
@@ -198,6 +233,8 @@ class TestSpec:
     index: int = 0
     line: int | None = None
     parameters: tuple[tuple[str, str, float], ...] = ()
+    regen: bool = False
+    harvest_weight: float = 0.0
 
     def suspension(self, params: SuspensionParameters) -> SuspensionParameters:
         """``params`` with this test's suspension parameters from its matrix applied:
@@ -237,7 +274,8 @@ class TestSpec:
         """
         out = self.procedure.meta()
         out.update(configuration=self.configuration, control_law=self.control_law, clock=self.clock,
-                   rate_hz=self.rate_hz, loop_rate_hz=self.loop_rate_hz)
+                   rate_hz=self.rate_hz, loop_rate_hz=self.loop_rate_hz, regen=self.regen,
+                   harvest_weight=self.harvest_weight)
         if self.damping_n_s_per_m is not None:
             out["damping_n_s_per_m"] = self.damping_n_s_per_m
         if self.parameters:
@@ -380,6 +418,17 @@ def _number(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
+def _suffix(key: str, value: Any) -> str:
+    """What a matrix value adds to a test name (``_skyhook``, ``_regen``/``_noregen``, ``_seed2``)."""
+    if key == "control_law":
+        return f"_{value}"
+    if key == "regen":
+        return "_regen" if value else "_noregen"
+    if key == "harvest_weight":
+        return f"_harvest{value:g}" if _number(value) else f"_harvest{value}"
+    return f"_{key}{value}"
+
+
 def _matrix_points(raw: Any, cls: type[Procedure], err: Any) -> list[MatrixPoint]:
     """Every combination of a ``[test.matrix]`` table (module docstring), in file order.
 
@@ -423,8 +472,7 @@ def _matrix_points(raw: Any, cls: type[Procedure], err: Any) -> list[MatrixPoint
                       for v in value]
         elif key in fields or key in MATRIX_RUN_KEYS:
             shown = key in cls.label_keys
-            points = [MatrixPoint({key: v}, (), "" if shown else (f"_{v}" if key == "control_law" else f"_{key}{v}"))
-                      for v in value]
+            points = [MatrixPoint({key: v}, (), "" if shown else _suffix(key, v)) for v in value]
         else:
             raise err(where, f"unknown key; allowed: {allowed}")
         axes.append(points)
@@ -475,6 +523,15 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
             if damping is not None and (isinstance(damping, bool) or not isinstance(damping, (int, float))
                                         or not 0.0 <= damping <= 1e6):
                 raise err("damping_n_s_per_m", f"{damping!r} is not allowed; allowed: a number in [0, 1e6] N*s/m")
+            regen = run.get("regen", d.regen)
+            if not isinstance(regen, bool):
+                raise err("regen", f"{regen!r} is not allowed; allowed: true or false")
+            harvest = run.get("harvest_weight", d.harvest_weight)
+            if not _number(harvest) or not 0.0 <= harvest <= 1.0:
+                raise err("harvest_weight", f"{harvest!r} is not allowed; allowed: a number in [0, 1]")
+            if harvest and law == "fixed":
+                raise err("harvest_weight", "the fixed law has no harvest weight; allowed: 0 with control_law "
+                          "'fixed', a number in [0, 1] with the others")
             for values in _expand(run, cls):
                 if "seed" in fields and "seed" not in values:
                     values["seed"] = d.seed
@@ -494,7 +551,7 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
                     seen[name] = i
                     out.append(TestSpec(name, proc, conf, law, d.clock, d.rate_hz, d.loop_rate_hz,
                                         None if damping is None else float(damping), i, lines.header("test", i),
-                                        point.parameters))
+                                        point.parameters, regen, float(harvest)))
     return tuple(out)
 
 

@@ -31,6 +31,7 @@ from bench.results import analyse_all
 from bench.runner import CampaignRunner, hil_faults, load_run_tests
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
 from protocols.errors import ConfigError
+from runtime.bus import resolve_bus_config
 from runtime.cli import ArgumentParser, add_debug_argument, run_main
 from runtime.config import load_toml
 
@@ -70,9 +71,35 @@ def make_report(campaign: Campaign, run_dir: Path, params: SuspensionParameters,
     return html
 
 
+def _check_bus(args: argparse.Namespace) -> None:
+    """An unknown --interface is refused before a run directory is made (not by the HIL
+    after it: a failed run would leave an empty one behind).
+
+    Raises
+    ------
+    BusUnavailableError
+        Unknown interface name (the line lists the allowed ones).
+    """
+    if args.interface != "auto":
+        resolve_bus_config(interface=args.interface, channel=args.channel)
+
+
+def _check_only(campaign: Campaign, only: Sequence[str] | None) -> None:
+    """An ``--only`` name the campaign does not have is refused before a run directory is
+    made: it used to run nothing and write an empty report (a comma list was one name)."""
+    names = [t.name for t in campaign.tests]
+    unknown = [n for n in (only or ()) if n not in names]
+    if unknown:
+        hint = " (repeat --only for each test, no comma list)" if any("," in n for n in unknown) else ""
+        raise ConfigError(f"no test {unknown[0]!r} in campaign {campaign.name}{hint}; "
+                          f"allowed: {', '.join(names)}", key="--only")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     params = load_parameters(args.params)
     campaign = load_campaign(args.campaign, params=params)
+    _check_bus(args)
+    _check_only(campaign, args.only)
     run_dir = _run_dir(campaign, args.out)
     if args.monitor and (getattr(args, "workers", None) is not None or getattr(args, "scheduler", None)):
         raise ConfigError("--monitor watches the one HIL of a serial run; allowed: --monitor without "
@@ -136,6 +163,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     path = Path(args.file)
     if not path.is_file():
         raise ConfigError("file not found (expected CSV t_s,zr_m or .npy)", file=str(path))
+    _check_bus(args)
     text = (f'[campaign]\nname = "replay_{path.stem}"\ndescription = "replay of {path.name}"\n\n'
             f'[[test]]\nprotocol = "replay"\npath = "{path.resolve()}"\n')
     tmp = Path(args.out or f"runs/replay_{path.stem}")
@@ -154,12 +182,14 @@ def cmd_export(args: argparse.Namespace) -> int:
     if not run_dir.is_dir():
         raise ConfigError("no such run directory", file=str(run_dir))
     recs = sorted((run_dir / "tests").glob("*.rec"))
-    if args.test:
-        recs = [r for r in recs if r.stem == args.test or r.stem.startswith(f"{args.test}.seg")]
-        if not recs:
-            raise ConfigError(f"no recording of test {args.test!r}", file=str(run_dir))
     if not recs:
         raise ConfigError("no recordings (tests/*.rec)", file=str(run_dir))
+    if args.test:
+        names = sorted({r.stem.split(".seg")[0] for r in recs})
+        recs = [r for r in recs if r.stem == args.test or r.stem.startswith(f"{args.test}.seg")]
+        if not recs:
+            raise ConfigError(f"no recording of test {args.test!r}; allowed: {', '.join(names)}",
+                              file=str(run_dir))
     start = time.monotonic()
     for n, rec in enumerate(recs, 1):
         written = []

@@ -36,6 +36,7 @@ from typing import Any
 from bench.campaign import Campaign, TestSpec
 from bench.launch import BusChoice
 from protocols.errors import ConfigError, SbdsError
+from runtime.cli import StopFlag, stop_on_signals
 
 #: How long the client waits for an existing scheduler to answer [s] (the issue: one line
 #: within 10 s for an unreachable one).
@@ -381,7 +382,7 @@ def run_on_cluster(cluster: Cluster, campaign: Campaign, params: Any, todo: Sequ
     cancelled: queued ones never start, running ones stop at their next progress check
     (a cluster-wide :class:`distributed.Event`), and nothing of theirs is written.
     """
-    from distributed import Event, as_completed
+    from distributed import Event
 
     client = cluster.client
     failed: dict[str, str] = {}
@@ -423,21 +424,44 @@ def run_on_cluster(cluster: Cluster, campaign: Campaign, params: Any, todo: Sequ
 
     futures: list[Any] = []
     try:
-        futures = [submit(spec) for spec in lockstep]
-        pending = set(futures)
-        for future in as_completed(futures):
-            pending.discard(future)
-            settle(future, min(len(pending), max(cluster.workers(), 1)))
-        for spec in realtime:
-            say(f"  {spec.name}: real time, alone on the cluster")
-            future = submit(spec)
-            futures.append(future)
-            settle(future, 0)  # waits for it: the next starts only after this one
+        # Ctrl-C (or SIGTERM) sets a flag the waits below poll: a KeyboardInterrupt raised
+        # inside distributed's client machinery could be swallowed there, a flag cannot.
+        with stop_on_signals() as stop:
+            futures = [submit(spec) for spec in lockstep]
+            pending = set(futures)
+            while pending:
+                finished = _wait_some(pending, stop)
+                for future in finished:
+                    pending.discard(future)
+                    settle(future, min(len(pending), max(cluster.workers(), 1)))
+            for spec in realtime:
+                say(f"  {spec.name}: real time, alone on the cluster")
+                future = submit(spec)
+                futures.append(future)
+                _wait_some({future}, stop)  # the next starts only after this one
+                settle(future, 0)
     except BaseException:
         cancel.set()
         client.cancel(futures, force=True)
         raise
     return failed
+
+
+#: How often a wait for test results looks at them and at the stop flag [s] (assumed: far
+#: below a test's seconds, at once for a person after Ctrl-C).
+STOP_POLL_S = 0.05
+
+
+def _wait_some(futures: set[Any], stop: StopFlag) -> set[Any]:
+    """The futures of ``futures`` that have finished, once one has; KeyboardInterrupt when
+    ``stop`` is set first."""
+    while True:
+        finished = {f for f in futures if f.done()}
+        if finished:
+            return finished
+        if stop.requested:
+            raise KeyboardInterrupt
+        time.sleep(STOP_POLL_S)
 
 
 def _run_scattered(campaign: Campaign, params: Any, test: str, interface: str, channel: str | None,

@@ -22,17 +22,26 @@ from protocols.can_codec import Codec
 from protocols.e2e import E2EState
 from protocols.errors import SbdsError
 from runtime.bus import DEFAULT_CHANNEL, RemoteBridge, open_bus, socketcan_available
-from runtime.cli import ArgumentParser, add_debug_argument, run_main
+from runtime.cli import ArgumentParser, add_debug_argument, run_main, stop_on_signals
 from runtime.idle_poll import IdlePoll
 from runtime.logfmt import parse_line
 from runtime.realtime import BRIDGE_FIFO_PRIORITY
 
 #: Streams that must be VALID before a run counts as up.
 STREAMS = ("SensorFrame", "ControllerCommand", "ActuatorStatus")
-#: How long the HIL may take to come up [s] (Python start-up of two processes; UML is slower).
+#: How long the streams may take to become VALID once every child has logged its ``start``
+#: line [s].
 STARTUP_TIMEOUT_S = 30.0
+#: How long a live child may take to log its ``start`` line [s]: a hang guard, not a timing
+#: bound. Imports and the plant kernel's first compile take ~1-8 s on a 2-core host but
+#: ~25 s (imports) plus ~35 s (a cold kernel compile) on UML's one vCPU, where the
+#: single 30 s bound from spawn let a CI run time out with both daemons alive and working.
+CHILD_START_TIMEOUT_S = 300.0
 #: How long a child gets to exit after SIGTERM before SIGKILL [s].
 TERM_TIMEOUT_S = 5.0
+#: How often the start-up and exit waits look at the children's logs and exit codes [s]
+#: (assumed: far below a start-up's seconds).
+POLL_S = 0.05
 
 
 class HilError(SbdsError, RuntimeError):
@@ -100,7 +109,8 @@ class Hil:
     controller : bool
         False: firmware only (fault tests drive the bus themselves).
     startup_timeout_s : float
-        Bound on coming up.
+        Bound on the streams becoming VALID once both daemons have logged their start line
+        (the wait for that line is :data:`CHILD_START_TIMEOUT_S`, a hang guard).
     wait_valid : bool
         Wait in :meth:`start` until every stream in :data:`STREAMS` is VALID.
     realtime_setup : bool
@@ -186,14 +196,20 @@ class Hil:
         if self.wait_for_valid and self.with_controller:
             self.wait_valid()
 
-    def _spawn(self, name: str, module: str, args: Sequence[str]) -> Child:
+    def _spawn(self, name: str, module: str, args: Sequence[str], *, daemon: bool = True) -> Child:
         log_path = self.workdir / f"{name}.log"
         fh = log_path.open("wb")
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        # A Dask worker's nanny sets MALLOC_TRIM_THRESHOLD_=65536 for its own memory; the
+        # daemons would inherit it and hand memory back to the kernel on nearly every free
+        # (a serial paper subset: +2.3 s of system time, +4 % wall; in a loop a page fault
+        # after each regrowth). Glibc's default suits a daemon that keeps its working set.
+        env.pop("MALLOC_TRIM_THRESHOLD_", None)
         root = str(Path(__file__).resolve().parent.parent)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         args = list(args)
-        if self.realtime_setup and _realtime(args) and "--realtime-setup" not in args:
+        # Real-time set-up is the daemons' (the monitor must not compete with the loop).
+        if daemon and self.realtime_setup and _realtime(args) and "--realtime-setup" not in args:
             args.append("--realtime-setup")
         # A pipe on stdin that nobody writes: if this process dies, the child sees its end of
         # file and stops (--exit-with-parent) instead of running on as an orphan.
@@ -203,8 +219,11 @@ class Hil:
         self.children[name] = child
         return child
 
-    def restart_controller(self, controller_args: Sequence[str]) -> None:
-        """Replace the controller (new law or config) and wait until the streams are VALID."""
+    def restart_controller(self, controller_args: Sequence[str], *, wait_valid: bool | None = None) -> None:
+        """Replace the controller (new law or config; or a dead one): the old one's log is
+        kept as ``controller-N.log``. Waits until the streams are VALID unless
+        ``wait_valid`` is False (None: as the HIL was built); a caller that reads the
+        monitor itself passes False, so no frame is taken from it."""
         if "controller" in self.children:
             self.terminate("controller")
             old = self.children.pop("controller")
@@ -213,11 +232,43 @@ class Hil:
         self.controller_args = list(controller_args)
         self._spawn("controller", "controller.daemon", self.controller_args)
         self.with_controller = True
-        if self.wait_for_valid:
+        if self.wait_for_valid if wait_valid is None else wait_valid:
             self.wait_valid()
+
+    def _pause(self) -> None:
+        """One poll interval of the waits below, reading the monitor meanwhile (a monitor
+        nobody reads would fill its queue with the bus's frames)."""
+        if self.monitor is not None:
+            self.monitor.recv(timeout=POLL_S)
+        else:
+            time.sleep(POLL_S)
+
+    def wait_started(self, names: Sequence[str] | None = None) -> None:
+        """Wait until each child in ``names`` (default: the daemons) has logged its ``start``
+        line: its imports, bus and (firmware) kernel compile are done. Bounded by
+        :data:`CHILD_START_TIMEOUT_S`; a child that dies meanwhile raises at once.
+
+        Raises
+        ------
+        HilError
+            A child exits, or a live one logs no ``start`` in time.
+        """
+        names = [n for n in (names or ("firmware", "controller")) if n in self.children]
+        deadline = time.monotonic() + CHILD_START_TIMEOUT_S
+        waiting = list(names)
+        while waiting:
+            self.check_children()
+            waiting = [n for n in waiting if not self.children[n].events("start")]
+            if not waiting:
+                return
+            if time.monotonic() > deadline:
+                raise HilError(f"{', '.join(waiting)} logged no start line within {CHILD_START_TIMEOUT_S:g} s "
+                               f"({self.children[waiting[0]].tail(2)})")
+            self._pause()
 
     def firmware_ports(self, timeout_s: float | None = None) -> dict[str, str]:
         """``{"rig": "127.0.0.1:PORT", "daq": ...}`` from the firmware's ports line (rig mode)."""
+        self.wait_started(["firmware"])
         deadline = time.monotonic() + (timeout_s or self.startup_timeout_s)
         child = self.children["firmware"]
         while time.monotonic() < deadline:
@@ -226,8 +277,7 @@ class Hil:
                 fields = dict(part.split("=", 1) for part in line.split() if "=" in part)
                 if "rig" in fields and "event" not in fields:
                     return fields
-            if self.monitor is not None:
-                self.monitor.recv(timeout=0.05)
+            self._pause()
         raise HilError(f"firmware printed no rig/daq ports within {timeout_s or self.startup_timeout_s:g} s")
 
     def start_live_monitor(self, port: int = 0) -> str:
@@ -240,7 +290,7 @@ class Hil:
         """
         from bench.monitor.cli import URL_LINE_PREFIX
 
-        child = self._spawn("live_monitor", "bench.monitor", ["--port", str(port)])
+        child = self._spawn("live_monitor", "bench.monitor", ["--port", str(port)], daemon=False)
         deadline = time.monotonic() + self.startup_timeout_s
         while time.monotonic() < deadline:
             for line in child.log_lines():
@@ -249,10 +299,7 @@ class Hil:
                     return self.live_monitor_url
             if not child.alive():
                 raise HilError(f"sbds-monitor exited with {child.proc.returncode}: {child.tail()}")
-            if self.monitor is not None:
-                self.monitor.recv(timeout=0.05)
-            else:
-                time.sleep(0.05)
+            self._pause()
         raise HilError(f"sbds-monitor printed no URL within {self.startup_timeout_s:g} s: {child.tail()}")
 
     def check_children(self) -> None:
@@ -296,13 +343,16 @@ class Hil:
         self.monitor_streams = STREAMS if names is None else tuple(s for s in STREAMS if s in names)
 
     def wait_valid(self, timeout_s: float | None = None) -> None:
-        """Watch the bus until every stream the monitor sees (:data:`STREAMS`) is VALID."""
+        """Once the daemons have started (:meth:`wait_started`), watch the bus until every
+        stream the monitor sees (:data:`STREAMS`) is VALID, within ``timeout_s`` (default
+        :attr:`startup_timeout_s`)."""
+        self.wait_started()
         streams = self.monitor_streams
         codec = Codec(receives=streams)
         deadline = time.monotonic() + (timeout_s or self.startup_timeout_s)
         while time.monotonic() < deadline:
             self.check_children()
-            msg = self.monitor.recv(timeout=0.05)
+            msg = self.monitor.recv(timeout=POLL_S)
             if msg is not None:
                 codec.decode(msg)
             if all(codec.state(s) is E2EState.VALID for s in streams):
@@ -323,10 +373,7 @@ class Hil:
                     continue
                 if other.proc.poll() is not None and other.proc.returncode != 0:
                     raise HilError(f"{other.name} exited with {other.proc.returncode}: {other.tail()}")
-            if self.monitor is not None:
-                self.monitor.recv(timeout=0.05)  # keep the monitor's queue short
-            else:
-                time.sleep(0.05)
+            self._pause()
         raise HilError(f"{name} did not finish within {timeout_s:g} s: {child.tail()}")
 
     def terminate(self, name: str, timeout_s: float = TERM_TIMEOUT_S) -> int:
@@ -378,7 +425,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="auto (vcan0 if it exists, else a loopback bridge), remote, or a python-can interface")
     p.add_argument("--channel", help="bus channel (socketcan: vcan0)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
-    p.add_argument("--law", default="skyhook")
+    p.add_argument("--law", help="control law (default: the controller config's, lqr)")
     p.add_argument("--run-s", type=float, default=float("inf"), help="stop after this many seconds")
     p.add_argument("--workdir", default="out/hil", help="where the process logs go")
     p.add_argument("--realtime-setup", action="store_true",
@@ -393,24 +440,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _body(args: argparse.Namespace) -> int:
-    stop = {"flag": False}
-    signal.signal(signal.SIGTERM, lambda *a: stop.update(flag=True))
     hil = Hil(args.workdir, bus=BusChoice(args.interface, args.channel),
-              firmware_args=["--clock", args.clock], controller_args=["--clock", args.clock, "--law", args.law],
+              firmware_args=["--clock", args.clock], controller_args=["--clock", args.clock, *(["--law", args.law] if args.law else [])],
               realtime_setup=args.realtime_setup, idle_poll=args.idle_poll, live_monitor=args.monitor)
     start = time.monotonic()
-    try:
-        with hil:
-            print(f"HIL up on {' '.join(hil.bus_args)}; logs in {args.workdir}; Ctrl-C stops", flush=True)
-            if hil.idle_poll is not None:
-                print(hil.idle_poll.describe(), flush=True)
-            if hil.live_monitor_url:
-                print(f"live monitor: {hil.live_monitor_url}", flush=True)
-            while not stop["flag"] and time.monotonic() - start < args.run_s:
-                hil.check_children()
-                hil.monitor.recv(timeout=0.1)
-    except KeyboardInterrupt:
-        pass
+    # SIGTERM sets the flag; Ctrl-C stays a KeyboardInterrupt (the Hil tears down either way).
+    with stop_on_signals((signal.SIGTERM,)) as stop:
+        try:
+            with hil:
+                print(f"HIL up on {' '.join(hil.bus_args)}; logs in {args.workdir}; Ctrl-C stops", flush=True)
+                if hil.idle_poll is not None:
+                    print(hil.idle_poll.describe(), flush=True)
+                if hil.live_monitor_url:
+                    print(f"live monitor: {hil.live_monitor_url}", flush=True)
+                while not stop.requested and time.monotonic() - start < args.run_s:
+                    hil.check_children()
+                    hil.monitor.recv(timeout=0.1)
+        except KeyboardInterrupt:
+            pass
     return 0
 
 

@@ -126,3 +126,41 @@ def panels(path: Path, panels: Sequence[tuple[str, Mapping[str, tuple[np.ndarray
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def bars(path: Path, groups: Sequence[str], series: Mapping[str, Sequence[float]], *, title: str, ylabel: str,
+         hatched: Mapping[str, Sequence[bool]] | None = None, lines: Mapping[str, float] | None = None) -> Path:
+    """Grouped bars: one group per entry of ``groups``, one bar per series in each.
+
+    Parameters
+    ----------
+    hatched : mapping, optional
+        Series label -> per group, whether its bar is hatched (a condition broken).
+    lines : mapping, optional
+        Label -> level drawn as a dashed horizontal line (a target).
+    """
+    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(groups), 4.2))
+    width = 0.8 / max(len(series), 1)
+    for j, (label, values) in enumerate(series.items()):
+        drawn = ax.bar(np.arange(len(groups)) + (j - (len(series) - 1) / 2) * width, values, width, label=label)
+        for bar, mark in zip(drawn, (hatched or {}).get(label, ())):
+            if mark:
+                bar.set_hatch("//")
+    ax.axhline(0.0, color="0.3", lw=0.8)
+    for label, level in (lines or {}).items():
+        ax.axhline(level, color="tab:red", ls="--", lw=0.8, label=label)
+    ax.set_xticks(np.arange(len(groups)), groups, rotation=20)
+    return _finish(fig, ax, path, title=title, xlabel="", ylabel=ylabel, logx=False, logy=False)
+
+
+def trade_off(path: Path, x: Sequence[float], y: Sequence[float], notes: Sequence[str], *, label: str, title: str,
+              xlabel: str, ylabel: str, levels: Mapping[str, float] | None = None) -> Path:
+    """Points of a sweep joined in order, each annotated (a Pareto front: one per weight),
+    with reference levels as dashed horizontal lines."""
+    fig, ax = plt.subplots(figsize=(7.0, 4.5))
+    ax.plot(x, y, "o-", label=label, lw=1.3)
+    for note, xi, yi in zip(notes, x, y):
+        ax.annotate(note, (xi, yi), xytext=(4, 4), textcoords="offset points", fontsize=7)
+    for name, level in (levels or {}).items():
+        ax.axhline(level, color="0.4", ls="--", lw=1, label=name)
+    return _finish(fig, ax, path, title=title, xlabel=xlabel, ylabel=ylabel, logx=False, logy=False)

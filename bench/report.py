@@ -85,6 +85,22 @@ def _flatten(d: Mapping[str, Any], prefix: str = "") -> list[tuple[str, str]]:
     return out
 
 
+def _energy(analyses: Sequence[TestAnalysis]) -> list[Block]:
+    """The absorber's energy ledger of every test whose recording has one (bench.energy)."""
+    rows = [(a.name, num(a.energy.energy_in_j), num(a.energy.stored_j), num(a.energy.heat_rh_j),
+             num(a.energy.heat_rb_j), num(a.energy.heat_rm_j), num(a.energy.harvested_power_w),
+             num(a.energy.residual_pct, 3)) for a in analyses if a.energy is not None]
+    if not rows:
+        return []
+    return [Block("h2", "Energy ledger"),
+            Block("p", "What the absorber did with the work put into it over each test: into the storage "
+                       "(regeneration), heat in Rh (energy-consumption mode), Rb (passive) and Rm (the motor); "
+                       "mean harvested power = energy into the storage over the recorded time; residual = work in "
+                       "minus stored minus all heat, over the work in."),
+            Block("table", header=("test", "work in [J]", "stored [J]", "Rh [J]", "Rb [J]", "Rm [J]", "harvested [W]",
+                                   "residual [%]"), rows=tuple(rows))]
+
+
 def _timing(timing: Mapping[str, Any] | None) -> list[Block]:
     blocks = [Block("h2", "Loop timing")]
     if not timing:
@@ -167,6 +183,7 @@ def write_report(run_dir: str | Path, tests: Sequence[TestData], analyses: Seque
     blocks += _overview(an, tests)
     blocks += _comparison(an)
     blocks += _procedure_sections(an, tests, p, fig_dir)
+    blocks += _energy(an)
     blocks += _timing(timing)
     blocks += _faults(an, faults)
     blocks += _notes(an, tests)

@@ -34,6 +34,7 @@ from bench.procedures.base import Drive
 from bench.recorder import CanLogger, Recorder, can_log_to_blf, git_revision, read_test_recording
 from bench.testdata import TestData
 from controller.damping import load_actuator_model
+from controller.laws import LAWS
 from firmware_sim.physics.parameters import SuspensionParameters, write_parameters
 from protocols.daq_channels import CHANNELS, SPECIMEN_CHANNELS
 from protocols.errors import SbdsError, StreamError
@@ -131,12 +132,18 @@ class CampaignRunner:
     def _controller_args(self, spec: TestSpec, damping: float | None) -> list[str]:
         law = spec.control_law
         args = ["--clock", spec.clock, "--rate-hz", f"{spec.loop_rate_hz:g}", "--law", law,
-                # Comparisons at fixed damping must not wander into REGEN and, when the storage
-                # fills, to PASSIVE: the study's load box dissipated everything.
-                "--set", "modes.allow_regen=false"]
+                # Regeneration only where the campaign asks for it: the study's comparisons at
+                # fixed damping must not depend on the storage (its load box dissipated all).
+                "--set", f"modes.allow_regen={str(spec.regen).lower()}"]
+        if LAWS[law].needs_state:
+            # The controller's own plant model (model-based laws) must be the one fitted;
+            # other laws do not read it, so a configuration change restarts no controller.
+            args += ["--set", f"sbds={str(spec.configuration == 'sbds').lower()}"]
         if law == "fixed":
             c = damping if damping is not None else (spec.damping_n_s_per_m or self.params.cs)
             args += ["--set", f"laws.fixed.c={c!r}"]
+        elif spec.harvest_weight:
+            args += ["--set", f"laws.{law}.harvest_weight={spec.harvest_weight!r}"]
         return args
 
     def _ensure_controller(self, hil: Hil, spec: TestSpec, damping: float | None = None) -> None:
@@ -261,9 +268,24 @@ class CampaignRunner:
 
     # -- the campaign --------------------------------------------------------------------------
     def pending(self, *, resume: bool = True, only: Sequence[str] | None = None) -> tuple[list[TestSpec], list[str]]:
-        """The tests still to run and the names of those skipped as done (``resume``)."""
+        """The tests still to run, in run order, and the names of those skipped as done
+        (``resume``).
+
+        The order, the one both the serial run and a cluster's submission use: tests that
+        share a HIL's settings (:meth:`session_key`) next to each other, groups in order of
+        first appearance; within a group, tests that one controller can run together (a
+        controller restart costs its start-up, ~2 s). The serial run then starts one HIL per
+        group; a cluster's workers, which take tests in submission order, restart theirs
+        (~2-3 s) only where a group ends instead of at nearly every test. Results do not
+        depend on the order: each drive starts the plant, the actuator and the ECU afresh.
+        """
         todo = [t for t in self.campaign.tests if only is None or t.name in only]
         skipped = [t.name for t in todo if resume and self.is_done(t.name)]
+        todo = sorted(todo, key=lambda t: self._controller_args(t, None))
+        group: dict[tuple[Any, ...], int] = {}
+        for spec in todo:
+            group.setdefault(self.session_key(spec), len(group))
+        todo = sorted(todo, key=lambda s: group[self.session_key(s)])
         return [t for t in todo if t.name not in skipped], skipped
 
     def mark_done(self, name: str, recordings: Sequence[str], wall_s: float) -> None:
@@ -282,12 +304,6 @@ class CampaignRunner:
         for name in skipped:
             self.say(f"skip {name} (done)")
         ran, failed = [], {}
-        # Tests that share a HIL's settings run one after the other (results do not depend
-        # on the order: each drive starts the plant, the actuator and the ECU afresh).
-        order = {}
-        for spec in todo:
-            order.setdefault(self.session_key(spec), len(order))
-        todo = sorted(todo, key=lambda s: order[self.session_key(s)])
         session: HilSession | None = None
         try:
             for n, spec in enumerate(todo, 1):
@@ -383,12 +399,16 @@ class HilSession:
         return self.runner.run_test(self.hil, self.rig, self.daq, spec)
 
     def stop_drive(self) -> None:
-        """After a failed test: stop whatever the rig still plays."""
-        try:
-            if self.rig is not None:
-                self.rig.stop()
-        except SbdsError:
-            pass
+        """After a failed test: stop whatever the rig still plays and the acquisition, so
+        the next test can configure both (a DAQ left running refuses every configure)."""
+        if self.daq is not None:
+            self.daq.on_block = None  # the failed test's recorder is closed
+        for instrument in (self.rig, self.daq):
+            try:
+                if instrument is not None:
+                    instrument.stop()
+            except (SbdsError, OSError):
+                pass
 
     def close(self, *, planned_restart: bool = False) -> None:
         """Stop the clients and the HIL (idempotent). The watchdog trips of the teardown are
@@ -482,7 +502,10 @@ def hil_faults(run_dir: Path) -> list[str]:
             mono = float(ev.get("mono", "nan"))
             if any(r["from_mono"] <= mono <= r["to_mono"] + 1.0 for r in planned):
                 continue
-            out.append(f"{log.stem}: watchdog tripped to PASSIVE at plant time {ev.get('plant_time_s')} s")
+            # Which watchdog and how long it waited: the ECU's command timeout, or (lockstep)
+            # the firmware's bound on an unanswered sample.
+            why = f"no command for {ev.get('silent_ms', '?')} ms" + (f", {ev['reason']}" if ev.get("reason") else "")
+            out.append(f"{log.stem}: watchdog tripped to PASSIVE at plant time {ev.get('plant_time_s')} s ({why})")
     worker_faults = hil_dir / "worker_faults.txt"  # the same, reported by Dask workers (bench.executor)
     if worker_faults.is_file():
         out += [line for line in worker_faults.read_text(errors="replace").splitlines() if line]

@@ -142,6 +142,9 @@ class TestAnalysis(TestIdentity):
         The recording's faults.
     notes : list of str
         What the analysis had to assume or could not do.
+    energy : object or None
+        The absorber's energy ledger over the test (``bench.energy.EnergyLedger``); None
+        when the recording has no ledger channels.
     """
 
     settle_s: float
@@ -150,6 +153,7 @@ class TestAnalysis(TestIdentity):
     gaps: list[tuple[float, float]] = dataclasses.field(default_factory=list)
     faults: list[str] = dataclasses.field(default_factory=list)
     notes: list[str] = dataclasses.field(default_factory=list)
+    energy: Any = None
 
 
 __all__ = ["FloatArray", "TestAnalysis", "TestData", "TestIdentity"]

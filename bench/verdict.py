@@ -152,12 +152,13 @@ def judge(analyses: Sequence[TestAnalysis], targets: CampaignTargets | None) -> 
             holds = None if err is None else holds  # not found: no evidence either way
             figures.append(Figure(f"key frequency f{i} error (theory {theory:.2f} Hz)", a.name, value, shown,
                                   holds))
-    stated = {f.name: getattr(targets, f.name) for f in dataclasses.fields(CampaignTargets)
-              if getattr(targets, f.name) is not None}
     used = {field for output, field in HEADLINE_OUTPUTS
             if any(f.what == f"{output} RMS change" and f.holds is not None for f in figures)}
     if any(f.what.startswith("key frequency") and f.holds is not None for f in figures):
         used.add("key_frequency_error_pct")
+    used |= _control_figures(analyses, targets, figures)
+    stated = {f.name: getattr(targets, f.name) for f in dataclasses.fields(CampaignTargets)
+              if f.name != "law" and getattr(targets, f.name) is not None}
     unchecked = [f"{name} = {bound:g}" for name, bound in stated.items() if name not in used]
     if not stated:
         result = NO_TARGETS
@@ -166,6 +167,41 @@ def judge(analyses: Sequence[TestAnalysis], targets: CampaignTargets | None) -> 
     else:
         result = PASS
     return Verdict(result, figures, unchecked)
+
+
+#: Control outputs of the headline (a law against the fixed damper), with their target field.
+CONTROL_OUTPUTS: tuple[tuple[str, str], ...] = (
+    ("sprung_acc", "law_sprung_acc_change_pct"), ("dynamic_load", "law_dynamic_load_change_pct"),
+    ("deflection", "law_deflection_change_pct"))
+
+
+def _control_figures(analyses: Sequence[TestAnalysis], targets: CampaignTargets, figures: list[Figure]) -> set[str]:
+    """Add the control headline (the judged law against the fixed damper per road, and every
+    test's energy ledger residual) to ``figures``; return the target fields they checked."""
+    from bench.control_section import law_changes, varies_control  # lazy: it imports the procedures
+
+    used: set[str] = set()
+    if varies_control(analyses):
+        law = targets.law or _default_law()
+        fields = dict(CONTROL_OUTPUTS)
+        for road, output, value in law_changes(analyses, law):
+            shown, holds = _check(value, getattr(targets, fields[output]))
+            figures.append(Figure(f"{output} RMS change, {law} against fixed", f"{road} sbds", value, shown, holds))
+            used |= {fields[output]} if holds is not None else set()
+    for a in analyses:
+        energy = getattr(a, "energy", None)
+        if energy is None:
+            continue
+        shown, holds = _check(energy.residual_pct, targets.ledger_residual_pct, absolute=True)
+        figures.append(Figure("energy ledger residual", a.name, energy.residual_pct, shown, holds))
+        used |= {"ledger_residual_pct"} if holds is not None else set()
+    return used
+
+
+def _default_law() -> str:
+    from controller.config import ControllerConfig
+
+    return ControllerConfig().law
 
 
 def verdict_blocks(verdict: Verdict) -> list[Block]:
@@ -179,9 +215,11 @@ def verdict_blocks(verdict: Verdict) -> list[Block]:
                   else ("PASS" if f.holds else "FAIL"))
                  for f in verdict.figures)
     return blocks + [
-        Block("p", "RMS change = 100 (SBDS / original - 1), negative: the SBDS lowers the output; key frequency "
-                   "error = 100 (test / theory - 1). Details follow."),
+        Block("p", "RMS change = 100 (SBDS / original - 1), negative: the SBDS lowers the output; a law against "
+                   "fixed: 100 (law / fixed - 1), means over the seeds; key frequency error = 100 (test / theory - "
+                   "1); energy ledger residual = work in minus stored minus heat, over the work in. Details "
+                   "follow."),
         Block("table", header=("test", "figure", "value", "target", "result"), rows=rows)]
 
 
-__all__ = ["FAIL", "Figure", "HEADLINE_OUTPUTS", "NO_TARGETS", "PASS", "Verdict", "judge", "verdict_blocks"]
+__all__ = ["CONTROL_OUTPUTS", "FAIL", "Figure", "HEADLINE_OUTPUTS", "NO_TARGETS", "PASS", "Verdict", "judge", "verdict_blocks"]

@@ -21,8 +21,9 @@ How to use it in a test module::
         with bus_spec.open() as bus:        # a bus for the test itself
             ...
 
-Import all three names: ``bus_pair`` needs ``bus_spec``, which needs ``remote_bridge``
-(session-scoped, so it starts before the per-test leak checks look at child processes).
+Import all three names: ``bus_pair`` needs ``bus_spec``, whose remote case needs
+``remote_bridge`` (session-scoped; tests/conftest.py ``no_leaks`` starts it before its
+snapshot of child processes).
 """
 
 from __future__ import annotations
@@ -73,10 +74,14 @@ def remote_bridge() -> Iterator[RemoteBridge]:
 
 
 @pytest.fixture(params=BUS_PARAMS)
-def bus_spec(request: pytest.FixtureRequest, remote_bridge: RemoteBridge) -> BusSpec:
-    """The bus of this parametrisation; skips socketcan where vcan0 is missing."""
+def bus_spec(request: pytest.FixtureRequest) -> BusSpec:
+    """The bus of this parametrisation; skips socketcan where vcan0 is missing.
+
+    The bridge is requested only for the remote case: the socketcan tier (UML, one vCPU)
+    never starts a bridge it does not use (its start-up there once took over 20 s).
+    """
     if request.param == "remote":
-        return BusSpec("remote", "remote", remote_bridge.url)
+        return BusSpec("remote", "remote", request.getfixturevalue("remote_bridge").url)
     problem = socketcan_problem(DEFAULT_CHANNEL)
     if problem is not None:
         pytest.skip(f"socketcan {DEFAULT_CHANNEL} not available ({problem}); "

@@ -1,8 +1,10 @@
-"""Shared fixtures: every test must leave no thread or child process behind."""
+"""Shared fixtures: every test must leave no thread, child process, open bus or replaced
+signal handler behind."""
 
 from __future__ import annotations
 
 import multiprocessing
+import signal
 import threading
 import time
 
@@ -20,8 +22,13 @@ def _children() -> set[int]:
 
 
 @pytest.fixture(autouse=True)
-def no_leaks():
+def no_leaks(request: pytest.FixtureRequest):
     """Fail a test that leaks a thread or a child process."""
+    # The session's loopback bridge (tests/buses.py) starts lazily, for the first test on
+    # the remote bus; start it before the snapshot so it is not this test's child.
+    callspec = getattr(request.node, "callspec", None)
+    if callspec is not None and callspec.params.get("bus_spec") == "remote":
+        request.getfixturevalue("remote_bridge")
     threads_before = set(threading.enumerate())
     children_before = _children()
     yield
@@ -69,3 +76,26 @@ def no_bus_leaks():
     for bus in leaked:
         bus.shutdown()
     assert not leaked, f"buses not shut down: {[type(b).__name__ + ' ' + str(b.channel_info) for b in leaked]}"
+
+
+# --- signal handler leak check -----------------------------------------------------------
+# An in-process CLI run (main(argv)) installs SIGTERM/SIGINT handlers for its stop flag;
+# left in place, the next test's Ctrl-C sets a dead flag instead of stopping pytest.
+
+#: Every signal a handler can be installed for.
+_CATCHABLE = sorted(set(signal.valid_signals()) - {signal.SIGKILL, signal.SIGSTOP})
+
+
+def _handlers() -> dict[int, object]:
+    return {sig: signal.getsignal(sig) for sig in _CATCHABLE}
+
+
+@pytest.fixture(autouse=True)
+def no_signal_handler_leaks():
+    """Fail a test that leaves a signal handler other than it found (and put it back)."""
+    before = _handlers()
+    yield
+    changed = {sig: handler for sig, handler in _handlers().items() if handler is not before[sig]}
+    for sig in changed:
+        signal.signal(sig, before[sig])  # type: ignore[arg-type]
+    assert not changed, f"signal handlers left replaced: {[signal.Signals(s).name for s in changed]}"

@@ -39,6 +39,8 @@ BENCH_FIRMWARE_SIM: dict[str, str] = {
     "bench/theory_report.py": "sbds-theory report",
     "bench/theory_results.py": "what sbds-theory computes, shared by its subcommands and its report",
     "bench/duty.py": "sbds-theory duty-sweep: the controller's duty model against the circuit's truth",
+    "bench/tuning.py": "sbds-theory tune: the bench roads for the one-process loop, and the active upper bound "
+                       "on the firmware's plant",
     "bench/procedures/": "drives from the road and network models, analyses against theory",
 }
 

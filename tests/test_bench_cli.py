@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from bench.cli import main
+from tests.test_campaign import CAMPAIGNS
 from tests.test_mdf4 import assert_can_mf4_matches_log, assert_mf4_matches_recording
 
 SMALL = """
@@ -70,6 +71,63 @@ def test_missing_campaign_file(tmp_path, capsys):
     assert code == 2 and "none.toml" in err and not (tmp_path / "r").exists()
 
 
+def _fake_run(tmp_path: Path, tests: tuple[str, ...] = ("random_road_E40_sbds",)) -> Path:
+    """A directory shaped like a run: its campaign file and one empty recording per test."""
+    from protocols.records import RecordWriter
+
+    run = tmp_path / "run"
+    (run / "tests").mkdir(parents=True)
+    (run / "campaign.toml").write_text(SMALL)
+    for name in tests:
+        RecordWriter(run / "tests" / f"{name}.rec", background_flush=False).close()
+    return run
+
+
+@pytest.mark.parametrize("command", ["report", "export"])
+def test_report_and_export_of_a_directory_that_is_not_a_run(command, tmp_path, capsys):
+    # report needs the run's campaign, export only its recordings (tests/test_mdf4.py has
+    # export's other cases): each line names what the directory lacks.
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    argv = [command, str(plain)] + (["--csv"] if command == "export" else [])
+    code, _, err = run_cli(argv, capsys)
+    assert code == 2 and len(err.splitlines()) == 1, err
+    lacks = "not a run directory (no campaign.toml)" if command == "report" else "no recordings (tests/*.rec)"
+    assert str(plain) in err and lacks in err
+    assert list(plain.iterdir()) == []  # nothing written into it
+
+
+def test_export_of_an_unknown_test_names_the_tests_there(tmp_path, capsys):
+    run = _fake_run(tmp_path, ("random_road_E40_sbds", "sbds_characterisation_sbds"))
+    code, _, err = run_cli(["export", str(run), "--csv", "--test", "nosuch"], capsys)
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert "'nosuch'" in err and "allowed: random_road_E40_sbds, sbds_characterisation_sbds" in err
+    assert not (run / "csv").exists()
+
+
+def test_replay_of_a_missing_file(tmp_path, capsys):
+    out = tmp_path / "replay"
+    code, _, err = run_cli(["replay", str(tmp_path / "road.csv"), "--out", str(out)], capsys)
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert "road.csv" in err and "file not found" in err and "t_s,zr_m or .npy" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["run", "replay"])
+def test_a_bogus_interface_is_refused_before_anything_is_written(command, tmp_path, capsys):
+    if command == "run":
+        source = tmp_path / "small.toml"
+        source.write_text(SMALL)
+    else:
+        source = tmp_path / "road.csv"
+        source.write_text("t_s,zr_m\n0.0,0.0\n0.001,0.0\n")
+    out = tmp_path / "out"
+    code, _, err = run_cli([command, str(source), "--out", str(out), "--interface", "bogus"], capsys)
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert "interface 'bogus'" in err and "allowed:" in err and "socketcan" in err and "remote" in err
+    assert not out.exists()
+
+
 def test_list_names_every_protocol(capsys):
     code, out, _ = run_cli(["list"], capsys)
     for name in ("sbds_characterisation", "force_displacement", "frequency_point", "random_road", "duty_sweep",
@@ -121,3 +179,48 @@ def test_campaign_runs_reports_resumes_and_exports(tmp_path, capsys, monkeypatch
     assert assert_can_mf4_matches_log(tests_dir / "random_road_E40_sbds.blf", mf4 / "random_road_E40_sbds.can.mf4") > 0
     code, out, _ = run_cli(["report", str(run)], capsys)
     assert code == 0 and Path(run / "report.md").exists()
+
+
+def test_live_hil_launcher_with_a_bogus_interface_is_one_line_and_restores_handlers(tmp_path, capsys):
+    # The launcher's SIGTERM flag is installed before the HIL comes up; a bus that fails
+    # to open must neither print a traceback nor leave the handler (the conftest check).
+    from bench.launch import main as launch_main
+
+    code = launch_main(["--interface", "bogus", "--workdir", str(tmp_path / "hil"), "--run-s", "1"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "'bogus'" in err and "socketcan" in err, err
+
+
+def test_hil_faults_name_the_watchdog_and_leave_out_planned_restarts(tmp_path):
+    """The run's fault list (results.json, the report): every watchdog trip the firmware
+    logged, with how long it waited and why, except those inside a planned controller
+    restart (and up to 1 s after it)."""
+    from bench.runner import hil_faults
+
+    hil = tmp_path / "hil"
+    hil.mkdir()
+    (hil / "restarts.jsonl").write_text(json.dumps({"from_mono": 100.0, "to_mono": 100.5, "args": []}) + "\n")
+    (hil / "firmware.log").write_text(
+        "ts=1 mono=100.2 proc=firmware level=warning event=watchdog mode=PASSIVE latched=True "
+        "plant_time_s=19.9999 silent_ms=52\n"
+        "ts=2 mono=150.0 proc=firmware level=warning event=watchdog mode=PASSIVE latched=True "
+        "plant_time_s=14.7815 silent_ms=2000.4 reason=\"no answer\"\n"
+        "ts=3 mono=160.0 proc=firmware level=warning event=watchdog mode=PASSIVE latched=True "
+        "plant_time_s=3.9999 silent_ms=51\n")
+    assert hil_faults(tmp_path) == [
+        "firmware: watchdog tripped to PASSIVE at plant time 14.7815 s (no command for 2000.4 ms, no answer)",
+        "firmware: watchdog tripped to PASSIVE at plant time 3.9999 s (no command for 51 ms)",
+    ]
+
+
+@pytest.mark.parametrize("name, words", [("bogus", ()), ("random_road_D60_sbds,duty_sweep_sbds", ("no comma list",))])
+def test_an_unknown_only_test_is_refused_before_anything_is_written(name, words, tmp_path, capsys):
+    """``--only`` with a name the campaign lacks used to run nothing and write an empty
+    report, exit 0."""
+    out = tmp_path / "out"
+    code, _, err = run_cli(["run", str(CAMPAIGNS / "paper.toml"), "--out", str(out), "--only", "force_displacement_sbds",
+                            "--only", name], capsys)
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert "--only" in err and repr(name) in err and "allowed:" in err and "random_road_E40_original" in err
+    assert all(w in err for w in words)
+    assert not out.exists()

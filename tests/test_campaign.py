@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import itertools
 import math
 from pathlib import Path
 
@@ -371,3 +372,69 @@ def test_drives_are_prepared_for_the_exciter_stroke():
     assert str(base.DRIVE_HIGHPASS_HZ) in drive.source
     with pytest.raises(ConfigError, match="exciter stroke"):
         RandomRoad(road="H", speed_kmh=20.0, duration_s=20.0).drive(p)
+
+
+# -- the control campaign: laws, regeneration, harvest weight ----------------------------------------
+
+
+def test_the_shipped_control_campaign_covers_laws_roads_configurations_and_regeneration(params):
+    from bench.runner import CampaignRunner
+
+    c = cp.load_campaign(CAMPAIGNS / "control.toml", params=params)
+    roads = {f"{t.procedure.road}{t.procedure.speed_kmh:g}" for t in c.tests}
+    assert roads == {"D60", "E40", "F20"}
+    plain = [t for t in c.tests if not t.harvest_weight]
+    assert {(t.control_law, t.configuration, t.regen) for t in plain} == {
+        (law, conf, regen) for law in ("fixed", "lqr", "add") for conf in ("sbds", "original")
+        for regen in (False, True)}
+    assert {t.procedure.seed for t in c.tests} == {1, 2, 3}
+    assert {t.harvest_weight for t in c.tests} == {0.0, 0.5, 1.0}
+    assert all(t.regen and t.control_law == "lqr" for t in c.tests if t.harvest_weight)
+    # The runner hands the controller what each test asks for.
+    t = next(t for t in c.tests if t.name == "random_road_E40_seed2_lqr_regen_original")
+    args = CampaignRunner._controller_args(type("R", (), {"params": params})(), t, None)
+    assert args[args.index("--law") + 1] == "lqr"
+    assert "modes.allow_regen=true" in args and "sbds=false" in args
+    h = next(t for t in c.tests if t.name == "random_road_F20_seed1_harvest0.5_sbds")
+    args = CampaignRunner._controller_args(type("R", (), {"params": params})(), h, None)
+    assert "laws.lqr.harvest_weight=0.5" in args and "sbds=true" in args
+    f = next(t for t in c.tests if t.name == "random_road_D60_seed1_fixed_noregen_sbds")
+    args = CampaignRunner._controller_args(type("R", (), {"params": params})(), f, None)
+    assert "modes.allow_regen=false" in args and f"laws.fixed.c={f.damping_n_s_per_m!r}" in args
+    assert t.meta()["regen"] is True and h.meta()["harvest_weight"] == 0.5
+
+
+@pytest.mark.parametrize(("line", "key", "words"), [
+    ("regen = 1", "test[0].regen", "allowed: true or false"),
+    ("harvest_weight = 1.5", "test[0].harvest_weight", "allowed: a number in [0, 1]"),
+    ('harvest_weight = 0.5\ncontrol_law = "fixed"', "test[0].harvest_weight", "the fixed law has no harvest weight"),
+])
+def test_bad_regeneration_keys_name_the_key(tmp_path, line, key, words):
+    text = BASE.replace("duration_s = 4.0\n", f"duration_s = 4.0\n{line}\n", 1)
+    with pytest.raises(ConfigError) as info:
+        cp.load_campaign(_write(tmp_path, text))
+    assert info.value.key == key and words in str(info.value) and "\n" not in str(info.value)
+
+
+def test_a_cluster_gets_the_tests_grouped_by_hil_settings_as_the_serial_run(tmp_path, params, monkeypatch):
+    """Workers take tests in submission order; the sensitivity campaign's file order changes
+    the suspension at nearly every test (49 changes over 54 tests), and each change restarts
+    a worker's HIL. Grouped, the order changes it once per distinct suspension."""
+    from bench import executor
+    from bench.runner import CampaignRunner
+
+    submitted: list[str] = []
+
+    def capture(cluster, campaign, params, todo, **kwargs):
+        submitted.extend(t.name for t in todo)
+        return {}
+
+    monkeypatch.setattr(executor, "run_on_cluster", capture)
+    c = cp.load_campaign(CAMPAIGNS / "sensitivity.toml")
+    runner = CampaignRunner(c, tmp_path / "run", params, progress=lambda line: None)
+    runner.run_distributed(cluster=None, resume=False)
+    keys = [runner.session_key(c.test(name)) for name in submitted]
+    changes = sum(a != b for a, b in itertools.pairwise(keys))
+    assert sorted(submitted) == sorted(t.name for t in c.tests)
+    assert changes + 1 == len(set(keys)) > 1, f"{changes} HIL settings changes for {len(set(keys))} settings"
+    assert submitted == [t.name for t in runner.pending(resume=False)[0]]  # the serial run's order

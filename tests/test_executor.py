@@ -8,12 +8,15 @@ The cluster is the stock one a user starts by hand: ``dask scheduler`` and two
 from __future__ import annotations
 
 import json
+import queue
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -24,6 +27,28 @@ ROOT = Path(__file__).resolve().parents[1]
 QUICK = ROOT / "bench" / "campaigns" / "quick.toml"
 #: Bound on a campaign or a cluster coming up, only so that a broken run cannot hang CI [s].
 HANG_BOUND_S = 600.0
+
+
+def _lines_of(proc: subprocess.Popen[str], hang_bound_s: float) -> Iterator[str]:
+    """The lines of ``proc``'s stdout as they come, until it closes; fails the test (a hang
+    guard, not a timing check) when no line came for ``hang_bound_s``."""
+    lines: queue.Queue[str | None] = queue.Queue()
+
+    def pump() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.put(line)
+        lines.put(None)
+
+    threading.Thread(target=pump, name="campaign-stdout", daemon=True).start()
+    while True:
+        try:
+            line = lines.get(timeout=hang_bound_s)
+        except queue.Empty:
+            pytest.fail(f"the campaign printed nothing for {hang_bound_s:g} s")
+        if line is None:
+            return
+        yield line
 #: Bound on the cluster's start-up [s].
 CLUSTER_UP_S = 120.0
 
@@ -114,8 +139,6 @@ def _wait_for(predicate, bound_s: float, what: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="results equal the serial run's only once lockstep is deterministic (issue 12, the "
-                   "kernel branch): until then the wall-clock watchdog's trips differ", strict=False)
 def test_campaign_on_a_three_process_cluster_survives_a_killed_worker(tmp_path):
     bench = [sys.executable, "-m", "bench.cli"]
     dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
@@ -150,17 +173,14 @@ def test_campaign_on_a_three_process_cluster_survives_a_killed_worker(tmp_path):
                                     env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         procs.append(campaign)
         lines: list[str] = []
-        assert campaign.stdout is not None
         killed = False
-        deadline = time.monotonic() + HANG_BOUND_S
-        for line in campaign.stdout:
+        for line in _lines_of(campaign, HANG_BOUND_S):
             lines.append(line)
             # After the first finished test, worker 1 is busy with one: kill it mid-test.
             if not killed and line.startswith("[sbds-bench] [1/"):
                 procs[2].send_signal(signal.SIGKILL)
                 procs[2].wait(timeout=30)
                 killed = True
-            assert time.monotonic() < deadline, "campaign did not finish"
         code = campaign.wait(timeout=60)
         text = "".join(lines)
         print(text[-3000:])

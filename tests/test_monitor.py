@@ -330,3 +330,30 @@ def test_the_monitor_never_puts_a_frame_on_the_bus(tmp_path):
             proc.wait(30)
             log.close()
     assert proc.returncode == 0, (tmp_path / "monitor.log").read_text()
+
+
+def test_real_time_setup_goes_to_the_daemons_not_to_the_live_monitor(tmp_path, monkeypatch):
+    # bench_loop.py --live-monitor runs the HIL with real-time set-up: the monitor takes no
+    # --realtime-setup (it exited with 2 on it) and must not compete with the loop anyway.
+    import bench.launch as launch
+
+    argvs: dict[str, list[str]] = {}
+
+    class FakeProc:
+        returncode = None
+
+        def __init__(self, argv, stdout, **kwargs):
+            argvs[argv[2]] = argv
+            if argv[2] == "bench.monitor":
+                stdout.write(f"{URL_LINE_PREFIX} http://127.0.0.1:1/\n".encode())
+                stdout.flush()
+
+        def poll(self):
+            return None
+
+    monkeypatch.setattr(launch.subprocess, "Popen", FakeProc)
+    hil = launch.Hil(tmp_path, bus=launch.BusChoice("virtual", "x"), realtime_setup=True)
+    hil._spawn("firmware", "firmware_sim.process", ["--clock", "realtime"])
+    assert hil.start_live_monitor() == "http://127.0.0.1:1/"
+    assert "--realtime-setup" in argvs["firmware_sim.process"]
+    assert "--realtime-setup" not in argvs["bench.monitor"]

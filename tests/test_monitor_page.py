@@ -3,7 +3,8 @@ packages, driven by selenium through chromedriver, against a live HIL over the b
 
 What a person would check, checked by events (never by wall-clock assertions): the plots'
 values change between two reads; the mode shown is the ActuatorStatus on the bus; killing
-the controller shows PASSIVE (the time it took is printed, not asserted); Pause freezes the
+the controller shows PASSIVE (the time it took is printed, not asserted: when the page
+applied it, by the browser's clock, and when the test's own read saw it); Pause freezes the
 plots and Resume catches up; Snapshot saves one PNG of every plot. Screenshots of the run go
 to ``SBDS_MONITOR_SCREENSHOTS`` (a directory) when set, else to the test's tmp_path.
 
@@ -54,6 +55,16 @@ if (!src) return null;
 const t = src.data['t'], y = src.data[arguments[1]];
 const n = t.length;
 return {n: n, t: Array.from(t.slice(Math.max(0, n - 50))), y: Array.from(y.slice(Math.max(0, n - 50)))};
+"""
+#: Stamp (the browser's wall clock) the first header the page applies with the actuator in
+#: PASSIVE: when the page showed it, apart from how late a script of the test gets to run
+#: on a busy page.
+PASSIVE_STAMP_JS = """
+const header = Bokeh.documents[0].get_model_by_name('header');
+window.sbdsPassiveShownS = null;
+header.connect(header.properties.text.change, () => {
+  if (window.sbdsPassiveShownS === null && header.text.includes('>PASSIVE<')) window.sbdsPassiveShownS = Date.now() / 1000;
+});
 """
 CLICK_JS = """
 const model = Bokeh.documents[0].get_model_by_name(arguments[0]);
@@ -163,15 +174,19 @@ def test_the_page_shows_the_live_hil_and_the_controllers_death(browser, tmp_path
         # 5. Kill the controller: the page shows PASSIVE (the ECU's watchdog), and the
         # command stream's E2E state INVALID.
         before, page_lag = text("status-line"), text("page-lag", "page-lag")
+        browser.execute_script(PASSIVE_STAMP_JS)
         killed_at = time.monotonic()
+        killed_wall_s = time.time()  # the browser's clock too: same machine
         hil.children["controller"].proc.kill()
         _wait("PASSIVE", PASSIVE_BOUND_S, lambda: text("actuator-mode") == "PASSIVE")
-        shown_after_s = time.monotonic() - killed_at
+        read_after_s = time.monotonic() - killed_at
+        shown_after_s = browser.execute_script("return window.sbdsPassiveShownS;") - killed_wall_s
         _wait("ControllerCommand INVALID", PASSIVE_BOUND_S,
               lambda: text("e2e-ControllerCommand") == "ControllerCommand INVALID")
         watch.drain()
         assert watch.mode is not None and watch.mode.name == "PASSIVE"
         browser.save_screenshot(str(shots / "monitor-controller-killed.png"))
         lag = before.split("monitor lag", 1)[-1].split("ms", 1)[0].strip()
-        print(f"\nsbds-monitor: PASSIVE shown {shown_after_s * 1e3:.0f} ms after SIGKILL of the controller "
-              f"(was {running_mode}; before the kill: monitor lag {lag} ms, {page_lag}); screenshots in {shots}")
+        print(f"\nsbds-monitor: PASSIVE on the page {shown_after_s * 1e3:.0f} ms after SIGKILL of the controller, "
+              f"read by the test after {read_after_s * 1e3:.0f} ms (was {running_mode}; before the kill: monitor "
+              f"lag {lag} ms, {page_lag}); screenshots in {shots}")

@@ -30,6 +30,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from bench.document import Block
+from bench.energy import energy_ledger
 from bench.signals import rms
 from bench.testdata import FloatArray, TestAnalysis, TestData
 from firmware_sim.physics.network import build_network
@@ -309,6 +310,7 @@ class Procedure:
         if cls.rms_outputs:
             out.rms = rms(test, s, cls.rms_outputs)
         out.result = cls._measure(test, p, s, out.notes)
+        out.energy = energy_ledger(test)
         if test.gaps:
             out.notes.append(f"{test.name}: {len(test.gaps)} DAQ gap(s); gap samples are left out of RMS and spectra")
         return out
@@ -331,6 +333,8 @@ class Procedure:
             entry["rms"] = {k: json_number(a.rms.get(k)) for k in cls.rms_outputs}
         if a.result is not None:
             entry.update(a.result.json_fields())
+        if a.energy is not None:
+            entry["energy"] = a.energy.json_fields()
         entry["settle_s"] = json_number(a.settle_s)
         entry["gaps"] = [[json_number(g0), json_number(g1)] for g0, g1 in a.gaps]
         entry["faults"] = list(a.faults)

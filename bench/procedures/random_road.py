@@ -243,6 +243,10 @@ class RoadProcedure(Procedure):
             blocks += _spectra_figures(dataclasses.replace(section, analyses=plain))
         if len(plain) < len(section.analyses):
             blocks += _sensitivity_figures(section)
+        from bench.control_section import control_section, varies_control  # lazy: it imports this package
+
+        if varies_control(section.analyses):
+            blocks += control_section(section)
         return blocks
 
 
