@@ -20,7 +20,8 @@ the wall clock. Figures:
 
 With ``--live-monitor`` each rate runs twice, back to back: without, then with ``sbds-monitor``
 attached to the bus and its page open in headless Chromium (where Debian's chromium and
-chromium-driver are installed; else the monitor alone, and it says so), and a last line per
+chromium-driver are installed; else the monitor alone, and it says so; ``--page none``: the
+monitor alone, as when the page is watched from another computer), and a last line per
 rate gives the change of period error p99, latency p99 and overruns: what watching the run
 costs the HIL (issue 16).
 
@@ -86,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--live-monitor", action="store_true",
                    help="run each rate twice, back to back: without, then with sbds-monitor attached and its page "
                         "open in headless Chromium; print what it changed")
+    p.add_argument("--page", choices=("chromium", "none"), default="chromium",
+                   help="with --live-monitor: open the monitor's page in headless Chromium on this machine "
+                        "(default), or not (the page watched from another computer: the monitor's own cost)")
     p.add_argument("--no-rt-throttle", action="store_true",
                    help="root: turn the kernel's real-time throttling off for the run (sched_rt_runtime_us -1, "
                         "as on a dedicated rig), restored afterwards")
@@ -179,7 +183,8 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
     frames: list[tuple[float, int, bytes]] = []
     with Hil(workdir, bus=choice, firmware_args=fw_args, controller_args=ct_args,
              realtime_setup=not args.no_realtime_setup, startup_timeout_s=STARTUP_S,
-             live_monitor=live_monitor) as hil, monitor_page(hil.live_monitor_url) as page:
+             live_monitor=live_monitor) as hil, \
+            monitor_page(hil.live_monitor_url if args.page == "chromium" else None) as page:
         pids = {name: child.proc.pid for name, child in hil.children.items()}
         if bridge is not None and bridge.pid is not None:
             pids["bridge"] = bridge.pid
@@ -237,7 +242,8 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
             key = names.get(arb_id, hex(arb_id))
             seen[key] = seen.get(key, 0) + 1 / elapsed
     return {
-        "live_monitor": ("with page" if page is not None else "without a page (no chromium)") if live_monitor else "",
+        "live_monitor": ("with page" if page is not None else "without a page (--page none)" if args.page == "none"
+                         else "without a page (no chromium)") if live_monitor else "",
         "bus": bus, "rate_hz": rate_hz, "realtime_setup": _setup_lines(workdir), "duration_s": elapsed, "exit_codes": codes, "ticks": int(err.size),
         "period_error_us": {"p50": pct(err, 50) * 1e6, "p99": pct(err, 99) * 1e6, "max": float(err.max()) * 1e6},
         "overruns": int(over.sum()), "overrun_share": float(over.mean()), "missed_periods": int(missed.sum()),
