@@ -25,9 +25,12 @@ if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
   fi
 fi
 
+# Both tiers print each failure as it happens (--instafail: a tier cut off by its time
+# limit still shows why it failed) and end a hung test after a bound far above any test's
+# run time (--timeout: a hang guard, not a timing assertion; the tier goes on).
 echo "== host tier (bridge bus)"
 set +e
-"$PY" -m pytest -q -m "not socketcan" "$@"
+"$PY" -m pytest -q -m "not socketcan" --instafail --timeout=900 "$@"
 host=$?
 set -e
 [ $host -eq 5 ] && host=0   # no tests collected is not a failure of this tier
@@ -36,7 +39,7 @@ uml=0
 if command -v linux.uml >/dev/null 2>&1 && [ -x scripts/uml-vcan.sh ]; then
   echo "== socketcan tier (real vcan0 inside user-mode-linux)"
   set +e
-  scripts/uml-vcan.sh "$PY" -m pytest -q -m socketcan -p no:cacheprovider
+  scripts/uml-vcan.sh "$PY" -m pytest -q -m socketcan -p no:cacheprovider --instafail --timeout=600 --durations=8
   uml=$?
   set -e
   [ $uml -eq 5 ] && { echo "socketcan tier: no tests collected"; uml=1; }

@@ -92,6 +92,31 @@ MAX_STD_ID, MAX_EXT_ID = 0x7FF, 0x1FFFFFFF
 #: no-data timeout (the defaults are generous, for deterministic campaigns on loaded
 #: machines).
 LOCKSTEP_TRIAL_FLAGS = {"firmware": ("--lockstep-lost-ms", "50"), "controller": ("--lockstep-grace-s", "0.05")}
+#: On one CPU (the socketcan tier in user-mode Linux) a live controller can wait longer than
+#: 50 ms for the CPU it shares with the plant, the monitor and pytest (a 51 ms wait was seen
+#: at a start-up there, and CI's UML runs several times slower than this machine's), which
+#: would trip the firmware while nothing is lost: there the firmware's bound is this [ms]
+#: (assumed: 5x the real-time bound; a killed or frozen controller trips it just the same).
+SINGLE_CPU_LOST_MS = 250.0
+
+
+def single_cpu_tier(bus_kind: str) -> bool:
+    """Whether ``bus_kind`` is the socketcan tier on one CPU (user-mode Linux), where both
+    daemons, the monitor and pytest share one slow core: trials run in lockstep there, with
+    the looser :data:`SINGLE_CPU_LOST_MS`, and fewer of them (:func:`trial_count`)."""
+    return bus_kind == "socketcan" and (os.cpu_count() or 1) < 2
+
+
+def trial_count(bus_kind: str, count: int) -> int:
+    """``count`` trials, or one on the single-CPU tier: each one there costs a controller
+    start-up on a slow core, and the repeated trials' figures are scripts/bench_failsafe.py's."""
+    return 1 if single_cpu_tier(bus_kind) else count
+
+
+def freeze_hold_s(bus_kind: str) -> float:
+    """How long a freeze trial holds the controller: :data:`FREEZE_HOLD_S`, or twice the
+    firmware's lost bound on the single-CPU tier (the trip must fall inside the freeze)."""
+    return 2 * SINGLE_CPU_LOST_MS / 1e3 if single_cpu_tier(bus_kind) else FREEZE_HOLD_S
 
 
 def trial_clock(bus_kind: str, choice: str = "auto", side: str | None = None) -> list[str]:
@@ -102,13 +127,18 @@ def trial_clock(bus_kind: str, choice: str = "auto", side: str | None = None) ->
     real-time plant runs at about a quarter of real time (scripts/bench_loop.py --bus
     socketcan measures it), so a real-time trial would test the machine. There the trials
     run in lockstep: the firmware, waiting for each command, takes a controller that does
-    not answer within 50 ms of wall time as gone and trips the ECU, so a killed or frozen
-    controller trips it just the same. With ``side`` (``firmware`` or ``controller``) the
-    flags include that daemon's tight lockstep bound (:data:`LOCKSTEP_TRIAL_FLAGS`).
+    not answer within its lost bound of wall time as gone and trips the ECU, so a killed or
+    frozen controller trips it just the same. With ``side`` (``firmware`` or ``controller``)
+    the flags include that daemon's tight lockstep bound (:data:`LOCKSTEP_TRIAL_FLAGS`,
+    :data:`SINGLE_CPU_LOST_MS` for the firmware on one CPU).
     """
     if choice == "auto":
-        choice = "lockstep" if bus_kind == "socketcan" and (os.cpu_count() or 1) < 2 else "realtime"
-    extra = LOCKSTEP_TRIAL_FLAGS[side] if side is not None and choice == "lockstep" else ()
+        choice = "lockstep" if single_cpu_tier(bus_kind) else "realtime"
+    extra: tuple[str, ...] = ()
+    if side is not None and choice == "lockstep":
+        extra = LOCKSTEP_TRIAL_FLAGS[side]
+        if side == "firmware" and single_cpu_tier(bus_kind):
+            extra = ("--lockstep-lost-ms", f"{SINGLE_CPU_LOST_MS:g}")
     return ["--clock", choice, *extra]
 
 

@@ -60,10 +60,16 @@ SENSOR_TIMEOUT_PERIODS = 5
 #: Commands already computed when the fault cause reached the controller: the one whose
 #: sample (or tick) was taken before the cause was read.
 IN_FLIGHT_COMMANDS = 1
-#: Fuzz frames per CI run (scripts/bench_failsafe.py --fuzz 100000 for the 1e5+ run).
+#: Fuzz frames per CI run (scripts/bench_failsafe.py --fuzz 100000 for the 1e5+ run); a
+#: quarter of that on the single-CPU tier, where each frame costs several times more.
 FUZZ_FRAMES = 20_000
 #: Frames sent before the "before" RSS reading (first-use allocations: log buffers, caches).
 FUZZ_WARMUP_FRAMES = 4_000
+
+
+def fuzz_frames(bus_spec: BusSpec, frames: int) -> int:  # noqa: F811
+    """``frames``, or a quarter of it on the single-CPU tier (:func:`faultkit.single_cpu_tier`)."""
+    return frames // 4 if fk.single_cpu_tier(bus_spec.kind) else frames
 #: Allowed RSS growth of a daemon over a fuzz run [KiB].
 RSS_GROWTH_LIMIT_KIB = 4 * 1024
 #: Lockstep firmware for the plant-loss trial: the controller's reaction is under test
@@ -114,7 +120,7 @@ def test_killed_controller_leaves_the_actuator_passive(bus_spec, tmp_path):  # n
     trials, spans = [], []
     with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec, "firmware"), "--log-npz", "fw.npz"]) as h:
         watch, fw_log = tools(h)
-        for i in range(KILL_TRIALS):
+        for i in range(fk.trial_count(bus_spec.kind, KILL_TRIALS)):
             trial = fk.kill_trial(h, watch, fw_log)
             print(f"{bus_spec.kind} trial {i}: {trial.line()}")
             trials.append(trial)
@@ -129,7 +135,7 @@ def test_killed_controller_leaves_the_actuator_passive(bus_spec, tmp_path):  # n
         steps, not_passive = fk.passive_between(log, start, end)
         print(f"{bus_spec.kind}: plant {start:.3f}..{end:.3f} s: {steps} steps, {not_passive} not PASSIVE")
         assert steps > 0 and not_passive == 0
-    assert int(fk.stop_fields(tmp_path / "firmware.log")["timeouts"]) >= KILL_TRIALS
+    assert int(fk.stop_fields(tmp_path / "firmware.log")["timeouts"]) >= len(trials)
 
 
 @pytest.mark.slow
@@ -157,8 +163,8 @@ def test_frozen_controller_trips_and_unlatches_only_on_fresh_counters(bus_spec, 
     trials = []
     with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec, "firmware"), "--log-npz", "fw.npz"]) as h:
         watch, fw_log = tools(h)
-        for i in range(FREEZE_TRIALS):
-            trial = fk.freeze_trial(h, watch, fw_log)
+        for i in range(fk.trial_count(bus_spec.kind, FREEZE_TRIALS)):
+            trial = fk.freeze_trial(h, watch, fw_log, hold_s=fk.freeze_hold_s(bus_spec.kind))
             print(f"{bus_spec.kind} trial {i}: {trial.line()}")
             trials.append(trial)
         codes = h.stop()
@@ -379,7 +385,7 @@ def _fuzz_counters_reached(log_path, keys) -> dict[str, int]:
 def test_fuzz_applies_no_forged_frame(bus_spec, tmp_path):  # noqa: F811
     with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec, "firmware"), "--log-npz", "fw.npz"]) as h:
         watch = fk.BusWatch(h.monitor)
-        run = fk.fuzz_run(h, watch, FUZZ_FRAMES, seed=6)  # no error frames: each is 100 ms of PASSIVE
+        run = fk.fuzz_run(h, watch, fuzz_frames(bus_spec, FUZZ_FRAMES), seed=6)  # no error frames: each is 100 ms of PASSIVE
         codes = h.stop()
     assert codes == {"controller": 0, "firmware": 0}
     verdict = fk.fuzz_verdict(dict(np.load(tmp_path / "fw.npz")), watch)
@@ -401,10 +407,11 @@ def test_fuzz_applies_no_forged_frame(bus_spec, tmp_path):  # noqa: F811
 def test_fuzz_keeps_memory_flat(bus_spec, tmp_path):  # noqa: F811
     with hil(bus_spec, tmp_path) as h:  # no npz log: it grows by design
         watch = fk.BusWatch(h.monitor)
-        run = fk.fuzz_run(h, watch, FUZZ_FRAMES, seed=7, warmup=FUZZ_WARMUP_FRAMES, error_share=0.0005)
+        frames, warmup = fuzz_frames(bus_spec, FUZZ_FRAMES), fuzz_frames(bus_spec, FUZZ_WARMUP_FRAMES)
+        run = fk.fuzz_run(h, watch, frames, seed=7, warmup=warmup, error_share=0.0005)
         codes = h.stop()
     assert codes == {"controller": 0, "firmware": 0}
-    print(f"{bus_spec.kind}: {FUZZ_FRAMES} frames (after {FUZZ_WARMUP_FRAMES} warm-up) incl. "
+    print(f"{bus_spec.kind}: {frames} frames (after {warmup} warm-up) incl. "
           f"{run.sent['error']} error frames, refused {run.refused}: {'; '.join(run.rss_lines())}")
     for name, before in run.rss_before_kib.items():
         assert before > 0

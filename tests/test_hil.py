@@ -28,6 +28,10 @@ def test_lockstep_closed_loop_matches_one_process_run(law, duration, bus_spec, t
     # the plant's clock, so the run is the reference to the last bit. The lqr law's
     # observer integrates every frame it is given: over CAN and in one process it must see
     # the same frames in the same order, or the runs drift apart.
+    # The single-CPU socketcan tier drives 2 s at most: each lockstep period there is a
+    # round trip through one slow core, and the long run's equality is the host tier's.
+    if fk.single_cpu_tier(bus_spec.kind):
+        duration = min(duration, 2.0)
     fw_args = ["--clock", "lockstep", "--run-s", str(duration), "--log-npz", "fw.npz", *road_args(duration)]
     ct_args = ["--clock", "lockstep", "--law", law]
     with Hil(tmp_path, bus=BusChoice(bus_spec.interface, bus_spec.channel), firmware_args=fw_args,
