@@ -160,7 +160,7 @@ def run_trials(bus: str, args: argparse.Namespace, root: Path) -> bool:
 def run_batch(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespace, kills: int, freezes: int,
               offset: int) -> tuple[dict[str, list[fk.Trial]], bool]:
     clock = fk.trial_clock(bus, args.clock)
-    fw_args = [*fk.trial_clock(bus, args.clock, "firmware"), *(["--log-npz", "fw.npz"] if args.npz else [])]
+    fw_args = [*fk.trial_clock(bus, args.clock, "firmware", tight=True), *(["--log-npz", "fw.npz"] if args.npz else [])]
     spans: list[tuple[float, float]] = []
     results: dict[str, list[fk.Trial]] = {"kill": [], "freeze": []}
     t_start = time.monotonic()
@@ -214,7 +214,7 @@ def run_fuzz(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespac
             print(f"   {n}/{args.fuzz} frames", flush=True)
     clock = fk.trial_clock(bus, args.clock)
     print(f"{bus} fuzz: {args.fuzz} frames, firmware npz log on (verdict), {' '.join(clock)}", flush=True)
-    with Hil(workdir / "fuzz", bus=choice, firmware_args=[*fk.trial_clock(bus, args.clock, "firmware"), "--log-npz",
+    with Hil(workdir / "fuzz", bus=choice, firmware_args=[*fk.trial_clock(bus, args.clock, "firmware", tight=True), "--log-npz",
                                                           "fw.npz"],
              controller_args=[*fk.trial_clock(bus, args.clock, "controller"), *fk.TOLERANT_CONTROLLER]) as hil:
         watch = fk.BusWatch(hil.monitor)
@@ -230,7 +230,7 @@ def run_fuzz(bus: str, choice: BusChoice, workdir: Path, args: argparse.Namespac
     ok &= verdict.passed and survived
     print(f"{bus} fuzz: {args.fuzz} frames, no npz log (RSS), 1 in 2000 an error frame", flush=True)
     warmup = min(4000, max(1, args.fuzz // 5))
-    with Hil(workdir / "fuzz-rss", bus=choice, firmware_args=fk.trial_clock(bus, args.clock, "firmware"),
+    with Hil(workdir / "fuzz-rss", bus=choice, firmware_args=fk.trial_clock(bus, args.clock, "firmware", tight=True),
              controller_args=[*fk.trial_clock(bus, args.clock, "controller"), *fk.TOLERANT_CONTROLLER]) as hil:
         watch = fk.BusWatch(hil.monitor)
         run = fk.fuzz_run(hil, watch, args.fuzz, seed=args.seed + 1, warmup=warmup, error_share=0.0005,

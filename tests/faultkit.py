@@ -119,7 +119,8 @@ def freeze_hold_s(bus_kind: str) -> float:
     return 2 * SINGLE_CPU_LOST_MS / 1e3 if single_cpu_tier(bus_kind) else FREEZE_HOLD_S
 
 
-def trial_clock(bus_kind: str, choice: str = "auto", side: str | None = None) -> list[str]:
+def trial_clock(bus_kind: str, choice: str = "auto", side: str | None = None, *,
+                tight: bool = False) -> list[str]:
     """Clock flags (``--clock ...``) of a fault trial on a bus of ``bus_kind``.
 
     ``auto`` is real time, except for socketcan on a single CPU (user-mode Linux, the
@@ -129,15 +130,16 @@ def trial_clock(bus_kind: str, choice: str = "auto", side: str | None = None) ->
     run in lockstep: the firmware, waiting for each command, takes a controller that does
     not answer within its lost bound of wall time as gone and trips the ECU, so a killed or
     frozen controller trips it just the same. With ``side`` (``firmware`` or ``controller``)
-    the flags include that daemon's tight lockstep bound (:data:`LOCKSTEP_TRIAL_FLAGS`,
-    :data:`SINGLE_CPU_LOST_MS` for the firmware on one CPU).
+    the flags include that daemon's tight lockstep bound (:data:`LOCKSTEP_TRIAL_FLAGS`;
+    :data:`SINGLE_CPU_LOST_MS` for the firmware on one CPU unless ``tight``: a benchmark
+    measuring against the 60 ms target keeps the 50 ms bound everywhere).
     """
     if choice == "auto":
         choice = "lockstep" if single_cpu_tier(bus_kind) else "realtime"
     extra: tuple[str, ...] = ()
     if side is not None and choice == "lockstep":
         extra = LOCKSTEP_TRIAL_FLAGS[side]
-        if side == "firmware" and single_cpu_tier(bus_kind):
+        if side == "firmware" and single_cpu_tier(bus_kind) and not tight:
             extra = ("--lockstep-lost-ms", f"{SINGLE_CPU_LOST_MS:g}")
     return ["--clock", choice, *extra]
 
