@@ -206,7 +206,12 @@ def test_forged_commands_are_never_applied(bus_spec, tmp_path):  # noqa: F811
     phases = forged_phases(forger)
     control = 60
     bits_after: dict[str, int] = {}
-    with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, "--log-npz", "fw.npz"], controller=False) as h:
+    # The genuine stream answers the newest sample the monitor has read, which a real-time
+    # ECU takes as fresh within its command timeout; on one CPU the monitor can fall behind
+    # the bus by more than 50 ms, so there the timeout is 500 ms (the forged streams fail
+    # their E2E checks whatever the timeout).
+    timeout = ["--command-timeout-ms", "500"] if fk.single_cpu_tier(bus_spec.kind) else []
+    with hil(bus_spec, tmp_path, firmware_args=[*REALTIME, *timeout, "--log-npz", "fw.npz"], controller=False) as h:
         watch, fw_log = tools(h)
         assert watch.pump(lambda: bool(watch.statuses()), timeout_s=STARTUP_TIMEOUT_S), "firmware silent"
         for phase, frames in phases.items():
