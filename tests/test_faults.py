@@ -65,11 +65,6 @@ IN_FLIGHT_COMMANDS = 1
 FUZZ_FRAMES = 20_000
 #: Frames sent before the "before" RSS reading (first-use allocations: log buffers, caches).
 FUZZ_WARMUP_FRAMES = 4_000
-
-
-def fuzz_frames(bus_spec: BusSpec, frames: int) -> int:  # noqa: F811
-    """``frames``, or a quarter of it on the single-CPU tier (:func:`faultkit.single_cpu_tier`)."""
-    return frames // 4 if fk.single_cpu_tier(bus_spec.kind) else frames
 #: Allowed RSS growth of a daemon over a fuzz run [KiB].
 RSS_GROWTH_LIMIT_KIB = 4 * 1024
 #: Lockstep firmware for the plant-loss trial: the controller's reaction is under test
@@ -97,6 +92,11 @@ def trial_clock(bus_spec: BusSpec, side: str | None = None) -> list[str]:  # noq
     if flags[:2] != REALTIME:
         print(f"{bus_spec.kind}: {os.cpu_count()} CPU (user-mode Linux): trial in lockstep")
     return flags
+
+
+def fuzz_frames(bus_spec: BusSpec, frames: int) -> int:  # noqa: F811
+    """``frames``, or a quarter of it on the single-CPU tier (:func:`faultkit.single_cpu_tier`)."""
+    return frames // 4 if fk.single_cpu_tier(bus_spec.kind) else frames
 
 
 def hil(bus_spec: BusSpec, workdir, **kwargs) -> Hil:  # noqa: F811
@@ -390,7 +390,8 @@ def _fuzz_counters_reached(log_path, keys) -> dict[str, int]:
 def test_fuzz_applies_no_forged_frame(bus_spec, tmp_path):  # noqa: F811
     with hil(bus_spec, tmp_path, firmware_args=[*trial_clock(bus_spec, "firmware"), "--log-npz", "fw.npz"]) as h:
         watch = fk.BusWatch(h.monitor)
-        run = fk.fuzz_run(h, watch, fuzz_frames(bus_spec, FUZZ_FRAMES), seed=6)  # no error frames: each is 100 ms of PASSIVE
+        # No error frames: each is 100 ms of PASSIVE.
+        run = fk.fuzz_run(h, watch, fuzz_frames(bus_spec, FUZZ_FRAMES), seed=6)
         codes = h.stop()
     assert codes == {"controller": 0, "firmware": 0}
     verdict = fk.fuzz_verdict(dict(np.load(tmp_path / "fw.npz")), watch)
