@@ -111,8 +111,6 @@ class RunMetrics:
         The ledger's energy into the storage and heat in Rh, Rb and Rm over the run [J].
     ledger_residual_pct : float
         Mechanical energy in minus everything it went to, over the energy in [%].
-    wall_s : float
-        Wall-clock time of the run [s] (for the ETA; not a result).
     """
 
     sprung_acc: float
@@ -125,7 +123,6 @@ class RunMetrics:
     rb_j: float = 0.0
     motor_copper_j: float = 0.0
     ledger_residual_pct: float = 0.0
-    wall_s: float = 0.0
 
 
 def stop_engagements(deformation_m: np.ndarray, stroke_m: float) -> int:
@@ -134,7 +131,7 @@ def stop_engagements(deformation_m: np.ndarray, stroke_m: float) -> int:
     return int(np.count_nonzero(out[1:] & ~out[:-1]))
 
 
-def _metrics(log: Mapping[str, np.ndarray], stroke_m: float, wall_s: float, ledger: Any = None) -> RunMetrics:
+def _metrics(log: Mapping[str, np.ndarray], stroke_m: float, ledger: Any = None) -> RunMetrics:
     keep = log["t_s"] >= SETTLE_S
     rms = {m: float(np.sqrt(np.mean(np.square(log[m][keep])))) for m in METRICS}
     energy: dict[str, float] = {}
@@ -144,7 +141,7 @@ def _metrics(log: Mapping[str, np.ndarray], stroke_m: float, wall_s: float, ledg
                   "rb_j": ledger.rb_j, "motor_copper_j": ledger.motor_copper_j,
                   "ledger_residual_pct": 100.0 * ledger.balance_error_j / max(ledger.mechanical_in_j, 1e-12)}
     return RunMetrics(rms["sprung_acc"], rms["dynamic_load"], rms["deflection"],
-                      stop_engagements(log["sbds_deformation"][keep], stroke_m), **energy, wall_s=wall_s)
+                      stop_engagements(log["sbds_deformation"][keep], stroke_m), **energy)
 
 
 def _road_profile(road: Road, seed: int, duration_s: float) -> np.ndarray:
@@ -173,12 +170,11 @@ def evaluate(law: str, gains: Mapping[str, float], road: Road, seed: int, *, dur
     from bench.reference_loop import run_reference_loop
     from firmware_sim.physics.parameters import load_parameters
 
-    t0 = time.perf_counter()
     zr = _road_profile(road, seed, duration_s)
     run = run_reference_loop(zr, configuration=configuration, law=law, rate_hz=rate_hz, seed=seed,
                              flags=law_flags(law, gains, configuration=configuration, regen=regen))
     stroke = load_parameters().Mh if configuration == "sbds" else math.inf
-    return _metrics(run.log, stroke, time.perf_counter() - t0, run.ledger)
+    return _metrics(run.log, stroke, run.ledger)
 
 
 def relative_state_map(nodes: Sequence[str], sbds: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -208,11 +204,10 @@ def evaluate_active(gains: Mapping[str, float], road: Road, seed: int, *, durati
     ConfigError
         Unknown gain or a weight out of range.
     """
-    t0 = time.perf_counter()
     log = active_run(gains, _road_profile(road, seed, duration_s), configuration=configuration, rate_hz=rate_hz)
     from firmware_sim.physics.parameters import load_parameters
 
-    return _metrics(log, load_parameters().Mh if configuration == "sbds" else math.inf, time.perf_counter() - t0)
+    return _metrics(log, load_parameters().Mh if configuration == "sbds" else math.inf)
 
 
 def active_run(gains: Mapping[str, float], zr_m: np.ndarray, *, configuration: str = "sbds",
@@ -248,8 +243,7 @@ def active_run(gains: Mapping[str, float], zr_m: np.ndarray, *, configuration: s
         raise ConfigError(f"unknown gain of the active bound; allowed: {', '.join(ACTIVE_GAINS)}",
                           key=min(unknown))
     sbds = configuration == "sbds"
-    law = make_law("lqr", {**gains, "c_base": 0.0}, c_range=(0.0, 1.0)).with_plant(
-        load_plant_model(), sbds=sbds, period_s=1.0 / rate_hz)
+    law = make_law("lqr", {**gains, "c_base": 0.0}, c_range=(0.0, 1.0)).with_plant(load_plant_model(), sbds=sbds)
     gain = law.gain  # type: ignore[attr-defined]
     f_max = load_actuator_model().max_force_n
     plant = Plant.from_parameters(load_parameters(), configuration)
@@ -472,8 +466,6 @@ class Evaluator:
         self.settings = settings
         self.say = say
         self._pool: concurrent.futures.Executor | None = None
-        self.runs = 0
-        self.run_wall_s = 0.0
 
     def __enter__(self) -> Self:
         if self.settings.jobs > 1:
@@ -495,8 +487,6 @@ class Evaluator:
         by_road: dict[str, list[RunMetrics]] = {}
         for job, res in zip(jobs, results):
             by_road.setdefault(job.road.label, []).append(res)
-            self.runs += 1
-            self.run_wall_s += res.wall_s
         return {label: RoadFigures.mean(runs) for label, runs in by_road.items()}
 
 

@@ -227,7 +227,7 @@ class ControlCore:
                 raise ConfigError(f"law {config.law!r} needs the controller's plant model; none was given",
                                   key="plant_model")
             try:
-                law = law.with_plant(plant, sbds=config.sbds, period_s=config.period_s)
+                law = law.with_plant(plant, sbds=config.sbds)
             except ConfigError as exc:
                 raise ConfigError(exc.message, key=f"laws.{config.law}.{exc.key or 'r_force'}") from exc
         return law

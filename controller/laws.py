@@ -16,7 +16,7 @@ travel smallest until the core, which also sees the bad estimate, commands PASSI
 ``c_min``/``c_max`` may be left out of the config: the core fills them with the
 actuator model's semi-active range (:meth:`Law.with_range`), so a law never asks for
 what the absorber cannot give. A model-based law is also bound to the controller's plant
-model and rate (:meth:`Law.with_plant`), which computes its gains once.
+model (:meth:`Law.with_plant`), which computes its gains once.
 
 Laws by name (:data:`LAWS`, :func:`make_law`):
 
@@ -103,9 +103,9 @@ class Law:
         that harvests, the harvest damping)."""
         return self
 
-    def with_plant(self, plant: PlantModel, *, sbds: bool, period_s: float) -> Law:
-        """A copy bound to the controller's plant model and control period (a model-based
-        law computes its gains here); the others are returned as they are.
+    def with_plant(self, plant: PlantModel, *, sbds: bool) -> Law:
+        """A copy bound to the controller's plant model (a model-based law computes its
+        gains here); the others are returned as they are.
 
         Raises
         ------
@@ -362,10 +362,10 @@ class ClippedLqr(BoundedLaw):
     sbds_rows: Any = dataclasses.field(default=None, init=False, compare=False, repr=False)
     stroke_m: float = dataclasses.field(default=math.inf, init=False, compare=False, repr=False)
 
-    def with_plant(self, plant: PlantModel, *, sbds: bool, period_s: float) -> Law:
+    def with_plant(self, plant: PlantModel, *, sbds: bool) -> Law:
         """A copy with the LQR gain of ``plant`` (see the class docstring). The design is
         continuous-time (the plant's fastest mode, 21 Hz, is far below the control rate), so
-        ``period_s`` does not enter it.
+        the control period does not enter it.
 
         Raises
         ------

@@ -196,7 +196,7 @@ def plant():
 
 
 def lqr_law(plant, *, sbds: bool = True, **params: float) -> laws.ClippedLqr:
-    law = laws.make_law("lqr", params, c_range=(C_MIN, C_MAX)).with_plant(plant, sbds=sbds, period_s=DT_S)
+    law = laws.make_law("lqr", params, c_range=(C_MIN, C_MAX)).with_plant(plant, sbds=sbds)
     assert isinstance(law, laws.ClippedLqr)
     return law
 
