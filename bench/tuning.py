@@ -339,6 +339,9 @@ class GainSpec(NamedTuple):
     log: bool = True
 
     def to_unit(self, value: float) -> float:
+        """Where ``value`` lies in the box, 0 to 1; a value outside the box (a shipped gain
+        of 0 on a log scale, say) starts the search at the nearer end."""
+        value = min(self.hi, max(self.lo, value))
         a, b, v = (math.log10(x) for x in (self.lo, self.hi, value)) if self.log else (self.lo, self.hi, value)
         return min(1.0, max(0.0, (v - a) / (b - a)))
 

@@ -51,6 +51,15 @@ def test_gain_box_round_trips(u: float, name: tuning.GainSpec) -> None:
     assert name.to_unit(value) == pytest.approx(u, abs=1e-9)
 
 
+def test_a_start_outside_the_box_starts_at_its_nearer_end() -> None:
+    # The active bound's shipped q_load is 0, below its log-scale box: the search starts at
+    # the box's low end (it raised a math domain error on log10(0)).
+    spec = next(s for s in tuning.TUNABLE["active"] if s.name == "q_load")
+    assert tuning.shipped_gains("active")["q_load"] < spec.lo
+    assert spec.to_unit(0.0) == 0.0 and spec.to_unit(spec.hi * 10) == 1.0
+    assert all(0.0 <= s.to_unit(tuning.shipped_gains("active")[s.name]) <= 1.0 for s in tuning.TUNABLE["active"])
+
+
 def test_tunable_gains_are_the_laws_fields_and_start_from_the_shipped_config() -> None:
     import dataclasses
 
