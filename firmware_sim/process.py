@@ -571,14 +571,14 @@ def build_station(args: argparse.Namespace, sim: FirmwareSim) -> RigStation:
 
 
 def compile_kernel() -> float:
-    """Compile the plant + circuit kernel's entry points now (numba caches them on disk
-    after the first time): on a fresh install a first call in the middle of a drive stalled
-    the rig link past its reply timeout for the ~7 s of the compile. Returns the seconds."""
+    """Compile the kernel entry points the daemon runs now (numba caches them on disk after
+    the first time): on a fresh install a first call in the middle of a drive stalled the
+    rig link past its reply timeout for the seconds of the compile. Only the rig step and
+    its measurement: the buffer bench is plain Python, and the forced-plant and circuit-only
+    entry points serve the theory tools, which compile them in their own processes. Returns
+    the seconds."""
     t0 = time.monotonic()
-    warm = FirmwareSim(np.zeros(4), log=False, repeat=False)
-    warm.advance(2)                                              # advance_rig, measure
-    warm.plant.step(0.0)                                         # advance_forced (buffer bench)
-    warm.actuator.run(np.zeros(2), warm.dt_s)                    # run_circuit
+    FirmwareSim(np.zeros(4), log=False, repeat=False).advance(2)  # advance_rig, measure
     return time.monotonic() - t0
 
 
