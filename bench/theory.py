@@ -270,24 +270,18 @@ def cmd_duty_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def _seeds(text: str) -> tuple[int, ...]:
-    try:
-        seeds = tuple(int(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--seeds must be comma-separated integers >= 0, got {text!r}") from None
-    if not seeds or any(x < 0 for x in seeds):
-        raise argparse.ArgumentTypeError(f"--seeds must be comma-separated integers >= 0, got {text!r}")
-    return seeds
-
-
-def _weights(text: str) -> tuple[float, ...]:
-    try:
-        weights = tuple(float(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--weights must be comma-separated numbers in [0, 1], got {text!r}") from None
-    if not weights or any(not 0.0 <= w <= 1.0 for w in weights):
-        raise argparse.ArgumentTypeError(f"--weights must be comma-separated numbers in [0, 1], got {text!r}")
-    return weights
+def _list_of(name: str, kind: Callable[[str], float], allowed: str,
+             ok: Callable[[float], bool]) -> Callable[[str], tuple[float, ...]]:
+    """An argparse type: a comma-separated list of ``kind``, none empty, each passing ``ok``."""
+    def conv(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(kind(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            values = ()
+        if not values or not all(ok(v) for v in values):
+            raise argparse.ArgumentTypeError(f"{name} must be comma-separated {allowed}, got {text!r}")
+        return values
+    return conv
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
@@ -408,7 +402,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--check", action="store_true", help="every law at its shipped gains against the baselines")
     sp.add_argument("--laws", help="with --check: comma-separated laws (default all)")
     sp.add_argument("--roads", default="D60,E40,F20", help="CLASS+km/h, comma-separated (default D60,E40,F20)")
-    sp.add_argument("--seeds", type=_seeds, default=(1, 2, 3), help="road and noise seeds (default 1,2,3)")
+    sp.add_argument("--seeds", type=_list_of("--seeds", int, "integers >= 0", lambda v: v >= 0),
+                    default=(1, 2, 3), help="road and noise seeds (default 1,2,3)")
     sp.add_argument("--duration-s", type=_positive("--duration-s"), default=20.0, help="road length [s]")
     sp.add_argument("--configuration", default="sbds", help="sbds or original")
     sp.add_argument("--rate-hz", type=_positive("--rate-hz"), default=500.0, help="control rate")
@@ -418,7 +413,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --check: judge against this fixed damping [N*s/m] instead of searching it")
     sp.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     sp.add_argument("--pareto", action="store_true", help="with --law: sweep its harvest weight, regeneration on")
-    sp.add_argument("--weights", type=_weights, default=(0.0, 0.25, 0.5, 0.75, 1.0),
+    sp.add_argument("--weights", type=_list_of("--weights", float, "numbers in [0, 1]", lambda v: 0.0 <= v <= 1.0),
+                    default=(0.0, 0.25, 0.5, 0.75, 1.0),
                     help="with --pareto: harvest weights (default 0,0.25,0.5,0.75,1)")
     sp.set_defaults(func=cmd_tune)
     return parser

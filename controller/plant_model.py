@@ -37,7 +37,7 @@ import scipy.linalg
 
 from protocols.errors import ConfigError
 from runtime.config import Quantity, load_parsed, parse_quantities
-from runtime.plant_params import SHARED_PLANT_SPECS
+from runtime.plant_params import GRAVITY_MPS2, SHARED_PLANT_SPECS
 
 __all__ = [
     "GRAVITY_MPS2",
@@ -50,9 +50,6 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
-
-#: Standard gravity for the relative dynamic load [m/s^2] (the firmware's figure).
-GRAVITY_MPS2 = 9.80665
 
 #: Outputs every :class:`LinearPlant` has, as rows ``y = C x + D_force F + D_road vr``.
 OUTPUTS = ("sprung_acc", "dynamic_load", "deflection", "sbds_deformation", "absorber_stroke",

@@ -39,7 +39,6 @@ if __name__ == "__main__":
 import argparse
 import array
 import contextlib
-import dataclasses
 import math
 import sys
 import time
@@ -103,7 +102,7 @@ def build_sim(args: argparse.Namespace) -> FirmwareSim:
     # The ECU's trip limits: the datasheet's, or the bench's own (a prototype protected lower).
     limits = {k: v for k, v in (("max_current_a", args.max_current_a),
                                 ("max_dc_link_voltage_v", args.max_dc_link_v)) if v is not None}
-    datasheet = dataclasses.replace(load_datasheet(), **limits)
+    datasheet = load_datasheet().replace(**limits)
     return FirmwareSim(road, params=params, configuration=args.suspension, dt_s=args.dt_s,
                        repeat=not args.once, sensors=sensors, log=bool(args.log_npz), soc0=args.soc,
                        command_timeout_s=args.command_timeout_ms / 1000.0, datasheet=datasheet)

@@ -5,6 +5,10 @@ from __future__ import annotations
 
 from runtime.config import QuantitySpec
 
+#: Standard gravity [m/s^2] (the conventional value): the weight the relative dynamic load
+#: is taken over, on both sides.
+GRAVITY_MPS2 = 9.80665
+
 #: Keys shared by ``firmware_sim/physics/suspension.toml`` and ``controller/plant_model.toml``.
 SHARED_PLANT_SPECS: dict[str, QuantitySpec] = {
     "ms": QuantitySpec("kg", 0.0, 1e6, doc="sprung mass per road-wheel station"),
