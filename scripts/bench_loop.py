@@ -42,6 +42,7 @@ import json
 import logging
 import math
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -90,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--page", choices=("chromium", "none"), default="chromium",
                    help="with --live-monitor: open the monitor's page in headless Chromium on this machine "
                         "(default), or not (the page watched from another computer: the monitor's own cost)")
+    p.add_argument("--pairs", type=int, default=1,
+                   help="with --live-monitor: back-to-back pairs per rate (default 1); from 3 on, also a "
+                        "summary of each figure's spread without and with the monitor")
     p.add_argument("--no-rt-throttle", action="store_true",
                    help="root: turn the kernel's real-time throttling off for the run (sched_rt_runtime_us -1, "
                         "as on a dedicated rig), restored afterwards")
@@ -385,10 +389,33 @@ def print_monitor_cost(without: dict, with_monitor: dict) -> None:
           + (f", page {b['cpu_pct']['chromium (page)']:.0f} %" if "chromium (page)" in b["cpu_pct"] else ""))
 
 
+#: The figures the monitor's cost is judged on (issue 16): (label, result key, statistic).
+MONITOR_COST_FIGURES = (("period error p99", "period_error_us", "p99"), ("latency p99", "latency_us", "p99"),
+                        ("latency p50", "latency_us", "p50"))
+
+
+def print_monitor_summary(pairs: Sequence[tuple[dict, dict]]) -> None:
+    """Over back-to-back pairs: each figure's median and range without and with the
+    monitor. "within noise" when the median with it lies inside the range of the runs
+    without it (this machine's run-to-run spread, measured in the same minutes)."""
+    head = f"== monitor cost over {len(pairs)} pairs {pairs[0][0]['bus']} {pairs[0][0]['rate_hz']:g} Hz " \
+           f"({pairs[0][1]['live_monitor']})"
+    for label, key, stat in MONITOR_COST_FIGURES:
+        without = [a[key][stat] for a, _ in pairs]
+        with_monitor = [b[key][stat] for _, b in pairs]
+        inside = min(without) <= statistics.median(with_monitor) <= max(without)
+        print(f"{head}: {label} without median {statistics.median(without):.1f} us "
+              f"(range {min(without):.1f}-{max(without):.1f}), with median {statistics.median(with_monitor):.1f} us "
+              f"(range {min(with_monitor):.1f}-{max(with_monitor):.1f}): "
+              f"{'within noise' if inside else 'OUTSIDE the spread without it'}")
+
+
 def _body(args: argparse.Namespace) -> int:
     wanted = rates(args.rates)
     if not 1 <= args.duration_s <= 3600:
         raise ConfigError(f"--duration-s {args.duration_s}; allowed: 1..3600 s")
+    if not 1 <= args.pairs <= 20 or args.pairs > 1 and not args.live_monitor:
+        raise ConfigError(f"--pairs {args.pairs}; allowed: 1..20, more than 1 only with --live-monitor")
     logging.basicConfig(level=logging.ERROR)
     os.environ["SBDS_BRIDGE_SERVER"] = args.bridge_server
     print(f"bench_loop: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start; "
@@ -412,14 +439,20 @@ def _body(args: argparse.Namespace) -> int:
         for bus in fk.bench_buses(args.bus):
             with fk.bench_bus(bus, 0 if args.no_realtime_setup else BRIDGE_FIFO_PRIORITY) as (choice, bridge):
                 for rate_hz in wanted:
-                    r = run_one(bus, choice, bridge, rate_hz, root / f"{bus}-{rate_hz:g}", args)
-                    print_result(r)
-                    results.append(r)
-                    if args.live_monitor:
-                        m = run_one(bus, choice, bridge, rate_hz, root / f"{bus}-{rate_hz:g}-monitor", args, True)
-                        print_result(m)
-                        results.append(m)
-                        print_monitor_cost(r, m)
+                    pairs = []
+                    for k in range(args.pairs):
+                        tag = f"{bus}-{rate_hz:g}" + (f"-{k + 1}" if args.pairs > 1 else "")
+                        r = run_one(bus, choice, bridge, rate_hz, root / tag, args)
+                        print_result(r)
+                        results.append(r)
+                        if args.live_monitor:
+                            m = run_one(bus, choice, bridge, rate_hz, root / f"{tag}-monitor", args, True)
+                            print_result(m)
+                            results.append(m)
+                            print_monitor_cost(r, m)
+                            pairs.append((r, m))
+                    if len(pairs) >= 3:
+                        print_monitor_summary(pairs)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0
