@@ -19,9 +19,13 @@ start for every law and for the baselines.
   ``PENALTY`` per unit of excess (relative, so the roads weigh alike).
 - The upper bound: the same plant with an ideal force actuator in the absorber's place,
   limited to the absorber's largest force, driven by an LQR on the true state
-  (:func:`evaluate_active`); its weights tuned by the same optimiser under the same
+  (:func:`evaluate_ideal`); its weights tuned by the same optimiser under the same
   constraints. What a semi-active law reaches of the gap between the fixed damper and it
   is the share of the possible improvement.
+- Between the two, ``lqr_exact``: the lqr law on the true state through an ideal damper
+  (:func:`exact_state_run`). What the lqr law loses against it is the cost of estimation,
+  sensing and the circuit; what it lacks against the upper bound is what a damper cannot
+  do (push, or go beyond its reach).
 - The optimiser: scipy's bounded Powell (for one gain, Brent's method) in a normalised
   box of each law's tunable gains (:data:`TUNABLE`: log scale for scales, linear for
   shares), from the shipped defaults.
@@ -195,18 +199,23 @@ def relative_state_map(nodes: Sequence[str], sbds: bool) -> tuple[np.ndarray, np
     return rel, road_col
 
 
-def evaluate_active(gains: Mapping[str, float], road: Road, seed: int, *, duration_s: float = DEFAULT_DURATION_S,
-                    configuration: str = "sbds", rate_hz: float = 500.0) -> RunMetrics:
-    """The upper bound's run on a bench road: :func:`active_run` of its profile.
+def evaluate_ideal(law: str, gains: Mapping[str, float], road: Road, seed: int, *,
+                   duration_s: float = DEFAULT_DURATION_S, configuration: str = "sbds",
+                   rate_hz: float = 500.0) -> RunMetrics:
+    """A run of the plant with an ideal element in the absorber's place on a bench road:
+    :func:`active_run` for ``active`` (the upper bound), :func:`exact_state_run` of the lqr
+    law for ``lqr_exact``.
 
     Raises
     ------
     ConfigError
         Unknown gain or a weight out of range.
     """
-    log = active_run(gains, _road_profile(road, seed, duration_s), configuration=configuration, rate_hz=rate_hz)
     from firmware_sim.physics.parameters import load_parameters
 
+    zr = _road_profile(road, seed, duration_s)
+    log = (active_run(gains, zr, configuration=configuration, rate_hz=rate_hz) if law == "active" else
+           exact_state_run("lqr", gains, zr, configuration=configuration, rate_hz=rate_hz))
     return _metrics(log, load_parameters().Mh if configuration == "sbds" else math.inf)
 
 
@@ -235,29 +244,89 @@ def active_run(gains: Mapping[str, float], zr_m: np.ndarray, *, configuration: s
     from controller.damping import load_actuator_model
     from controller.laws import make_law
     from controller.plant_model import load_plant_model
-    from firmware_sim.physics.parameters import load_parameters
-    from firmware_sim.physics.timedomain import Plant
 
     unknown = set(gains) - set(ACTIVE_GAINS)
     if unknown:
         raise ConfigError(f"unknown gain of the active bound; allowed: {', '.join(ACTIVE_GAINS)}",
                           key=min(unknown))
-    sbds = configuration == "sbds"
-    law = make_law("lqr", {**gains, "c_base": 0.0}, c_range=(0.0, 1.0)).with_plant(load_plant_model(), sbds=sbds)
+    law = make_law("lqr", {**gains, "c_base": 0.0}, c_range=(0.0, 1.0)).with_plant(
+        load_plant_model(), sbds=configuration == "sbds")
     gain = law.gain  # type: ignore[attr-defined]
     f_max = load_actuator_model().max_force_n
+
+    def command(state: np.ndarray, v_abs: float) -> tuple[float, float]:
+        return min(max(-float(gain @ state), -f_max), f_max), 0.0
+
+    return _ideal_absorber_run(zr_m, command, configuration=configuration, rate_hz=rate_hz)
+
+
+def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, configuration: str = "sbds",
+                    rate_hz: float = 500.0) -> dict[str, np.ndarray]:
+    """A model-based law on the plant's true state, through an ideal damper: what the
+    law would give with an exact observer, exact sensors and no circuit.
+
+    ``law`` (``lqr``) is built as the controller builds it (shipped gains, ``gains`` on
+    top, the energy-consumption range); each period it is asked for its damping with the
+    true state, which is clipped to that mode's reach at the present absorber velocity
+    (:meth:`ActuatorModel.damping_range`: the diode drops and the current limit); within
+    the period the force follows the velocity. The gap between this and the law in the
+    closed loop is what estimation, sensing and the circuit cost; the gap between this
+    and :func:`active_run` is what a damper cannot do (push, or exceed its reach).
+
+    Returns
+    -------
+    dict
+        As :func:`active_run`.
+
+    Raises
+    ------
+    ConfigError
+        Not a model-based law; an unknown gain or one out of range.
+    """
+    from controller.config import load_config
+    from controller.damping import load_actuator_model
+    from controller.estimator import Estimate
+    from controller.plant_model import load_plant_model
+    from protocols.value_tables import Mode
+
+    model = load_actuator_model()
+    config = load_config(None, environ={}, flags={"law": law, **law_flags(law, gains, configuration=configuration,
+                                                                          regen=False)})
+    bound = config.law_params().with_range(*dataclasses.astuple(model.damping_range(Mode.ENERGY)))
+    if not bound.needs_state:
+        raise ConfigError(f"law {law!r} needs no state; allowed: a model-based law, e.g. lqr", key="--law")
+    bound = bound.with_plant(load_plant_model(), sbds=configuration == "sbds")
+
+    def command(state: np.ndarray, v_abs: float) -> tuple[float, float]:
+        est = Estimate(0.0, 0.0, 0.0, 0.0, 0.0, v_abs, state=state)
+        reach = model.damping_range(Mode.ENERGY, v_abs)
+        return 0.0, min(max(bound.target_damping(est), reach.min_n_s_per_m), reach.max_n_s_per_m)
+
+    return _ideal_absorber_run(zr_m, command, configuration=configuration, rate_hz=rate_hz)
+
+
+def _ideal_absorber_run(zr_m: np.ndarray, command: Callable[[np.ndarray, float], tuple[float, float]], *,
+                        configuration: str, rate_hz: float) -> dict[str, np.ndarray]:
+    """The firmware's plant with an ideal element in the absorber's place: each control
+    period ``command(state, v_abs)`` (the controller's plant-model state, true) gives a
+    force and a damping held over the period; each plant step applies the force plus the
+    damping times the absorber velocity."""
+    from firmware_sim.physics.parameters import load_parameters
+    from firmware_sim.physics.timedomain import Plant
+
+    sbds = configuration == "sbds"
     plant = Plant.from_parameters(load_parameters(), configuration)
     zr = np.asarray(zr_m, dtype=float)
     plant.reset(zr[0])
     steps = round(1.0 / (rate_hz * plant.dt_s))
     rel, road_col = relative_state_map(plant.net.nodes, sbds)
-    k_abs, k_road = gain @ rel, float(gain @ road_col)
+    v_row = plant.absorber_velocity_row
     log: dict[str, list[float]] = {name: [] for name in ("t_s", *METRICS, "sbds_deformation")}
-    force = 0.0
+    force, damping = 0.0, 0.0
     for k in range(len(zr) - 1):
         if k % steps == 0:
-            force = min(max(-(float(k_abs @ plant.x) + k_road * plant.zr), -f_max), f_max)
-        plant.step(zr[k + 1], force_n=force, cs=0.0)
+            force, damping = command(rel @ plant.x + road_col * plant.zr, float(v_row @ plant.x))
+        plant.step(zr[k + 1], force_n=force + damping * float(v_row @ plant.x), cs=0.0)
         y = plant.outputs_now()
         log["t_s"].append((k + 1) * plant.dt_s)
         for name in METRICS:
@@ -352,6 +421,8 @@ class GainSpec(NamedTuple):
         return self.lo + u * (self.hi - self.lo)
 
 
+_LQR_GAINS = (GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7), GainSpec("r_force", 1e-11, 1e-6),
+              GainSpec("c_base", 1_000.0, 46_000.0), GainSpec("stop_margin", 0.5, 2.0, log=False))
 #: What the tuner varies per law, and where (assumed search boxes: the laws' physical
 #: scales; the bounds a config may set are the laws' own, wider ones). ``active`` is the
 #: upper bound's LQR.
@@ -363,16 +434,24 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "hybrid": (GainSpec("alpha", 0.0, 1.0, log=False), GainSpec("c_sky", 1_000.0, 200_000.0),
                GainSpec("c_ground", 1_000.0, 200_000.0), GainSpec("c_min", 150.0, 20_000.0)),
     "add": (GainSpec("c_min", 150.0, 20_000.0), GainSpec("c_max", 5_000.0, 46_000.0)),
-    "lqr": (GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7), GainSpec("r_force", 1e-11, 1e-6),
-            GainSpec("c_base", 1_000.0, 46_000.0), GainSpec("stop_margin", 0.5, 2.0, log=False)),
+    "lqr": _LQR_GAINS,
+    "lqr_exact": _LQR_GAINS,
     "active": (GainSpec("q_load", 1e-2, 1e4), GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7),
                GainSpec("r_force", 1e-11, 1e-6)),
 }
+#: The references on the plant with an ideal element in the absorber's place, by the name
+#: the tuner and ``--check`` give them: ``active`` the upper bound (an ideal force actuator,
+#: :func:`active_run`), ``lqr_exact`` the lqr law on the true state through an ideal damper
+#: (:func:`exact_state_run`, the lqr law's gains).
+IDEAL = ("active", "lqr_exact")
 #: The weights the active bound takes (the lqr law's design weights).
 ACTIVE_GAINS = ("q_load", "q_deflection", "q_sbds", "r_force")
-#: The active bound's weights where a report needs them (assumed: the lqr law's shipped
-#: weights until ``sbds-theory tune --law active`` gives tuned ones).
-ACTIVE_WEIGHTS: Mapping[str, float] = {"q_load": 0.0, "q_deflection": 5100.0, "q_sbds": 69000.0, "r_force": 4.6e-8}
+#: The active bound's weights where a report needs them (tuned: ``sbds-theory tune --law
+#: active --roads D60,E40,F20 --seeds 1,2,3 --duration-s 20 --configuration sbds --rate-hz
+#: 500 --maxfev 80``, against the best fixed damper of the same settings, 16 798 N*s/m; at
+#: the constraints' edge, F20's deflection +5.05 %).
+ACTIVE_WEIGHTS: Mapping[str, float] = {"q_load": 76.5392, "q_deflection": 67160.8, "q_sbds": 91928.0,
+                                       "r_force": 4.80823e-08}
 
 
 def shipped_gains(law: str) -> dict[str, float]:
@@ -389,7 +468,7 @@ def shipped_gains(law: str) -> dict[str, float]:
         raise ConfigError(f"unknown law {law!r}; allowed: {', '.join(TUNABLE)}", key="--law")
     if law == "active":
         return {spec.name: float(ACTIVE_WEIGHTS[spec.name]) for spec in TUNABLE[law]}
-    params = getattr(ControllerConfig().laws, law)
+    params = getattr(ControllerConfig().laws, "lqr" if law == "lqr_exact" else law)
     out = {}
     for spec in TUNABLE[law]:
         value = getattr(params, spec.name)
@@ -415,11 +494,11 @@ class Job(NamedTuple):
 
 
 def run_job(job: Job) -> RunMetrics:
-    """:func:`evaluate` (or :func:`evaluate_active` for law ``active``) of one job."""
+    """:func:`evaluate` (or :func:`evaluate_ideal` for the :data:`IDEAL` references) of one job."""
     gains = dict(job.gains)
-    if job.law == "active":
-        return evaluate_active(gains, job.road, job.seed, duration_s=job.duration_s,
-                               configuration=job.configuration, rate_hz=job.rate_hz)
+    if job.law in IDEAL:
+        return evaluate_ideal(job.law, gains, job.road, job.seed, duration_s=job.duration_s,
+                              configuration=job.configuration, rate_hz=job.rate_hz)
     return evaluate(job.law, gains, job.road, job.seed, duration_s=job.duration_s,
                     configuration=job.configuration, rate_hz=job.rate_hz, regen=job.regen)
 
@@ -642,7 +721,8 @@ __all__ = [
     "Tuned",
     "active_run",
     "evaluate",
-    "evaluate_active",
+    "evaluate_ideal",
+    "exact_state_run",
     "optimise",
     "parse_roads",
     "run_job",
@@ -737,7 +817,7 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
     active_gains = cached["gains"] if cached is not None else dict(ACTIVE_WEIGHTS)
     evaluator.say(f"active bound: {'tuned here' if cached else 'bench.tuning.ACTIVE_WEIGHTS'}")
     rows: dict[str, Any] = {}
-    for law in ("active", *laws):
+    for law in ("active", *(["lqr_exact"] if "lqr" in laws else []), *laws):
         gains = active_gains if law == "active" else {}
         t0 = time.monotonic()
         figs = evaluator.figures(law, gains)
@@ -784,7 +864,7 @@ def write_check_figure(path: Path, payload: Mapping[str, Any]) -> Path:
                                    for road in roads},
                       hatched={road: [broken(law, road) for law in laws] for road in roads},
                       lines={"target -15 %": -15.0},
-                      title=f"against the best fixed damper (c = {payload['baseline']['gains']['c']:.0f} N*s/m); "
+                      title=f"against the best fixed damper, {payload['baseline']['gains']['c']:.0f} N*s/m\n"
                             "hatched: a constraint broken",
                       ylabel="RMS sprung acceleration change [%]")
 

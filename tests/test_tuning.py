@@ -52,11 +52,11 @@ def test_gain_box_round_trips(u: float, name: tuning.GainSpec) -> None:
 
 
 def test_a_start_outside_the_box_starts_at_its_nearer_end() -> None:
-    # The active bound's shipped q_load is 0, below its log-scale box: the search starts at
-    # the box's low end (it raised a math domain error on log10(0)).
+    # A start of 0 on a log-scale box (the active bound's q_load once shipped as 0) starts
+    # the search at the box's low end: it raised a math domain error on log10(0).
     spec = next(s for s in tuning.TUNABLE["active"] if s.name == "q_load")
-    assert tuning.shipped_gains("active")["q_load"] < spec.lo
-    assert spec.to_unit(0.0) == 0.0 and spec.to_unit(spec.hi * 10) == 1.0
+    assert spec.log and spec.lo > 0.0
+    assert spec.to_unit(0.0) == 0.0 and spec.to_unit(spec.lo / 10) == 0.0 and spec.to_unit(spec.hi * 10) == 1.0
     assert all(0.0 <= s.to_unit(tuning.shipped_gains("active")[s.name]) <= 1.0 for s in tuning.TUNABLE["active"])
 
 
@@ -67,7 +67,7 @@ def test_tunable_gains_are_the_laws_fields_and_start_from_the_shipped_config() -
     from controller.laws import LAWS
 
     for law, specs in tuning.TUNABLE.items():
-        fields = {f.name for f in dataclasses.fields(LAWS["lqr" if law == "active" else law])}
+        fields = {f.name for f in dataclasses.fields(LAWS["lqr" if law in tuning.IDEAL else law])}
         assert {s.name for s in specs} <= fields, law
         start = tuning.shipped_gains(law)
         assert set(start) == {s.name for s in specs}
@@ -157,8 +157,8 @@ def test_the_active_bound_without_force_is_the_undamped_plant() -> None:
     from firmware_sim.physics.parameters import load_parameters
     from firmware_sim.physics.timedomain import Plant, simulate
 
-    run = tuning.evaluate_active({"q_load": 0.0, "q_deflection": 0.0, "q_sbds": 0.0, "r_force": 1.0}, E40, 2,
-                                 duration_s=3.0)
+    run = tuning.evaluate_ideal("active", {"q_load": 0.0, "q_deflection": 0.0, "q_sbds": 0.0, "r_force": 1.0},
+                                E40, 2, duration_s=3.0)
     zr = tuning._road_profile(E40, 2, 3.0)
     ref = simulate(Plant.from_parameters(load_parameters().replace(cs=0.0), "sbds"), zr)
     keep = ref.t_s >= tuning.SETTLE_S
@@ -166,7 +166,27 @@ def test_the_active_bound_without_force_is_the_undamped_plant() -> None:
     counted = tuning.stop_engagements(ref.channels["sbds_deformation"][keep], load_parameters().Mh)
     assert counted > 0 and run.stop_engagements == pytest.approx(counted, abs=2)
     with pytest.raises(ConfigError, match="allowed: q_load"):
-        tuning.evaluate_active({"c_base": 1.0}, E40, 2, duration_s=3.0)
+        tuning.evaluate_ideal("active", {"c_base": 1.0}, E40, 2, duration_s=3.0)
+
+
+def test_the_exact_state_reference_is_the_lqr_law_through_an_ideal_damper() -> None:
+    # An lqr whose force costs everything asks for its c_base alone (the end-stop rule out
+    # of reach): through an ideal damper that is the plant's own passive damper at c_base,
+    # which timedomain.simulate gives independently; the reach only trims the slowest
+    # moments (the rectifier's dead zone), so the figures agree to 0.2 %.
+    from firmware_sim.physics.parameters import load_parameters
+    from firmware_sim.physics.timedomain import Plant, simulate
+
+    gains = {"q_deflection": 1.0, "q_sbds": 1.0, "r_force": 1.0, "c_base": 9_000.0, "stop_margin": 10.0}
+    run = tuning.evaluate_ideal("lqr_exact", gains, E40, 2, duration_s=3.0)
+    zr = tuning._road_profile(E40, 2, 3.0)
+    ref = simulate(Plant.from_parameters(load_parameters().replace(cs=9_000.0), "sbds"), zr)
+    keep = ref.t_s >= tuning.SETTLE_S
+    for name in tuning.METRICS:
+        rms = float(np.sqrt(np.mean(ref.channels[name][keep] ** 2)))
+        assert getattr(run, name) == pytest.approx(rms, rel=2e-3), name
+    with pytest.raises(ConfigError, match="needs no state"):
+        tuning.exact_state_run("fixed", {}, zr)
 
 
 @pytest.mark.parametrize("argv", [
@@ -206,7 +226,7 @@ def test_pareto_sweeps_the_harvest_weight_with_regeneration(tmp_path) -> None:
 
 
 def test_check_judges_every_law_against_the_fixed_damper_and_the_active_bound(tmp_path) -> None:
-    a_s = {"fixed": 10.0, "active": 7.0, "lqr": 8.5, "add": 9.5}
+    a_s = {"fixed": 10.0, "active": 7.0, "lqr_exact": 8.2, "lqr": 8.5, "add": 9.5}
 
     class Fake(FakeEvaluator):
         def figures(self, law, gains, *, regen=False):
@@ -218,4 +238,6 @@ def test_check_judges_every_law_against_the_fixed_damper_and_the_active_bound(tm
     assert rows["lqr"][2] == pytest.approx(-15.0) and rows["add"][2] == pytest.approx(-5.0)
     # Share of the active bound's improvement (-30 %) each law reaches.
     assert rows["lqr"][6] == pytest.approx(50.0) and rows["active"][6] == pytest.approx(100.0)
+    # With lqr among the laws, its exact-state reference is judged too.
+    assert rows["lqr_exact"][2] == pytest.approx(-18.0)
     assert (tmp_path / "check.json").is_file() and (tmp_path / "check.png").is_file()
