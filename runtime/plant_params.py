@@ -1,5 +1,6 @@
-"""The suspension parameter keys that both sides name: the firmware's plant (the truth) and
-the controller's own plant model (its belief) use these specs, units and ranges."""
+"""What the firmware's plant (the truth) and the controller's own plant model (its belief)
+share: the suspension parameter keys both name (specs, units and ranges) and the standard
+gravity both take the relative dynamic load over."""
 
 from __future__ import annotations
 

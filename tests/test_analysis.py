@@ -21,10 +21,11 @@ from firmware_sim.actuator.datasheet import load_datasheet
 from firmware_sim.actuator.identify import dead_zone_fundamental_ratio, diode_threshold_mps
 from firmware_sim.physics import frequency as fr
 from firmware_sim.physics.buffer import load_buffer
-from firmware_sim.physics.parameters import GRAVITY_MPS2, load_parameters
+from firmware_sim.physics.parameters import load_parameters
 from firmware_sim.physics.roads import RoadSpec, generate_road
 from firmware_sim.physics.timedomain import Plant, simulate
 from protocols.errors import ConfigError, RecordError
+from runtime.plant_params import GRAVITY_MPS2
 from tests.synthetic import synthesize_test_data
 
 

@@ -9,9 +9,10 @@ from hypothesis import strategies as st
 
 from firmware_sim.physics import frequency as fr
 from firmware_sim.physics.network import build_network
-from firmware_sim.physics.parameters import GRAVITY_MPS2, load_parameters
+from firmware_sim.physics.parameters import load_parameters
 from firmware_sim.physics.timedomain import Plant, simulate, steady_state_amplitude
 from protocols.errors import ConfigError
+from runtime.plant_params import GRAVITY_MPS2
 
 P = load_parameters()
 F = np.geomspace(0.1, 100, 400)

@@ -19,8 +19,9 @@ from typing import Literal
 
 import numpy as np
 
-from firmware_sim.physics.parameters import GRAVITY_MPS2, SuspensionParameters
+from firmware_sim.physics.parameters import SuspensionParameters
 from protocols.errors import ConfigError
+from runtime.plant_params import GRAVITY_MPS2
 
 ROAD = "r"
 #: The fixed frame of the rig (a node held at zero displacement), e.g. a fixed sprung mass.

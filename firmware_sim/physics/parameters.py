@@ -15,7 +15,7 @@ from typing import Any
 
 from protocols.errors import ConfigError
 from runtime.config import Quantity, QuantitySpec, dump_quantities, load_parsed, parse_quantities
-from runtime.plant_params import GRAVITY_MPS2, SHARED_PLANT_SPECS
+from runtime.plant_params import SHARED_PLANT_SPECS
 
 #: What a suspension parameter file may hold: SI unit and the physically allowed range.
 #: Ranges are wide sanity bounds (positivity, finiteness); calibration bounds are
