@@ -270,10 +270,10 @@ def cmd_duty_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def _list_of(name: str, kind: Callable[[str], float], allowed: str,
-             ok: Callable[[float], bool]) -> Callable[[str], tuple[float, ...]]:
+def _list_of(name: str, kind: Callable[[str], Any], allowed: str,
+             ok: Callable[[Any], bool]) -> Callable[[str], tuple[Any, ...]]:
     """An argparse type: a comma-separated list of ``kind``, none empty, each passing ``ok``."""
-    def conv(text: str) -> tuple[float, ...]:
+    def conv(text: str) -> tuple[Any, ...]:
         try:
             values = tuple(kind(x) for x in text.split(",") if x.strip())
         except ValueError:
@@ -398,7 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--rate-hz", type=_positive("--rate-hz"), default=500.0, help="with --delivered: control rate")
     sp.set_defaults(func=cmd_duty_sweep)
     sp = common("tune", "tune a control law on the one-process closed loop against the best fixed damper")
-    sp.add_argument("--law", help="law to tune (fixed: the baseline; active: the upper bound)")
+    sp.add_argument("--law", help="law to tune (fixed: the baseline; active: the upper bound; lqr_exact: the lqr "
+                                         "law on the true state through an ideal damper)")
     sp.add_argument("--check", action="store_true", help="every law at its shipped gains against the baselines")
     sp.add_argument("--laws", help="with --check: comma-separated laws (default all)")
     sp.add_argument("--roads", default="D60,E40,F20", help="CLASS+km/h, comma-separated (default D60,E40,F20)")

@@ -209,13 +209,15 @@ def evaluate_ideal(law: str, gains: Mapping[str, float], road: Road, seed: int, 
     Raises
     ------
     ConfigError
-        Unknown gain or a weight out of range.
+        Unknown reference, unknown gain or a weight out of range.
     """
     from firmware_sim.physics.parameters import load_parameters
 
+    if law not in IDEAL:
+        raise ConfigError(f"unknown reference {law!r}; allowed: {', '.join(IDEAL)}", key="--law")
     zr = _road_profile(road, seed, duration_s)
     log = (active_run(gains, zr, configuration=configuration, rate_hz=rate_hz) if law == "active" else
-           exact_state_run("lqr", gains, zr, configuration=configuration, rate_hz=rate_hz))
+           exact_state_run(IDEAL[law], gains, zr, configuration=configuration, rate_hz=rate_hz))
     return _metrics(log, load_parameters().Mh if configuration == "sbds" else math.inf)
 
 
@@ -265,9 +267,10 @@ def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, c
     """A model-based law on the plant's true state, through an ideal damper: what the
     law would give with an exact observer, exact sensors and no circuit.
 
-    ``law`` (``lqr``) is built as the controller builds it (shipped gains, ``gains`` on
-    top, the energy-consumption range); each period it is asked for its damping with the
-    true state, which is clipped to that mode's reach at the present absorber velocity
+    ``law`` (``lqr``) is built from the controller's config as the controller builds it
+    (shipped gains, ``gains`` on top), with regeneration off, so its range is the
+    energy-consumption mode's; each period it is asked for its damping with the true
+    state, which is clipped to that mode's reach at the present absorber velocity
     (:meth:`ActuatorModel.damping_range`: the diode drops and the current limit); within
     the period the force follows the velocity. The gap between this and the law in the
     closed loop is what estimation, sensing and the circuit cost; the gap between this
@@ -425,7 +428,7 @@ _LQR_GAINS = (GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7), 
               GainSpec("c_base", 1_000.0, 46_000.0), GainSpec("stop_margin", 0.5, 2.0, log=False))
 #: What the tuner varies per law, and where (assumed search boxes: the laws' physical
 #: scales; the bounds a config may set are the laws' own, wider ones). ``active`` is the
-#: upper bound's LQR.
+#: upper bound's LQR, ``lqr_exact`` the lqr law's gains (:data:`IDEAL`).
 TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "fixed": (GainSpec("c", 1_000.0, 46_000.0),),
     "skyhook_onoff": (GainSpec("c_min", 150.0, 20_000.0), GainSpec("c_max", 5_000.0, 46_000.0)),
@@ -440,16 +443,18 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
                GainSpec("r_force", 1e-11, 1e-6)),
 }
 #: The references on the plant with an ideal element in the absorber's place, by the name
-#: the tuner and ``--check`` give them: ``active`` the upper bound (an ideal force actuator,
-#: :func:`active_run`), ``lqr_exact`` the lqr law on the true state through an ideal damper
+#: the tuner and ``--check`` give them, and the law whose design each takes: ``active`` the
+#: upper bound (an ideal force actuator driven by the lqr law's LQR, :func:`active_run`),
+#: ``lqr_exact`` the lqr law itself on the true state through an ideal damper
 #: (:func:`exact_state_run`, the lqr law's gains).
-IDEAL = ("active", "lqr_exact")
+IDEAL: Mapping[str, str] = {"active": "lqr", "lqr_exact": "lqr"}
 #: The weights the active bound takes (the lqr law's design weights).
 ACTIVE_GAINS = ("q_load", "q_deflection", "q_sbds", "r_force")
 #: The active bound's weights where a report needs them (tuned: ``sbds-theory tune --law
 #: active --roads D60,E40,F20 --seeds 1,2,3 --duration-s 20 --configuration sbds --rate-hz
-#: 500 --maxfev 80``, against the best fixed damper of the same settings, 16 798 N*s/m; at
-#: the constraints' edge, F20's deflection +5.05 %).
+#: 500 --maxfev 80``, against the best fixed damper of the same settings, 16 798 N*s/m).
+#: Marginally infeasible: F20's deflection is +5.05 % against the 5 % allowed, so ``--check``
+#: hatches it; the bound is overstated there by that much.
 ACTIVE_WEIGHTS: Mapping[str, float] = {"q_load": 76.5392, "q_deflection": 67160.8, "q_sbds": 91928.0,
                                        "r_force": 4.80823e-08}
 
@@ -468,7 +473,7 @@ def shipped_gains(law: str) -> dict[str, float]:
         raise ConfigError(f"unknown law {law!r}; allowed: {', '.join(TUNABLE)}", key="--law")
     if law == "active":
         return {spec.name: float(ACTIVE_WEIGHTS[spec.name]) for spec in TUNABLE[law]}
-    params = getattr(ControllerConfig().laws, "lqr" if law == "lqr_exact" else law)
+    params = getattr(ControllerConfig().laws, IDEAL.get(law, law))
     out = {}
     for spec in TUNABLE[law]:
         value = getattr(params, spec.name)
@@ -692,7 +697,11 @@ def write_result(path: Path, tuned: Tuned, settings: Settings, command: str) -> 
 
 
 def toml_snippet(tuned: Tuned, command: str) -> str:
-    """The ``[laws.NAME]`` lines of the tuned gains, with provenance and the command."""
+    """The ``[laws.NAME]`` lines of the tuned gains, with provenance and the command (for a
+    reference of :data:`IDEAL`, commented: it is not a controller law)."""
+    if tuned.law in IDEAL:
+        return "\n".join([f"# {tuned.law}: a reference, not a controller law; tuned: {command}",
+                          *(f"# {k} = {v:.6g}" for k, v in tuned.gains.items())])
     lines = [f"[laws.{tuned.law}]  # tuned: {command}"]
     lines += [f"{k} = {v:.6g}" for k, v in tuned.gains.items()]
     return "\n".join(lines)
@@ -705,6 +714,7 @@ __all__ = [
     "CONSTRAINT_SLACK",
     "DEFAULT_DURATION_S",
     "DEFAULT_SEEDS",
+    "IDEAL",
     "METRICS",
     "PENALTY",
     "SETTLE_S",
@@ -759,8 +769,9 @@ def best_fixed(evaluator: Evaluator, out: Path, *, maxfev: int, refresh: bool = 
 
 
 def tune(law: str, evaluator: Evaluator, out: Path, *, maxfev: int, fixed_maxfev: int = 25) -> dict[str, Any]:
-    """Tune ``law`` (``fixed``: the baseline itself; ``active``: the upper bound) against
-    the best fixed damper; write ``tune_<law>.json`` into ``out``.
+    """Tune ``law`` (``fixed``: the baseline itself; ``active``: the upper bound;
+    ``lqr_exact``: the lqr law on the true state) against the best fixed damper; write
+    ``tune_<law>.json`` into ``out``.
 
     Raises
     ------
@@ -786,7 +797,8 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
           fixed_c: float | None = None) -> dict[str, Any]:
     """Each law at the controller's shipped gains against the best fixed damper and the
     upper bound (its tuned weights when ``out`` holds them for these settings, else
-    :data:`ACTIVE_WEIGHTS`).
+    :data:`ACTIVE_WEIGHTS`), and ``lqr_exact`` at the lqr law's gains when lqr is among
+    ``laws``.
 
     Parameters
     ----------

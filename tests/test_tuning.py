@@ -187,6 +187,8 @@ def test_the_exact_state_reference_is_the_lqr_law_through_an_ideal_damper() -> N
         assert getattr(run, name) == pytest.approx(rms, rel=2e-3), name
     with pytest.raises(ConfigError, match="needs no state"):
         tuning.exact_state_run("fixed", {}, zr)
+    with pytest.raises(ConfigError, match="allowed: active, lqr_exact"):
+        tuning.evaluate_ideal("lqr", {}, E40, 2, duration_s=3.0)
 
 
 @pytest.mark.parametrize("argv", [
@@ -201,6 +203,8 @@ def test_the_exact_state_reference_is_the_lqr_law_through_an_ideal_damper() -> N
     ["tune", "--pareto", "--law", "fixed", "--roads", "E40"],
     ["tune", "--pareto", "--law", "lqr", "--weights", "0,2"],
     ["tune", "--check", "--fixed-c", "1", "--roads", "E40"],
+    ["tune", "--check", "--laws", "lqr_exact"],
+    ["tune", "--pareto", "--law", "lqr_exact", "--roads", "E40"],
 ], ids=" ".join)
 def test_bad_tuning_input_is_one_line_and_exit_2(argv: list[str], tmp_path, capsys) -> None:
     try:
