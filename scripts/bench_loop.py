@@ -18,6 +18,10 @@ the wall clock. Figures:
   bus stamps seen there (the earlier method; the monitor costs CPU and bridge fan-out);
 - CPU per process (user + system over the run, % of one core).
 
+``--live-monitor`` runs each rate again, back to back, with ``sbds-monitor`` attached (and
+its page in headless Chromium unless ``--page none``); ``--pairs N`` repeats the pair and,
+from 3 pairs on, prints each cost figure's median and range without and with it.
+
 With ``--live-monitor`` each rate runs twice, back to back: without, then with ``sbds-monitor``
 attached to the bus and its page open in headless Chromium (where Debian's chromium and
 chromium-driver are installed; else the monitor alone, and it says so; ``--page none``: the
