@@ -105,11 +105,9 @@ def _active_bound(section: SectionInput, fixed: Sequence[TestAnalysis]) -> dict[
         if key not in cache:
             log = tuning.active_run(weights, test.channels["exciter_disp"], configuration=a.configuration,
                                     rate_hz=float(a.meta.get("loop_rate_hz", 500.0)))
-            keep = log["t_s"] >= a.settle_s
-            cache[key] = {m: float(np.sqrt(np.mean(np.square(log[m][keep])))) for m in tuning.METRICS}
-            d = log["sbds_deformation"][keep]
-            cache[key]["stop_engagements"] = float(tuning.stop_engagements(
-                d, section.params.Mh if a.configuration == "sbds" else math.inf))
+            run = tuning.run_metrics(log, section.params.Mh if a.configuration == "sbds" else math.inf,
+                                     settle_s=a.settle_s)
+            cache[key] = {m: getattr(run, m) for m in (*tuning.METRICS, "stop_engagements")}
         runs.append(cache[key])
     section.fig_dir.mkdir(parents=True, exist_ok=True)
     cache_path.write_text(json.dumps(cache, indent=1), encoding="utf-8")

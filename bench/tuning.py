@@ -135,8 +135,12 @@ def stop_engagements(deformation_m: np.ndarray, stroke_m: float) -> int:
     return int(np.count_nonzero(out[1:] & ~out[:-1]))
 
 
-def _metrics(log: Mapping[str, np.ndarray], stroke_m: float, ledger: Any = None) -> RunMetrics:
-    keep = log["t_s"] >= SETTLE_S
+def run_metrics(log: Mapping[str, np.ndarray], stroke_m: float, ledger: Any = None, *,
+                settle_s: float = SETTLE_S) -> RunMetrics:
+    """The :class:`RunMetrics` of one run's plant log (``t_s``, the :data:`METRICS` and
+    ``sbds_deformation``) after ``settle_s``, against the SBDS stroke ``stroke_m``, with the
+    energy figures of ``ledger`` when given."""
+    keep = log["t_s"] >= settle_s
     rms = {m: float(np.sqrt(np.mean(np.square(log[m][keep])))) for m in METRICS}
     energy: dict[str, float] = {}
     if ledger is not None:
@@ -178,7 +182,7 @@ def evaluate(law: str, gains: Mapping[str, float], road: Road, seed: int, *, dur
     run = run_reference_loop(zr, configuration=configuration, law=law, rate_hz=rate_hz, seed=seed,
                              flags=law_flags(law, gains, configuration=configuration, regen=regen))
     stroke = load_parameters().Mh if configuration == "sbds" else math.inf
-    return _metrics(run.log, stroke, run.ledger)
+    return run_metrics(run.log, stroke, run.ledger)
 
 
 def relative_state_map(nodes: Sequence[str], sbds: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -218,7 +222,7 @@ def evaluate_ideal(law: str, gains: Mapping[str, float], road: Road, seed: int, 
     zr = _road_profile(road, seed, duration_s)
     log = (active_run(gains, zr, configuration=configuration, rate_hz=rate_hz) if law == "active" else
            exact_state_run(IDEAL[law], gains, zr, configuration=configuration, rate_hz=rate_hz))
-    return _metrics(log, load_parameters().Mh if configuration == "sbds" else math.inf)
+    return run_metrics(log, load_parameters().Mh if configuration == "sbds" else math.inf)
 
 
 def active_run(gains: Mapping[str, float], zr_m: np.ndarray, *, configuration: str = "sbds",
@@ -327,9 +331,10 @@ def _ideal_absorber_run(zr_m: np.ndarray, command: Callable[[np.ndarray, float],
     log: dict[str, list[float]] = {name: [] for name in ("t_s", *METRICS, "sbds_deformation")}
     force, damping = 0.0, 0.0
     for k in range(len(zr) - 1):
+        v_abs = float(v_row @ plant.x)
         if k % steps == 0:
-            force, damping = command(rel @ plant.x + road_col * plant.zr, float(v_row @ plant.x))
-        plant.step(zr[k + 1], force_n=force + damping * float(v_row @ plant.x), cs=0.0)
+            force, damping = command(rel @ plant.x + road_col * plant.zr, v_abs)
+        plant.step(zr[k + 1], force_n=force + damping * v_abs, cs=0.0)
         y = plant.outputs_now()
         log["t_s"].append((k + 1) * plant.dt_s)
         for name in METRICS:
@@ -736,6 +741,7 @@ __all__ = [
     "optimise",
     "parse_roads",
     "run_job",
+    "run_metrics",
     "score",
     "shipped_gains",
     "stop_engagements",
