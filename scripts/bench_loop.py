@@ -18,16 +18,13 @@ the wall clock. Figures:
   bus stamps seen there (the earlier method; the monitor costs CPU and bridge fan-out);
 - CPU per process (user + system over the run, % of one core).
 
-``--live-monitor`` runs each rate again, back to back, with ``sbds-monitor`` attached (and
-its page in headless Chromium unless ``--page none``); ``--pairs N`` repeats the pair and,
-from 3 pairs on, prints each cost figure's median and range without and with it.
-
 With ``--live-monitor`` each rate runs twice, back to back: without, then with ``sbds-monitor``
 attached to the bus and its page open in headless Chromium (where Debian's chromium and
 chromium-driver are installed; else the monitor alone, and it says so; ``--page none``: the
 monitor alone, as when the page is watched from another computer), and a last line per
 rate gives the change of period error p99, latency p99 and overruns: what watching the run
-costs the HIL (issue 16).
+costs the HIL (issue 16). ``--pairs N`` repeats the pair and, from 3 pairs on, prints each
+cost figure's median and range without and with the monitor.
 
     python scripts/bench_loop.py [--duration-s 60] [--rates 500,1000] [--bus all|remote|socketcan]
     python scripts/bench_loop.py --rates 1000 --live-monitor
