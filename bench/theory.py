@@ -292,6 +292,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.check == (args.law is not None) and not args.pareto:
         raise ConfigError("give either --law NAME (tune it) or --check (every law against the baselines)",
                           key="--law")
+    if args.clairvoyant and not args.check:
+        raise ConfigError("goes with --check (it is a reference, not a law to tune)",
+                          key="--clairvoyant")
     if args.pareto and (args.check or args.law is None):
         raise ConfigError("--pareto needs --law NAME (the law whose harvest weight is swept), not --check",
                           key="--pareto")
@@ -315,12 +318,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
             from controller.laws import LAW_NAMES
 
             payload = tuning.check(laws or list(LAW_NAMES), evaluator, out, fixed_maxfev=args.fixed_maxfev,
-                                   fixed_c=args.fixed_c)
+                                   fixed_c=args.fixed_c, clairvoyant=args.clairvoyant)
             text = (f"each law at its shipped gains against the best fixed damper (c = "
                     f"{payload['baseline']['gains']['c']:.0f} N*s/m); means over seeds "
                     f"{','.join(map(str, settings.seeds))}, {settings.duration_s:g} s, {settings.configuration}\n"
                     + _table(tuning.check_table(payload), ("law", "road", "a_s [%]", "load [%]", "defl [%]",
-                                                           "stops [+n]", "of active [%]"))
+                                                           "stops [+n]", "of active [%]", "of clairvoyant [%]"))
                     + f"\nfigure and JSON in {out}")
         else:
             payload = tuning.tune(args.law, evaluator, out, maxfev=args.maxfev, fixed_maxfev=args.fixed_maxfev)
@@ -412,6 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--fixed-maxfev", type=int, default=25, help="evaluations of the fixed damper's search")
     sp.add_argument("--fixed-c", type=_positive("--fixed-c"),
                     help="with --check: judge against this fixed damping [N*s/m] instead of searching it")
+    sp.add_argument("--clairvoyant", action="store_true",
+                    help="with --check: also the damping optimised with the road known in advance (about 1 min a run)")
     sp.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     sp.add_argument("--pareto", action="store_true", help="with --law: sweep its harvest weight, regeneration on")
     sp.add_argument("--weights", type=_list_of("--weights", float, "numbers in [0, 1]", lambda v: 0.0 <= v <= 1.0),

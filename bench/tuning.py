@@ -26,6 +26,11 @@ start for every law and for the baselines.
   (:func:`exact_state_run`). What the lqr law loses against it is the cost of estimation,
   sensing and the circuit; what it lacks against the upper bound is what a damper cannot
   do (push, or go beyond its reach).
+- Beside them, ``clairvoyant`` (``tune --check --clairvoyant``): the damping schedule
+  optimised over the whole road known in advance (:mod:`bench.clairvoyant`), held to the
+  same constraints. What a law lacks against it is what knowing the road ahead is worth
+  to a damper. With that knowledge a damper can beat the active bound, which is the LQR's
+  causal design, not a limit of the plant.
 - The optimiser: scipy's bounded Powell (for one gain, Brent's method) in a normalised
   box of each law's tunable gains (:data:`TUNABLE`: log scale for scales, linear for
   shares), from the shipped defaults.
@@ -208,20 +213,28 @@ def evaluate_ideal(law: str, gains: Mapping[str, float], road: Road, seed: int, 
                    rate_hz: float = 500.0) -> RunMetrics:
     """A run of the plant with an ideal element in the absorber's place on a bench road:
     :func:`active_run` for ``active`` (the upper bound), :func:`exact_state_run` of the lqr
-    law for ``lqr_exact``.
+    law for ``lqr_exact``, :func:`bench.clairvoyant.clairvoyant_run` against the fixed
+    damper ``gains["c"]`` for ``clairvoyant``.
 
     Raises
     ------
     ConfigError
         Unknown reference, unknown gain or a weight out of range.
     """
+    from bench.clairvoyant import clairvoyant_run
     from firmware_sim.physics.parameters import load_parameters
 
     if law not in IDEAL:
         raise ConfigError(f"unknown reference {law!r}; allowed: {', '.join(IDEAL)}", key="--law")
     zr = _road_profile(road, seed, duration_s)
-    log = (active_run(gains, zr, configuration=configuration, rate_hz=rate_hz) if law == "active" else
-           exact_state_run(IDEAL[law], gains, zr, configuration=configuration, rate_hz=rate_hz))
+    if law == "active":
+        log = active_run(gains, zr, configuration=configuration, rate_hz=rate_hz)
+    elif law == "clairvoyant":
+        if set(gains) != {"c"}:
+            raise ConfigError("the clairvoyant damper takes the fixed damper's c alone; allowed: c", key="c")
+        log = clairvoyant_run(zr, gains["c"], configuration=configuration, rate_hz=rate_hz)
+    else:
+        log = exact_state_run(IDEAL[law], gains, zr, configuration=configuration, rate_hz=rate_hz)
     return run_metrics(log, load_parameters().Mh if configuration == "sbds" else math.inf)
 
 
@@ -260,10 +273,11 @@ def active_run(gains: Mapping[str, float], zr_m: np.ndarray, *, configuration: s
     gain = law.gain  # type: ignore[attr-defined]
     f_max = load_actuator_model().max_force_n
 
-    def command(state: np.ndarray, v_abs: float) -> tuple[float, float]:
-        return min(max(-float(gain @ state), -f_max), f_max), 0.0
+    def command(state: np.ndarray, v_abs: float) -> Callable[[float], float]:
+        force = min(max(-float(gain @ state), -f_max), f_max)
+        return lambda v: force
 
-    return _ideal_absorber_run(zr_m, command, configuration=configuration, rate_hz=rate_hz)
+    return ideal_absorber_run(zr_m, command, configuration=configuration, rate_hz=rate_hz)
 
 
 def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, configuration: str = "sbds",
@@ -304,20 +318,21 @@ def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, c
         raise ConfigError(f"law {law!r} needs no state; allowed: a model-based law, e.g. lqr", key="--law")
     bound = bound.with_plant(load_plant_model(), sbds=configuration == "sbds")
 
-    def command(state: np.ndarray, v_abs: float) -> tuple[float, float]:
+    def command(state: np.ndarray, v_abs: float) -> Callable[[float], float]:
         est = Estimate(0.0, 0.0, 0.0, 0.0, 0.0, v_abs, state=state)
         reach = model.damping_range(Mode.ENERGY, v_abs)
-        return 0.0, min(max(bound.target_damping(est), reach.min_n_s_per_m), reach.max_n_s_per_m)
+        damping = min(max(bound.target_damping(est), reach.min_n_s_per_m), reach.max_n_s_per_m)
+        return lambda v: damping * v
 
-    return _ideal_absorber_run(zr_m, command, configuration=configuration, rate_hz=rate_hz)
+    return ideal_absorber_run(zr_m, command, configuration=configuration, rate_hz=rate_hz)
 
 
-def _ideal_absorber_run(zr_m: np.ndarray, command: Callable[[np.ndarray, float], tuple[float, float]], *,
-                        configuration: str, rate_hz: float) -> dict[str, np.ndarray]:
+def ideal_absorber_run(zr_m: np.ndarray, command: Callable[[np.ndarray, float], Callable[[float], float]], *,
+                       configuration: str, rate_hz: float) -> dict[str, np.ndarray]:
     """The firmware's plant with an ideal element in the absorber's place: each control
-    period ``command(state, v_abs)`` (the controller's plant-model state, true) gives a
-    force and a damping held over the period; each plant step applies the force plus the
-    damping times the absorber velocity."""
+    period ``command(state, v_abs)`` (the controller's plant-model state, true, and the
+    absorber velocity) gives the period's force law, a function of the absorber velocity
+    that each plant step applies. Returns the plant log (as :func:`active_run`)."""
     from firmware_sim.physics.parameters import load_parameters
     from firmware_sim.physics.timedomain import Plant
 
@@ -329,12 +344,11 @@ def _ideal_absorber_run(zr_m: np.ndarray, command: Callable[[np.ndarray, float],
     rel, road_col = relative_state_map(plant.net.nodes, sbds)
     v_row = plant.absorber_velocity_row
     log: dict[str, list[float]] = {name: [] for name in ("t_s", *METRICS, "sbds_deformation")}
-    force, damping = 0.0, 0.0
     for k in range(len(zr) - 1):
         v_abs = float(v_row @ plant.x)
         if k % steps == 0:
-            force, damping = command(rel @ plant.x + road_col * plant.zr, v_abs)
-        plant.step(zr[k + 1], force_n=force + damping * v_abs, cs=0.0)
+            force_of = command(rel @ plant.x + road_col * plant.zr, v_abs)
+        plant.step(zr[k + 1], force_n=force_of(v_abs), cs=0.0)
         y = plant.outputs_now()
         log["t_s"].append((k + 1) * plant.dt_s)
         for name in METRICS:
@@ -451,8 +465,10 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
 #: the tuner and ``--check`` give them, and the law whose design each takes: ``active`` the
 #: upper bound (an ideal force actuator driven by the lqr law's LQR, :func:`active_run`),
 #: ``lqr_exact`` the lqr law itself on the true state through an ideal damper
-#: (:func:`exact_state_run`, the lqr law's gains).
-IDEAL: Mapping[str, str] = {"active": "lqr", "lqr_exact": "lqr"}
+#: (:func:`exact_state_run`, the lqr law's gains), ``clairvoyant`` the damping schedule
+#: optimised with the road known in advance (:mod:`bench.clairvoyant`, held to the fixed
+#: damper's constraints).
+IDEAL: Mapping[str, str] = {"active": "lqr", "lqr_exact": "lqr", "clairvoyant": "fixed"}
 #: The weights the active bound takes (the lqr law's design weights).
 ACTIVE_GAINS = ("q_load", "q_deflection", "q_sbds", "r_force")
 #: The active bound's weights where a report needs them (tuned: ``sbds-theory tune --law
@@ -800,7 +816,7 @@ def tune(law: str, evaluator: Evaluator, out: Path, *, maxfev: int, fixed_maxfev
 
 
 def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev: int = 25,
-          fixed_c: float | None = None) -> dict[str, Any]:
+          fixed_c: float | None = None, clairvoyant: bool = False) -> dict[str, Any]:
     """Each law at the controller's shipped gains against the best fixed damper and the
     upper bound (its tuned weights when ``out`` holds them for these settings, else
     :data:`ACTIVE_WEIGHTS`), and ``lqr_exact`` at the lqr law's gains when lqr is among
@@ -811,6 +827,8 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
     fixed_c : float, optional
         The fixed damper to judge against [N*s/m] (one found with other settings, to spare
         its search); None: the best fixed damper for these settings (cached or searched).
+    clairvoyant : bool
+        Also the clairvoyant damper (:mod:`bench.clairvoyant`; about a minute per run).
 
     Raises
     ------
@@ -835,8 +853,9 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
     active_gains = cached["gains"] if cached is not None else dict(ACTIVE_WEIGHTS)
     evaluator.say(f"active bound: {'tuned here' if cached else 'bench.tuning.ACTIVE_WEIGHTS'}")
     rows: dict[str, Any] = {}
-    for law in ("active", *(["lqr_exact"] if "lqr" in laws else []), *laws):
-        gains = active_gains if law == "active" else {}
+    references = ("active", *(["clairvoyant"] if clairvoyant else []), *(["lqr_exact"] if "lqr" in laws else []))
+    for law in (*references, *laws):
+        gains = (active_gains if law == "active" else {"c": baseline.gains["c"]} if law == "clairvoyant" else {})
         t0 = time.monotonic()
         figs = evaluator.figures(law, gains)
         sc = score(figs, baseline.figures)
@@ -844,11 +863,14 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
                      "objective": sc.objective, "feasible": sc.feasible}
         evaluator.say(f"  {law}: objective {sc.objective:.4f}{'' if sc.feasible else ' (constraints not met)'} "
                       f"({time.monotonic() - t0:.0f} s)")
-    active = rows["active"]["change_pct"]
-    for law, row in rows.items():
-        row["share_of_possible_pct"] = {
-            road: (100.0 * ch["sprung_acc"] / active[road]["sprung_acc"] if active[road]["sprung_acc"] < 0
-                   else math.nan) for road, ch in row["change_pct"].items()}
+    def share_of(reference: str, change: Mapping[str, Mapping[str, float]]) -> dict[str, float]:
+        ref = rows[reference]["change_pct"] if reference in rows else {}
+        return {road: (100.0 * ch["sprung_acc"] / ref[road]["sprung_acc"]
+                       if road in ref and ref[road]["sprung_acc"] < 0 else math.nan) for road, ch in change.items()}
+
+    for row in rows.values():
+        row["share_of_possible_pct"] = share_of("active", row["change_pct"])
+        row["share_of_clairvoyant_pct"] = share_of("clairvoyant", row["change_pct"])
     payload = {"settings": evaluator.settings.key(), "baseline": baseline.as_json(), "active_gains": active_gains,
                "laws": rows}
     (out / "check.json").write_text(json.dumps(payload, indent=2, default=float), encoding="utf-8")
@@ -857,12 +879,14 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
 
 
 def check_table(payload: Mapping[str, Any]) -> list[tuple[Any, ...]]:
-    """Rows ``law, road, a_s %, load %, deflection %, engagements, share %`` of a check."""
+    """Rows ``law, road, a_s %, load %, deflection %, engagements, share of the active
+    bound %, share of the clairvoyant damper %`` (nan where it was not run) of a check."""
     rows = []
     for law, row in payload["laws"].items():
         for road, ch in row["change_pct"].items():
             rows.append((law, road, ch["sprung_acc"], ch["dynamic_load"], ch["deflection"],
-                         ch["stop_engagements"], row["share_of_possible_pct"][road]))
+                         ch["stop_engagements"], row["share_of_possible_pct"][road],
+                         row.get("share_of_clairvoyant_pct", {}).get(road, math.nan)))
     return rows
 
 

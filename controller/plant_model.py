@@ -122,6 +122,33 @@ class LinearPlant:
             raise KeyError(f"unknown output {output!r}; allowed: {', '.join(OUTPUTS)}") from None
         return OutputRow(self.C[i], float(self.d_force[i]), float(self.d_road[i]), float(self.d_const[i]))
 
+    def zoh(self, dt_s: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Zero-order-hold discretisation over ``dt_s``, every input held over the step.
+
+        Returns
+        -------
+        Ad : ndarray
+            ``exp(A dt)``.
+        bd_force, bd_road, bd_const : ndarray
+            What a unit force, a unit road velocity and the regime's constant input add
+            over one step.
+
+        Raises
+        ------
+        ValueError
+            ``dt_s`` not finite and positive.
+        """
+        if not (np.isfinite(dt_s) and dt_s > 0):
+            raise ValueError(f"step {dt_s!r} s; allowed: finite and > 0")
+        n = self.A.shape[0]
+        big = np.zeros((n + 3, n + 3))
+        big[:n, :n] = self.A * dt_s
+        big[:n, n] = self.b_force * dt_s
+        big[:n, n + 1] = self.b_road * dt_s
+        big[:n, n + 2] = self.b_const * dt_s
+        e = scipy.linalg.expm(big)
+        return e[:n, :n], e[:n, n], e[:n, n + 1], e[:n, n + 2]
+
     def discretise(self, dt_s: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """Zero-order-hold discretisation over ``dt_s`` with a white road velocity.
 
@@ -142,15 +169,8 @@ class LinearPlant:
         ValueError
             ``dt_s`` not finite and positive.
         """
-        if not (np.isfinite(dt_s) and dt_s > 0):
-            raise ValueError(f"step {dt_s!r} s; allowed: finite and > 0")
+        ad, bd, _, bc = self.zoh(dt_s)
         n = self.A.shape[0]
-        big = np.zeros((n + 2, n + 2))
-        big[:n, :n] = self.A * dt_s
-        big[:n, n] = self.b_force * dt_s
-        big[:n, n + 1] = self.b_const * dt_s
-        e = scipy.linalg.expm(big)
-        ad, bd, bc = e[:n, :n], e[:n, n], e[:n, n + 1]
         g = self.b_road.reshape(-1, 1)
         van = np.zeros((2 * n, 2 * n))
         van[:n, :n] = -self.A * dt_s

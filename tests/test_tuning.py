@@ -187,7 +187,7 @@ def test_the_exact_state_reference_is_the_lqr_law_through_an_ideal_damper() -> N
         assert getattr(run, name) == pytest.approx(rms, rel=2e-3), name
     with pytest.raises(ConfigError, match="needs no state"):
         tuning.exact_state_run("fixed", {}, zr)
-    with pytest.raises(ConfigError, match="allowed: active, lqr_exact"):
+    with pytest.raises(ConfigError, match="allowed: active, lqr_exact, clairvoyant"):
         tuning.evaluate_ideal("lqr", {}, E40, 2, duration_s=3.0)
 
 
@@ -205,6 +205,7 @@ def test_the_exact_state_reference_is_the_lqr_law_through_an_ideal_damper() -> N
     ["tune", "--check", "--fixed-c", "1", "--roads", "E40"],
     ["tune", "--check", "--laws", "lqr_exact"],
     ["tune", "--pareto", "--law", "lqr_exact", "--roads", "E40"],
+    ["tune", "--law", "lqr", "--clairvoyant"],
 ], ids=" ".join)
 def test_bad_tuning_input_is_one_line_and_exit_2(argv: list[str], tmp_path, capsys) -> None:
     try:
@@ -230,10 +231,12 @@ def test_pareto_sweeps_the_harvest_weight_with_regeneration(tmp_path) -> None:
 
 
 def test_check_judges_every_law_against_the_fixed_damper_and_the_active_bound(tmp_path) -> None:
-    a_s = {"fixed": 10.0, "active": 7.0, "lqr_exact": 8.2, "lqr": 8.5, "add": 9.5}
+    a_s = {"fixed": 10.0, "active": 7.0, "clairvoyant": 6.0, "lqr_exact": 8.2, "lqr": 8.5, "add": 9.5}
+    asked = {}
 
     class Fake(FakeEvaluator):
         def figures(self, law, gains, *, regen=False):
+            asked[law] = dict(gains)
             return {"E40": tuning.RoadFigures(a_s[law], 1.0, 0.03, 10.0)}
 
     payload = tuning.check(["lqr", "add"], Fake(None), tmp_path, fixed_c=17_000.0)
@@ -242,6 +245,14 @@ def test_check_judges_every_law_against_the_fixed_damper_and_the_active_bound(tm
     assert rows["lqr"][2] == pytest.approx(-15.0) and rows["add"][2] == pytest.approx(-5.0)
     # Share of the active bound's improvement (-30 %) each law reaches.
     assert rows["lqr"][6] == pytest.approx(50.0) and rows["active"][6] == pytest.approx(100.0)
-    # With lqr among the laws, its exact-state reference is judged too.
+    # With lqr among the laws, its exact-state reference is judged too; the clairvoyant
+    # damper only when asked for.
     assert rows["lqr_exact"][2] == pytest.approx(-18.0)
+    assert "clairvoyant" not in rows and math.isnan(rows["lqr"][7])
     assert (tmp_path / "check.json").is_file() and (tmp_path / "check.png").is_file()
+    # Asked for, it is held to the fixed damper judged against, and each law's share of
+    # its improvement (-40 %) is given.
+    rows = {r[0]: r for r in tuning.check_table(tuning.check(["lqr"], Fake(None), tmp_path, fixed_c=17_000.0,
+                                                             clairvoyant=True))}
+    assert asked["clairvoyant"] == {"c": 17_000.0}
+    assert rows["clairvoyant"][2] == pytest.approx(-40.0) and rows["lqr"][7] == pytest.approx(37.5)

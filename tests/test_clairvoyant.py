@@ -1,0 +1,88 @@
+"""The clairvoyant damper (bench/clairvoyant.py): design model, adjoint, optimum, replay."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench import clairvoyant as cv
+from bench import tuning
+from protocols.errors import ConfigError
+
+E40 = tuning.Road("E", 40.0)
+DT_S = 1e-4
+C_FIXED = 16_798.0
+
+
+def road(seconds: float = 3.0, seed: int = 2) -> np.ndarray:
+    return tuning._road_profile(E40, seed, seconds)
+
+
+def rms(prob: cv.Problem, u: np.ndarray) -> np.ndarray:
+    counted = len(prob.d.road_v) - prob.d.first
+    return np.sqrt(prob.sums(u) / counted)
+
+
+@pytest.mark.parametrize("configuration", ["sbds", "original"])
+def test_the_gradient_is_the_adjoint_of_the_design_model(configuration: str) -> None:
+    # E 40 drives the SBDS into its stops within the first seconds, so the contact
+    # blend's terms are in the gradient too.
+    prob = cv.Problem(cv.design(road(), DT_S, configuration=configuration))
+    rng = np.random.default_rng(5)
+    u = rng.uniform(0.0, prob.d.u_max, prob.periods)
+    weights = rng.uniform(0.5, 2.0, prob.d.out_c.shape[1])
+    prob.sums(u)
+    grad = prob.gradient(u, weights)
+    direction = rng.standard_normal(prob.periods) * 50.0
+    eps = 1e-3
+    numeric = (weights @ prob.sums(u + eps * direction) - weights @ prob.sums(u - eps * direction)) / (2 * eps)
+    assert grad @ direction == pytest.approx(numeric, rel=1e-4)
+
+
+def test_the_design_model_at_a_fixed_damping_is_the_firmware_plants_passive_damper() -> None:
+    # The design model (the controller's linear plant, contact blended) against the
+    # firmware's plant with its own damper at the same c, simulated independently.
+    from firmware_sim.physics.parameters import load_parameters
+    from firmware_sim.physics.timedomain import Plant, simulate
+
+    zr = road()
+    prob = cv.Problem(cv.design(zr, DT_S))
+    model = rms(prob, np.full(prob.periods, C_FIXED - prob.d.c0))
+    ref = simulate(Plant.from_parameters(load_parameters().replace(cs=C_FIXED), "sbds"), zr)
+    keep = ref.t_s >= tuning.SETTLE_S
+    for i, name in enumerate(tuning.METRICS):
+        truth = float(np.sqrt(np.mean(ref.channels[name][keep] ** 2)))
+        assert model[i] == pytest.approx(truth, rel=0.05), name
+
+
+def test_the_optimum_beats_the_fixed_damper_within_the_constraints() -> None:
+    schedule, d = cv.optimal_damping(road(), DT_S, C_FIXED)
+    prob = cv.Problem(d)
+    ratio = rms(prob, schedule) / rms(prob, np.full(prob.periods, C_FIXED - d.c0))
+    assert ratio[0] < 0.9
+    assert np.all(ratio[1:] <= 1.0 + cv.CONSTRAINT_SLACK + 1e-3), ratio
+    assert 0.0 <= schedule.min() and schedule.max() <= d.u_max
+
+
+@pytest.mark.slow
+def test_the_replay_on_the_firmware_plant_keeps_the_gain_and_the_constraints() -> None:
+    from firmware_sim.physics.parameters import load_parameters
+    from firmware_sim.physics.timedomain import Plant, simulate
+
+    run = tuning.evaluate_ideal("clairvoyant", {"c": C_FIXED}, E40, 2, duration_s=3.0)
+    ref = simulate(Plant.from_parameters(load_parameters().replace(cs=C_FIXED), "sbds"), road())
+    keep = ref.t_s >= tuning.SETTLE_S
+    fixed = {name: float(np.sqrt(np.mean(ref.channels[name][keep] ** 2))) for name in tuning.METRICS}
+    assert run.sprung_acc < 0.92 * fixed["sprung_acc"]
+    for name in ("dynamic_load", "deflection"):
+        assert getattr(run, name) <= (1.0 + cv.CONSTRAINT_SLACK) * fixed[name], name
+
+
+def test_bad_input_names_what_is_allowed() -> None:
+    zr = road(1.5)
+    with pytest.raises(ConfigError, match="fixed damping 1e\\+06 N\\*s/m; allowed"):
+        cv.optimal_damping(zr, DT_S, 1e6)
+    with pytest.raises(ConfigError, match="--rate-hz 300; allowed: a whole number"):
+        cv.design(zr, DT_S, rate_hz=300.0)
+    with pytest.raises(ConfigError, match="allowed: c"):
+        tuning.evaluate_ideal("clairvoyant", {"c_min": 1.0}, E40, 2, duration_s=3.0)
