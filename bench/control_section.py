@@ -119,9 +119,9 @@ def _change(fig: Mapping[str, float], ref: Mapping[str, float], name: str) -> fl
 
 
 def _meets(fig: Mapping[str, float], ref: Mapping[str, float]) -> bool:
-    slack = 100.0 * tuning.CONSTRAINT_SLACK
-    return (_change(fig, ref, "dynamic_load") <= slack + 1e-9 and _change(fig, ref, "deflection") <= slack + 1e-9
-            and fig["stop_engagements"] <= ref["stop_engagements"])
+    return tuning.meets_constraints({"dynamic_load": _change(fig, ref, "dynamic_load"),
+                                     "deflection": _change(fig, ref, "deflection"),
+                                     "stop_engagements": fig["stop_engagements"] - ref["stop_engagements"]})
 
 
 def control_section(section: SectionInput) -> list[Block]:

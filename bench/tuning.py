@@ -397,6 +397,15 @@ class Score:
     change_pct: dict[str, dict[str, float]]
 
 
+def meets_constraints(change_pct: Mapping[str, float]) -> bool:
+    """Whether one road's change against the fixed damper (``Score.change_pct[road]``: RMS
+    changes in %, end-stop engagements as a count) keeps the constraints: RMS dynamic load
+    and deflection each at most :data:`CONSTRAINT_SLACK` above, no more engagements."""
+    slack = 100.0 * CONSTRAINT_SLACK + 1e-7  # at the limit, up to rounding, is met
+    return (change_pct["dynamic_load"] <= slack and change_pct["deflection"] <= slack
+            and change_pct["stop_engagements"] <= 0)
+
+
 def score(figures: Mapping[str, RoadFigures], reference: Mapping[str, RoadFigures], *,
           constrained: bool = True) -> Score:
     """Judge ``figures`` against ``reference`` (module docstring; ``constrained=False``:
@@ -899,8 +908,7 @@ def write_check_figure(path: Path, payload: Mapping[str, Any]) -> Path:
     roads = list(payload["laws"][laws[0]]["change_pct"])
 
     def broken(law: str, road: str) -> bool:
-        ch = payload["laws"][law]["change_pct"][road]
-        return max(ch["dynamic_load"], ch["deflection"]) > 100 * CONSTRAINT_SLACK or ch["stop_engagements"] > 0
+        return not meets_constraints(payload["laws"][law]["change_pct"][road])
 
     return plots.bars(path, laws, {road: [payload["laws"][law]["change_pct"][road]["sprung_acc"] for law in laws]
                                    for road in roads},

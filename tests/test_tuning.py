@@ -29,6 +29,14 @@ def test_roads_parse_and_an_empty_set_is_one_line() -> None:
         assert "\n" not in str(info.value)
 
 
+def test_the_constraints_allow_the_slack_and_no_more_stop_engagements() -> None:
+    at = {"sprung_acc": -20.0, "dynamic_load": 5.0, "deflection": 5.0, "stop_engagements": 0}
+    assert tuning.meets_constraints(at)
+    assert not tuning.meets_constraints({**at, "dynamic_load": 5.01})
+    assert not tuning.meets_constraints({**at, "deflection": 5.01})
+    assert not tuning.meets_constraints({**at, "stop_engagements": 1})
+
+
 def test_score_is_the_mean_ratio_plus_penalties_per_excess() -> None:
     ref = {"D60": fig(6.0), "E40": fig(12.0)}
     # 10 % better on both, constraints met (load +5 % is allowed, not more).
