@@ -128,9 +128,7 @@ class ControllerLink:
 
     def start(self) -> None:
         """Start the receive streams' clocks now (start-up time is not a silent bus)."""
-        now = self.clock()
-        for name in RECEIVES:
-            self.codec.receiver(name).reset(now)
+        self.codec.reset_receivers(self.clock(), RECEIVES)
         self.sync_clocks()
 
     def sync_clocks(self) -> None:
@@ -167,8 +165,7 @@ class ControllerLink:
             if self.sample_fresh and self._plant_run(step) and self.plant_period_s is not None:
                 # Lockstep: a new plant run's receive streams start with its first frame,
                 # whatever came before it (how long this controller listened to an idle rig).
-                for name in RECEIVES:
-                    self.codec.receiver(name).reset(self.codec.clock())
+                self.codec.reset_receivers(self.codec.clock(), RECEIVES)
                 frame = self.codec.decode(msg)
                 if frame is None:
                     return False
@@ -474,8 +471,7 @@ class LockstepController:
         self._last: CommandOut | None = None
         link.plant_period_s = self.period_s
         link.codec.clock = self.clock
-        for name in RECEIVES:
-            link.codec.receiver(name).reset(self.clock())
+        link.codec.reset_receivers(self.clock(), RECEIVES)
 
     def clock(self) -> float:
         """The plant's clock as the controller counts it [s]."""

@@ -151,9 +151,7 @@ class FirmwareLink:
 
     def start(self) -> None:
         """Start the receive streams' clocks now (start-up time is not a silent bus)."""
-        now = self.codec.clock()
-        for name in ("ControllerCommand", "ControllerHeartbeat"):
-            self.codec.receiver(name).reset(now)
+        self.codec.reset_receivers(self.codec.clock(), ("ControllerCommand", "ControllerHeartbeat"))
 
     def new_test(self, seed: np.random.SeedSequence) -> None:
         """A test begins: the rig from its defined state (:meth:`FirmwareSim.new_test`,
@@ -217,7 +215,7 @@ class FirmwareLink:
             if self._first_command_pending and frame.signals:
                 # A test's first command: its stream's check starts from it, afresh.
                 self._first_command_pending = False
-                self.codec.receiver("ControllerCommand").reset(self.codec.clock())
+                self.codec.reset_receivers(self.codec.clock(), ("ControllerCommand",))
                 frame = self.codec.decode(msg)
                 if frame is None:
                     continue

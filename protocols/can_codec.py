@@ -270,6 +270,18 @@ class Codec:
             raise FrameError(f"message {name!r} is not received here; allowed: "
                              f"{', '.join(sorted(self._receivers))}") from None
 
+    def reset_receivers(self, now_s: float, names: Iterable[str] | None = None) -> None:
+        """Start the receive streams ``names`` (default: every one this codec checks) afresh
+        at ``now_s``: E2E state INIT, no counter history (a restart, a new test or run).
+
+        Raises
+        ------
+        FrameError
+            A name among those not received here.
+        """
+        for name in (tuple(self._receivers) if names is None else names):
+            self.receiver(name).reset(now_s)
+
     # --- send side ----------------------------------------------------------------------
 
     def encode(self, name: str, signals: Mapping[str, Any], *, saturate: bool = False) -> can.Message:

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protocols.can_codec import Codec, load_database
+from protocols.can_codec import Codec, FrameError, load_database
 from protocols.e2e import (
     COUNTER_MODULO,
     E2EConfig,
@@ -276,6 +276,17 @@ def test_codec_poll_reports_silent_streams():
     clock.now_s = 2.0
     assert set(codec.poll()) == {"SensorFrame"}
     assert codec.counters["no_new_data"] == 1
+
+
+def test_codec_resets_its_receive_streams_afresh():
+    tx, rx = Codec(), Codec(receives=["ControllerCommand", "ControllerHeartbeat"])
+    for _ in range(5):
+        rx.decode(tx.encode("ControllerCommand", COMMAND))
+    assert rx.state("ControllerCommand") is E2EState.VALID
+    rx.reset_receivers(1.0, ["ControllerCommand"])
+    assert rx.state("ControllerCommand") is E2EState.INIT
+    with pytest.raises(FrameError, match="allowed: ControllerCommand, ControllerHeartbeat"):
+        rx.reset_receivers(1.0, ["SensorFrame"])
 
 
 def test_rate_limited_log_suppresses_and_reports_counts(caplog):
