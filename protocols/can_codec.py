@@ -320,7 +320,10 @@ class Codec:
         for sig in self._app_defs[name]:
             values[sig.name] = self._checked(name, sig, signals[sig.name], saturate)
         try:
-            data = bytearray(message.encode(values, strict=True))
+            # Not strict: _checked above is the range check (cantools' strict one repeats it,
+            # at a third of this call's CPU); every DBC signal has a range its bits hold
+            # (tests/test_dbc.py), so nothing can wrap.
+            data = bytearray(message.encode(values, strict=False))
         except Exception as exc:  # cantools EncodeError and friends: a contract bug
             raise FrameError(f"{name}: cannot encode: {exc}") from exc
         self.sender(name).protect(data)

@@ -80,6 +80,17 @@ def test_resolutions_meet_the_brief():
     assert DB.get_message_by_name("ControllerCommand").get_signal_by_name("TargetDamping").maximum >= 100_000
 
 
+def test_every_signal_has_a_range_its_bits_hold():
+    # The codec checks values against this range and then packs them unchecked
+    # (Codec.encode): a signal without one, or wider than its bits, could wrap silently.
+    for m in DB.messages:
+        for sig in m.signals:
+            assert sig.minimum is not None and sig.maximum is not None, (m.name, sig.name)
+            raw = [round((v - sig.offset) / sig.scale) for v in (sig.minimum, sig.maximum)]
+            lo, hi = (-(1 << sig.length - 1), (1 << sig.length - 1) - 1) if sig.is_signed else (0, (1 << sig.length) - 1)
+            assert lo <= min(raw) and max(raw) <= hi, (m.name, sig.name, raw, (lo, hi))
+
+
 def _value_strategy(sig):
     if sig.name in ENUM_SIGNALS:
         return st.sampled_from(list(ENUM_SIGNALS[sig.name]))
