@@ -2,18 +2,22 @@
 
 The tuned laws fall short of the -15 % target (issue 13). The active bound (an LQR driving
 an ideal force actuator) shows what a causal *force* law does; this reference shows what
-the *damper* can do when nothing is unknown: the whole road ahead, the true state, no
+a *damper* can do when nothing is unknown: the whole road ahead, the true state, no
 observer, no delay. It picks one damping per control period over the whole run to
 minimise the RMS sprung acceleration, with the RMS dynamic load, the deflection and (with
-the SBDS) its deformation each at most :data:`CONSTRAINT_SLACK` above the fixed damper's,
-as the laws are held.
+the SBDS) its deformation each at most :data:`bench.tuning.CONSTRAINT_SLACK` above the
+fixed damper's. The laws are held to the same load and deflection limits and to no more
+end-stop engagements; the deformation's RMS stands in for that count here (the replay
+counts the engagements, and the check judges them).
 
 - The design model is the controller's own linear plant (``controller.plant_model``) in
   its three SBDS contact regimes, blended over :data:`CONTACT_WIDTH_M` at the stroke so the
-  cost is smooth, and discretised at the plant step. The absorber's force is the
-  electromagnetic damping ``u`` through the rectifier's dead band plus the no-load
-  damping: ``F = c0 v + clip(u (|v| - v_d)+ sign v, +-F_cap)``, ``u`` within the
-  energy-consumption mode's span (the :class:`~controller.damping.ActuatorModel`'s law).
+  cost is smooth, and discretised at the plant step. The absorber is the controller's
+  model of it as an ideal element (:class:`~controller.damping.ActuatorModel`): the
+  electromagnetic damping ``u`` through the rectifier's dead band plus the no-load damping,
+  ``F = c0 v + clip(u (|v| - v_d)+ sign v, +-F_cap)``, ``u`` within the energy-consumption
+  mode's span, each plant step. No circuit, no PWM, no ECU trip: the current limit is a
+  clip.
 - The optimiser is scipy's L-BFGS-B over every period's ``u``, with quadratic penalties on
   the constraints raised in :data:`PENALTIES` (each stage warm-started); the gradient is
   the design model's exact adjoint (compiled forward and backward passes).
@@ -22,8 +26,8 @@ as the laws are held.
   are judged as the laws are.
 
 The problem is not convex, so the schedule is a good one found, not the best there is:
-its figures are what a damper *can* reach with the road known, a floor under what is
-possible, not a ceiling.
+its figures are what this ideal damper *can* reach on that very road known in advance,
+not a ceiling.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from bench.tuning import CONSTRAINT_SLACK, SETTLE_S, ideal_absorber_run
 from protocols.errors import ConfigError
 
 #: Penalty weights of the continuation, each run warm-started from the last (tuned: the
@@ -46,8 +51,6 @@ MAX_ITERATIONS = 400
 #: hard switch at the stroke makes the cost jump with the contact's step, which stalls the
 #: line search; the replay on the firmware's plant has the hard stops).
 CONTACT_WIDTH_M = 0.002
-#: Constraint slack, as the laws are held (``bench.tuning.CONSTRAINT_SLACK``).
-CONSTRAINT_SLACK = 0.05
 #: Margin kept inside the slack in the design model, for the replay on the firmware's
 #: plant (end stops, its own integrator) (tuned: the replays meet the slack).
 MODEL_MARGIN = 0.01
@@ -196,7 +199,7 @@ def _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, w
 
 
 def design(zr_m: np.ndarray, dt_s: float, *, configuration: str = "sbds", rate_hz: float = 500.0,
-           settle_s: float = 1.0) -> Design:
+           settle_s: float = SETTLE_S) -> Design:
     """The design model of the controller's plant on the road ``zr_m`` sampled at the
     plant step ``dt_s``.
 
@@ -216,6 +219,10 @@ def design(zr_m: np.ndarray, dt_s: float, *, configuration: str = "sbds", rate_h
     zr = np.asarray(zr_m, dtype=float)
     if len(zr) < 2 * block:
         raise ConfigError(f"road of {len(zr)} samples; allowed: at least two control periods", key="road")
+    first = math.ceil(settle_s / dt_s)
+    if first >= len(zr) - 1:
+        raise ConfigError(f"road of {(len(zr) - 1) * dt_s:g} s; allowed: longer than the settle time "
+                          f"{settle_s:g} s", key="road")
     sbds = configuration == "sbds"
     model = load_plant_model()
     judged = ("sprung_acc", "dynamic_load", "deflection", *(("sbds_deformation",) if sbds else ()))
@@ -235,7 +242,7 @@ def design(zr_m: np.ndarray, dt_s: float, *, configuration: str = "sbds", rate_h
         v_row=plant.row("absorber_velocity").state, out_c=arr["oc"], out_force=arr["of"], out_road=arr["or"],
         out_const=arr["oco"], deformation=plant.states.index("zh-zu") if sbds else 0,
         stroke_m=model.Mh if sbds else math.inf, contact_width_m=CONTACT_WIDTH_M, road_v=np.diff(zr) / dt_s,
-        first=math.ceil(settle_s / dt_s), block=block, c0=actuator.c0, dead_v=actuator.dead_velocity_m_s,
+        first=first, block=block, c0=actuator.c0, dead_v=actuator.dead_velocity_m_s,
         f_cap=CURRENT_SHARE * actuator.max_force_n, u_max=span.max_n_s_per_m - actuator.c0)
 
 
@@ -263,12 +270,12 @@ class Problem:
 
 
 def optimal_damping(zr_m: np.ndarray, dt_s: float, c_fixed: float, *, configuration: str = "sbds",
-                    rate_hz: float = 500.0, settle_s: float = 1.0,
+                    rate_hz: float = 500.0, settle_s: float = SETTLE_S,
                     say: Callable[[str], None] | None = None) -> tuple[np.ndarray, Design]:
     """The electromagnetic damping per control period [N*s/m] that minimises the design
     model's RMS sprung acceleration on ``zr_m``, the other judged outputs' RMS held within
-    the slack (less :data:`MODEL_MARGIN`) of the fixed damper ``c_fixed`` on the same model;
-    and the design model.
+    the slack (less :data:`MODEL_MARGIN`) of a fixed damper ``c_fixed * v`` on the same
+    model; and the design model.
 
     Raises
     ------
@@ -281,8 +288,10 @@ def optimal_damping(zr_m: np.ndarray, dt_s: float, c_fixed: float, *, configurat
     if not d.c0 <= c_fixed <= d.c0 + d.u_max:
         raise ConfigError(f"fixed damping {c_fixed:g} N*s/m; allowed: {d.c0:g} .. {d.c0 + d.u_max:g}", key="c")
     prob = Problem(d)
-    w = np.full(prob.periods, (c_fixed - d.c0) / d.u_max)
-    ref = prob.sums(w * d.u_max)
+    # The reference is the fixed damper as the laws are judged against it: c_fixed * v,
+    # the duty mapping making up for the dead band (so c0 = c_fixed, no electromagnetic part).
+    ref = Problem(d._replace(c0=c_fixed, dead_v=0.0)).sums(np.zeros(prob.periods))
+    w = np.full(prob.periods, (c_fixed - d.c0) / d.u_max)  # the start: the fixed damper
     limit = ((1.0 + CONSTRAINT_SLACK) * (1.0 - MODEL_MARGIN)) ** 2
 
     for mu in PENALTIES:
@@ -299,29 +308,46 @@ def optimal_damping(zr_m: np.ndarray, dt_s: float, c_fixed: float, *, configurat
         if say is not None:
             ratio = np.sqrt(prob.sums(w * d.u_max) / ref)
             say(f"    penalty {mu:g}: RMS over the fixed damper's " + ", ".join(f"{r:.4f}" for r in ratio)
-                + f" ({res.nit} iterations)")
+                + f" ({res.nit} iterations: {res.message})")
     return w * d.u_max, d
+
+
+def replay(zr_m: np.ndarray, schedule: np.ndarray, d: Design, *, configuration: str = "sbds",
+           rate_hz: float = 500.0) -> dict[str, np.ndarray]:
+    """A damping schedule (one electromagnetic damping per control period, as
+    :func:`optimal_damping` gives) on the firmware's plant, through
+    :func:`bench.tuning.ideal_absorber_run`, with the design model's force law each plant
+    step: the plant log (as :func:`bench.tuning.active_run` gives).
+
+    Raises
+    ------
+    ValueError
+        The schedule has fewer periods than the run has control ticks.
+    """
+    tick = [0]
+
+    def command(state: np.ndarray, v_abs: float) -> Callable[[float], float]:
+        if tick[0] >= len(schedule):
+            raise ValueError(f"schedule of {len(schedule)} periods is shorter than the run's control ticks")
+        u = float(schedule[tick[0]])
+        tick[0] += 1
+        return lambda v: _force(u, v, d.c0, d.dead_v, d.f_cap)[0]
+
+    return ideal_absorber_run(zr_m, command, configuration=configuration, rate_hz=rate_hz)
 
 
 def clairvoyant_run(zr_m: np.ndarray, c_fixed: float, *, configuration: str = "sbds",
                     rate_hz: float = 500.0) -> dict[str, np.ndarray]:
-    """The optimised damping of :func:`optimal_damping`, replayed on the firmware's plant:
-    a plant log as :func:`bench.tuning.active_run` gives.
+    """The optimised damping of :func:`optimal_damping`, replayed on the firmware's plant
+    (:func:`replay`).
 
     Raises
     ------
     ConfigError
         As :func:`optimal_damping`.
     """
-    from bench.tuning import SETTLE_S, ideal_absorber_run
     from firmware_sim.physics.timedomain import DEFAULT_DT_S
 
     schedule, d = optimal_damping(zr_m, DEFAULT_DT_S, c_fixed, configuration=configuration, rate_hz=rate_hz,
                                   settle_s=SETTLE_S)
-    period = iter(schedule)
-
-    def command(state: np.ndarray, v_abs: float) -> Callable[[float], float]:
-        u = next(period)
-        return lambda v: _force(u, v, d.c0, d.dead_v, d.f_cap)[0]
-
-    return ideal_absorber_run(zr_m, command, configuration=configuration, rate_hz=rate_hz)
+    return replay(zr_m, schedule, d, configuration=configuration, rate_hz=rate_hz)

@@ -416,7 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--fixed-c", type=_positive("--fixed-c"),
                     help="with --check: judge against this fixed damping [N*s/m] instead of searching it")
     sp.add_argument("--clairvoyant", action="store_true",
-                    help="with --check: also the damping optimised with the road known in advance (about 1 min a run)")
+                    help="with --check: also the damping optimised with the road known in advance (about 2 min a run)")
     sp.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     sp.add_argument("--pareto", action="store_true", help="with --law: sweep its harvest weight, regeneration on")
     sp.add_argument("--weights", type=_list_of("--weights", float, "numbers in [0, 1]", lambda v: 0.0 <= v <= 1.0),

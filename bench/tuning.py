@@ -17,20 +17,20 @@ start for every law and for the baselines.
   fixed damper's, with RMS dynamic load and deflection each at most 5 % above the fixed
   damper's and no more SBDS end-stop engagements, on every road; a violation adds
   ``PENALTY`` per unit of excess (relative, so the roads weigh alike).
-- The upper bound: the same plant with an ideal force actuator in the absorber's place,
-  limited to the absorber's largest force, driven by an LQR on the true state
-  (:func:`evaluate_ideal`); its weights tuned by the same optimiser under the same
-  constraints. What a semi-active law reaches of the gap between the fixed damper and it
-  is the share of the possible improvement.
+- The upper bound the issue names (the "active bound"): the same plant with an ideal
+  force actuator in the absorber's place, limited to the absorber's largest force, driven
+  by an LQR on the true state (:func:`evaluate_ideal`); its weights tuned by the same
+  optimiser under the same constraints. What a semi-active law reaches of the gap between
+  the fixed damper and it is its share of that improvement. It bounds causal LQR designs,
+  not the plant: the clairvoyant damper below beats it.
 - Between the two, ``lqr_exact``: the lqr law on the true state through an ideal damper
   (:func:`exact_state_run`). What the lqr law loses against it is the cost of estimation,
-  sensing and the circuit; what it lacks against the upper bound is what a damper cannot
-  do (push, or go beyond its reach).
+  sensing and the circuit.
 - Beside them, ``clairvoyant`` (``tune --check --clairvoyant``): the damping schedule
   optimised over the whole road known in advance (:mod:`bench.clairvoyant`), held to the
-  same constraints. What a law lacks against it is what knowing the road ahead is worth
-  to a damper. With that knowledge a damper can beat the active bound, which is the LQR's
-  causal design, not a limit of the plant.
+  same constraints (the SBDS deformation's RMS standing in for the end-stop count). It
+  knows the road ahead and follows no law's structure; what a law lacks against it is
+  what those two are worth to a damper together.
 - The optimiser: scipy's bounded Powell (for one gain, Brent's method) in a normalised
   box of each law's tunable gains (:data:`TUNABLE`: log scale for scales, linear for
   shares), from the shipped defaults.
@@ -291,8 +291,7 @@ def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, c
     state, which is clipped to that mode's reach at the present absorber velocity
     (:meth:`ActuatorModel.damping_range`: the diode drops and the current limit); within
     the period the force follows the velocity. The gap between this and the law in the
-    closed loop is what estimation, sensing and the circuit cost; the gap between this
-    and :func:`active_run` is what a damper cannot do (push, or exceed its reach).
+    closed loop is what estimation, sensing and the circuit cost.
 
     Returns
     -------
@@ -424,7 +423,7 @@ def score(figures: Mapping[str, RoadFigures], reference: Mapping[str, RoadFigure
     mean = total / len(figures)
     if not constrained:
         return Score(mean, True, change)
-    return Score(mean + PENALTY * excess, excess <= 1e-9, change)  # at the limit, up to rounding, is met
+    return Score(mean + PENALTY * excess, all(meets_constraints(ch) for ch in change.values()), change)
 
 
 # -- tunable gains --------------------------------------------------------------------------------
@@ -837,7 +836,7 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
         The fixed damper to judge against [N*s/m] (one found with other settings, to spare
         its search); None: the best fixed damper for these settings (cached or searched).
     clairvoyant : bool
-        Also the clairvoyant damper (:mod:`bench.clairvoyant`; about a minute per run).
+        Also the clairvoyant damper (:mod:`bench.clairvoyant`; about two minutes a run).
 
     Raises
     ------

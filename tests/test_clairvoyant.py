@@ -46,21 +46,54 @@ def test_the_design_model_at_a_fixed_damping_is_the_firmware_plants_passive_damp
     from firmware_sim.physics.timedomain import Plant, simulate
 
     zr = road()
-    prob = cv.Problem(cv.design(zr, DT_S))
-    model = rms(prob, np.full(prob.periods, C_FIXED - prob.d.c0))
+    d = cv.design(zr, DT_S)
+    linear = cv.Problem(d._replace(c0=C_FIXED, dead_v=0.0))  # F = C_FIXED * v: no electromagnetic part
+    model = rms(linear, np.zeros(linear.periods))
     ref = simulate(Plant.from_parameters(load_parameters().replace(cs=C_FIXED), "sbds"), zr)
     keep = ref.t_s >= tuning.SETTLE_S
     for i, name in enumerate(tuning.METRICS):
         truth = float(np.sqrt(np.mean(ref.channels[name][keep] ** 2)))
-        assert model[i] == pytest.approx(truth, rel=0.05), name
+        assert model[i] == pytest.approx(truth, rel=0.01), name
+
+
+def test_the_force_law_is_the_actuator_models_damping() -> None:
+    # The design's force through the dead band is the ActuatorModel's damping at that
+    # speed: c0 + delivery(v) * u.
+    from controller.damping import load_actuator_model
+
+    model = load_actuator_model()
+    d = cv.design(road(1.5), DT_S)
+    for u in (0.0, 5_000.0, 30_000.0):
+        for v in (-0.5, -0.05, -0.005, 0.003, 0.02, 0.3):
+            force = cv._force(u, v, d.c0, d.dead_v, d.f_cap)[0]
+            assert force == pytest.approx((model.c0 + model.delivery(v) * u) * v, rel=1e-12, abs=1e-12)
+    # Past the current cap the electromagnetic force stops growing: no gradient in u.
+    assert cv._force(d.u_max, 10.0, d.c0, d.dead_v, d.f_cap) == pytest.approx((d.c0 * 10.0 + d.f_cap, d.c0, 0.0))
+
+
+def test_the_replay_applies_each_period_where_the_design_model_does() -> None:
+    # Without the SBDS (no contact, so the design model is exact but for its output
+    # instant) a random schedule gives the same RMS in the model as replayed on the
+    # firmware's plant; a schedule one period late does not.
+    zr = road()
+    d = cv.design(zr, DT_S, configuration="original")
+    prob = cv.Problem(d)
+    schedule = np.random.default_rng(3).uniform(0.0, d.u_max, prob.periods)
+    model = rms(prob, schedule)
+    run = tuning.run_metrics(cv.replay(zr, schedule, d, configuration="original"), np.inf)
+    for i, name in enumerate(tuning.METRICS):
+        assert getattr(run, name) == pytest.approx(model[i], rel=2e-3), name
+    with pytest.raises(ValueError, match="shorter than the run's control ticks"):
+        cv.replay(zr, schedule[:-1], d, configuration="original")
 
 
 def test_the_optimum_beats_the_fixed_damper_within_the_constraints() -> None:
     schedule, d = cv.optimal_damping(road(), DT_S, C_FIXED)
     prob = cv.Problem(d)
-    ratio = rms(prob, schedule) / rms(prob, np.full(prob.periods, C_FIXED - d.c0))
+    fixed = cv.Problem(d._replace(c0=C_FIXED, dead_v=0.0))
+    ratio = rms(prob, schedule) / rms(fixed, np.zeros(fixed.periods))
     assert ratio[0] < 0.9
-    assert np.all(ratio[1:] <= 1.0 + cv.CONSTRAINT_SLACK + 1e-3), ratio
+    assert np.all(ratio[1:] <= 1.0 + tuning.CONSTRAINT_SLACK + 1e-3), ratio
     assert 0.0 <= schedule.min() and schedule.max() <= d.u_max
 
 
@@ -75,7 +108,9 @@ def test_the_replay_on_the_firmware_plant_keeps_the_gain_and_the_constraints() -
     fixed = {name: float(np.sqrt(np.mean(ref.channels[name][keep] ** 2))) for name in tuning.METRICS}
     assert run.sprung_acc < 0.92 * fixed["sprung_acc"]
     for name in ("dynamic_load", "deflection"):
-        assert getattr(run, name) <= (1.0 + cv.CONSTRAINT_SLACK) * fixed[name], name
+        assert getattr(run, name) <= (1.0 + tuning.CONSTRAINT_SLACK) * fixed[name], name
+    stroke = load_parameters().Mh
+    assert run.stop_engagements <= tuning.stop_engagements(ref.channels["sbds_deformation"][keep], stroke)
 
 
 def test_bad_input_names_what_is_allowed() -> None:
@@ -84,5 +119,7 @@ def test_bad_input_names_what_is_allowed() -> None:
         cv.optimal_damping(zr, DT_S, 1e6)
     with pytest.raises(ConfigError, match="--rate-hz 300; allowed: a whole number"):
         cv.design(zr, DT_S, rate_hz=300.0)
+    with pytest.raises(ConfigError, match="allowed: longer than the settle time"):
+        cv.design(road(1.0), DT_S)
     with pytest.raises(ConfigError, match="allowed: c"):
         tuning.evaluate_ideal("clairvoyant", {"c_min": 1.0}, E40, 2, duration_s=3.0)
