@@ -41,6 +41,8 @@ BENCH_FIRMWARE_SIM: dict[str, str] = {
     "bench/duty.py": "sbds-theory duty-sweep: the controller's duty model against the circuit's truth",
     "bench/tuning.py": "sbds-theory tune: the bench roads for the one-process loop, and the active upper bound "
                        "on the firmware's plant",
+    "bench/clairvoyant.py": "sbds-theory tune --check --clairvoyant: a damping schedule optimised with the road "
+                            "known, replayed on the firmware's plant at its step",
     "bench/procedures/": "drives from the road and network models, analyses against theory",
 }
 
