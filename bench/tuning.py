@@ -574,13 +574,24 @@ class Settings:
                 "configuration": self.configuration, "rate_hz": self.rate_hz, "settle_s": SETTLE_S}
 
 
+#: A set of runs longer than this reports its progress [s] (assumed: an optimiser's
+#: evaluation, about half a minute, prints its own line instead) ...
+PROGRESS_AFTER_S = 60.0
+#: ... at most this often [s] (assumed).
+PROGRESS_EVERY_S = 30.0
+
+
 class Evaluator:
     """Maps runs over a process pool (or in this process for ``jobs=1``) and reports
-    progress with an ETA through ``say``."""
+    progress with an ETA through ``say``: the optimisers per evaluation, and
+    :meth:`figures` itself once one set of runs takes longer than :data:`PROGRESS_AFTER_S`
+    (the clairvoyant damper's, for one)."""
 
-    def __init__(self, settings: Settings, say: Callable[[str], None] = print) -> None:
+    def __init__(self, settings: Settings, say: Callable[[str], None] = print,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.settings = settings
         self.say = say
+        self.clock = clock
         self._pool: concurrent.futures.Executor | None = None
 
     def __enter__(self) -> Self:
@@ -601,8 +612,14 @@ class Evaluator:
         results: Iterable[RunMetrics] = (self._pool.map(run_job, jobs) if self._pool is not None
                                          else map(run_job, jobs))
         by_road: dict[str, list[RunMetrics]] = {}
-        for job, res in zip(jobs, results):
+        t0 = last = self.clock()
+        for done, (job, res) in enumerate(zip(jobs, results), start=1):
             by_road.setdefault(job.road.label, []).append(res)
+            now = self.clock()
+            if now - t0 > PROGRESS_AFTER_S and now - last > PROGRESS_EVERY_S and done < len(jobs):
+                last = now
+                self.say(f"    {law}: {done}/{len(jobs)} runs, elapsed {(now - t0) / 60:.1f} min, "
+                         f"ETA {(now - t0) / done * (len(jobs) - done) / 60:.1f} min")
         return {label: RoadFigures.mean(runs) for label, runs in by_road.items()}
 
 

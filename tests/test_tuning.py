@@ -97,6 +97,31 @@ class FakeEvaluator(tuning.Evaluator):
         return {"E40": self.form(law, gains)}
 
 
+def test_long_sets_of_runs_report_their_progress(monkeypatch) -> None:
+    # Each fake run takes 40 s on a fake clock: past a minute the set reports how many
+    # runs are done and an ETA, at most every PROGRESS_EVERY_S; a short set says nothing.
+    now = [0.0]
+
+    def run(job):
+        now[0] += 40.0
+        return tuning.RunMetrics(1.0, 1.0, 0.03, 0)
+
+    monkeypatch.setattr(tuning, "run_job", run)
+    said: list[str] = []
+    settings = tuning.Settings((E40, tuning.Road("F", 20.0)), seeds=(1, 2, 3), duration_s=3.0)
+    ev = tuning.Evaluator(settings, say=said.append, clock=lambda: now[0])
+    figs = ev.figures("fixed", {"c": 1.0})
+    assert set(figs) == {"E40", "F20"}
+    assert said == ["    fixed: 2/6 runs, elapsed 1.3 min, ETA 2.7 min",
+                    "    fixed: 3/6 runs, elapsed 2.0 min, ETA 2.0 min",
+                    "    fixed: 4/6 runs, elapsed 2.7 min, ETA 1.3 min",
+                    "    fixed: 5/6 runs, elapsed 3.3 min, ETA 0.7 min"]
+    said.clear()
+    monkeypatch.setattr(tuning, "run_job", lambda job: tuning.RunMetrics(1.0, 1.0, 0.03, 0))
+    ev.figures("fixed", {"c": 1.0})
+    assert said == []
+
+
 def test_the_optimiser_finds_a_known_minimum_and_keeps_to_its_budget() -> None:
     def form(law, gains):
         if law == "fixed" and "c" in gains:
