@@ -270,8 +270,7 @@ class Problem:
 
 
 def optimal_damping(zr_m: np.ndarray, dt_s: float, c_fixed: float, *, configuration: str = "sbds",
-                    rate_hz: float = 500.0, settle_s: float = SETTLE_S,
-                    say: Callable[[str], None] | None = None) -> tuple[np.ndarray, Design]:
+                    rate_hz: float = 500.0, settle_s: float = SETTLE_S) -> tuple[np.ndarray, Design]:
     """The electromagnetic damping per control period [N*s/m] that minimises the design
     model's RMS sprung acceleration on ``zr_m``, the other judged outputs' RMS held within
     the slack (less :data:`MODEL_MARGIN`) of a fixed damper ``c_fixed * v`` on the same
@@ -305,10 +304,6 @@ def optimal_damping(zr_m: np.ndarray, dt_s: float, c_fixed: float, *, configurat
         res = scipy.optimize.minimize(cost, w, jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * prob.periods,
                                       options={"maxiter": MAX_ITERATIONS})
         w = res.x
-        if say is not None:
-            ratio = np.sqrt(prob.sums(w * d.u_max) / ref)
-            say(f"    penalty {mu:g}: RMS over the fixed damper's " + ", ".join(f"{r:.4f}" for r in ratio)
-                + f" ({res.nit} iterations: {res.message})")
     return w * d.u_max, d
 
 
@@ -348,6 +343,5 @@ def clairvoyant_run(zr_m: np.ndarray, c_fixed: float, *, configuration: str = "s
     """
     from firmware_sim.physics.timedomain import DEFAULT_DT_S
 
-    schedule, d = optimal_damping(zr_m, DEFAULT_DT_S, c_fixed, configuration=configuration, rate_hz=rate_hz,
-                                  settle_s=SETTLE_S)
+    schedule, d = optimal_damping(zr_m, DEFAULT_DT_S, c_fixed, configuration=configuration, rate_hz=rate_hz)
     return replay(zr_m, schedule, d, configuration=configuration, rate_hz=rate_hz)

@@ -51,10 +51,9 @@ class QuietBus:
 
     def __init__(self) -> None:
         self.inbox: collections.deque[can.Message] = collections.deque()
-        self.sent = 0
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.sent += 1
+        pass
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         return self.inbox.popleft() if self.inbox else None
