@@ -213,7 +213,8 @@ def evaluate_ideal(law: str, gains: Mapping[str, float], road: Road, seed: int, 
                    rate_hz: float = 500.0) -> RunMetrics:
     """A run of the plant with an ideal element in the absorber's place on a bench road:
     :func:`active_run` for ``active`` (the upper bound), :func:`exact_state_run` of the lqr
-    law for ``lqr_exact``, :func:`bench.clairvoyant.clairvoyant_run` against the fixed
+    law for ``lqr_exact`` (and with :data:`PREVIEW_S` of road preview for ``lqr_preview``),
+    :func:`bench.clairvoyant.clairvoyant_run` against the fixed
     damper ``gains["c"]`` for ``clairvoyant``.
 
     Raises
@@ -234,6 +235,8 @@ def evaluate_ideal(law: str, gains: Mapping[str, float], road: Road, seed: int, 
             raise ConfigError("the clairvoyant damper takes the fixed damper's c alone; allowed: c", key="c")
         log = clairvoyant_run(zr, gains["c"], configuration=configuration, rate_hz=rate_hz)
     else:
+        if law == "lqr_preview":
+            gains = {"preview_s": PREVIEW_S, **gains}
         log = exact_state_run(IDEAL[law], gains, zr, configuration=configuration, rate_hz=rate_hz)
     return run_metrics(log, load_parameters().Mh if configuration == "sbds" else math.inf)
 
@@ -291,7 +294,8 @@ def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, c
     state, which is clipped to that mode's reach at the present absorber velocity
     (:meth:`ActuatorModel.damping_range`: the diode drops and the current limit); within
     the period the force follows the velocity. The gap between this and the law in the
-    closed loop is what estimation, sensing and the circuit cost.
+    closed loop is what estimation, sensing and the circuit cost. A law with a road
+    preview (``preview_s`` among ``gains``) is given the true road ahead.
 
     Returns
     -------
@@ -307,6 +311,7 @@ def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, c
     from controller.damping import load_actuator_model
     from controller.estimator import Estimate
     from controller.plant_model import load_plant_model
+    from firmware_sim.physics.timedomain import DEFAULT_DT_S
     from protocols.value_tables import Mode
 
     model = load_actuator_model()
@@ -315,10 +320,19 @@ def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, c
     bound = config.law_params().with_range(*dataclasses.astuple(model.damping_range(Mode.ENERGY)))
     if not bound.needs_state:
         raise ConfigError(f"law {law!r} needs no state; allowed: a model-based law, e.g. lqr", key="--law")
-    bound = bound.with_plant(load_plant_model(), sbds=configuration == "sbds")
+    bound = bound.with_plant(load_plant_model(), sbds=configuration == "sbds", rate_hz=rate_hz)
+    # The road ahead, for a preview design: the mean road velocity of each control period,
+    # as the plant steps through the road (one command each period, from step 0).
+    zr = np.asarray(zr_m, dtype=float)
+    road_ahead = np.diff(zr[::round(1.0 / (rate_hz * DEFAULT_DT_S))]) * rate_hz
+    preview_gain = getattr(bound, "preview_gain", None)
+    previewed = 0 if preview_gain is None else len(preview_gain)
+    tick = [0]
 
     def command(state: np.ndarray, v_abs: float) -> Callable[[float], float]:
-        est = Estimate(0.0, 0.0, 0.0, 0.0, 0.0, v_abs, state=state)
+        ahead = road_ahead[tick[0]:tick[0] + previewed] if previewed else None
+        tick[0] += 1
+        est = Estimate(0.0, 0.0, 0.0, 0.0, 0.0, v_abs, state=state, road_preview=ahead)
         reach = model.damping_range(Mode.ENERGY, v_abs)
         damping = min(max(bound.target_damping(est), reach.min_n_s_per_m), reach.max_n_s_per_m)
         return lambda v: damping * v
@@ -466,6 +480,7 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "add": (GainSpec("c_min", 150.0, 20_000.0), GainSpec("c_max", 5_000.0, 46_000.0)),
     "lqr": _LQR_GAINS,
     "lqr_exact": _LQR_GAINS,
+    "lqr_preview": _LQR_GAINS,
     "active": (GainSpec("q_load", 1e-2, 1e4), GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7),
                GainSpec("r_force", 1e-11, 1e-6)),
 }
@@ -475,8 +490,12 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
 #: ``lqr_exact`` the lqr law itself on the true state through an ideal damper
 #: (:func:`exact_state_run`, the lqr law's gains), ``clairvoyant`` the damping schedule
 #: optimised with the road known in advance (:mod:`bench.clairvoyant`, held to the fixed
-#: damper's constraints).
-IDEAL: Mapping[str, str] = {"active": "lqr", "lqr_exact": "lqr", "clairvoyant": "fixed"}
+#: damper's constraints), ``lqr_preview`` the lqr law designed for and given
+#: :data:`PREVIEW_S` of the road ahead, on the true state through an ideal damper.
+IDEAL: Mapping[str, str] = {"active": "lqr", "lqr_exact": "lqr", "lqr_preview": "lqr", "clairvoyant": "fixed"}
+#: The road preview of the ``lqr_preview`` reference [s] (assumed: 3.3 m ahead at 40 km/h,
+#: what a tracked vehicle's leading road wheel gives its rear stations, or a look-ahead sensor).
+PREVIEW_S = 0.3
 #: The weights the active bound takes (the lqr law's design weights).
 ACTIVE_GAINS = ("q_load", "q_deflection", "q_sbds", "r_force")
 #: The active bound's weights where a report needs them (tuned: ``sbds-theory tune --law
@@ -878,7 +897,8 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
     active_gains = cached["gains"] if cached is not None else dict(ACTIVE_WEIGHTS)
     evaluator.say(f"active bound: {'tuned here' if cached else 'bench.tuning.ACTIVE_WEIGHTS'}")
     rows: dict[str, Any] = {}
-    references = ("active", *(["clairvoyant"] if clairvoyant else []), *(["lqr_exact"] if "lqr" in laws else []))
+    references = ("active", *(["clairvoyant"] if clairvoyant else []),
+                  *(["lqr_exact", "lqr_preview"] if "lqr" in laws else []))
     for law in (*references, *laws):
         gains = (active_gains if law == "active" else {"c": baseline.gains["c"]} if law == "clairvoyant" else {})
         t0 = time.monotonic()

@@ -107,6 +107,9 @@ class Estimate(NamedTuple):
     state : ndarray or None
         The observer's estimate of the plant model's state (``controller.plant_model``
         order), when the core runs one (a model-based law).
+    road_preview : ndarray or None
+        The road velocity ahead [m/s], one mean per control period from this one on, when
+        a preview source gives it (a preview law; none is on the bus yet).
     """
 
     v_s: float
@@ -118,6 +121,7 @@ class Estimate(NamedTuple):
     sbds_deformation: float = 0.0
     sbds_rate: float = 0.0
     state: npt.NDArray[np.float64] | None = None
+    road_preview: npt.NDArray[np.float64] | None = None
 
     def is_finite(self) -> bool:
         """Whether every field is a finite number (the state's: its sum is, which a NaN or
@@ -125,7 +129,8 @@ class Estimate(NamedTuple):
         isfinite = math.isfinite
         return (isfinite(self.v_s) and isfinite(self.v_rel) and isfinite(self.v_u) and isfinite(self.a_s)
                 and isfinite(self.x_rel) and isfinite(self.v_abs) and isfinite(self.sbds_deformation)
-                and isfinite(self.sbds_rate) and (self.state is None or isfinite(self.state.sum())))
+                and isfinite(self.sbds_rate) and (self.state is None or isfinite(self.state.sum()))
+                and (self.road_preview is None or isfinite(self.road_preview.sum())))
 
 
 _NAN_ESTIMATE = Estimate(math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)

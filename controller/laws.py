@@ -103,9 +103,10 @@ class Law:
         that harvests, the harvest damping)."""
         return self
 
-    def with_plant(self, plant: PlantModel, *, sbds: bool) -> Law:
+    def with_plant(self, plant: PlantModel, *, sbds: bool, rate_hz: float | None = None) -> Law:
         """A copy bound to the controller's plant model (a model-based law computes its
-        gains here); the others are returned as they are.
+        gains here, a preview law for the control rate ``rate_hz``); the others are
+        returned as they are.
 
         Raises
         ------
@@ -317,6 +318,14 @@ class ClippedLqr(BoundedLaw):
     Without a state (no observer, or an SBDS sample without its AbsorberFrame) the law
     asks for ``c_base``, the passive damping its design is made around.
 
+    Road preview (``preview_s > 0``): the design is then the discrete-time LQR at the
+    control rate of the plant augmented with the road velocity ahead, one mean per period
+    over ``preview_s``, as a shift register (preview control: the state gain is the one
+    without preview, and a gain on each previewed period is added). The wanted force
+    takes ``preview_gain @ Estimate.road_preview`` off as well; without a preview in the
+    estimate, the previewed road counts as zero, its mean. No bus frame carries a preview
+    yet, so the daemon refuses ``preview_s > 0``; the bench's references use it.
+
     End stops: when the SBDS deformation, ``stop_lookahead_s`` ahead at its present rate,
     comes within ``stop_margin`` of the stroke ``Mh`` and is still moving out, the law
     takes the damping whose force pulls the SBDS node back: the absorber pushes that node
@@ -335,6 +344,8 @@ class ClippedLqr(BoundedLaw):
         deformation is already past the stroke, in or just before a contact).
     stop_lookahead_s : float
         How far ahead the deformation is extrapolated [s].
+    preview_s : float
+        Road preview the design takes [s] (0: none).
     v_guard_m_s : float
         Smallest ``|v_abs|`` the force is divided by [m/s].
     """
@@ -355,22 +366,28 @@ class ClippedLqr(BoundedLaw):
                                                            "(tuned: see default.toml; > 1: within a contact)")
     stop_lookahead_s: float = bounded(0.01, lo=0.0, hi=0.1, unit="s",
                                       doc="extrapolation of the SBDS deformation (assumed: see default.toml)")
+    preview_s: float = bounded(0.0, lo=0.0, hi=1.0, unit="s",
+                               doc="road preview the design takes (assumed: none on the bus yet)")
     v_guard_m_s: float = _guard_field()
-    #: Set by :meth:`with_plant`: the gain on the plant model's state, the rows giving the
-    #: SBDS deformation and its rate from that state, and Mh (inf without the SBDS).
+    #: Set by :meth:`with_plant`: the gain on the plant model's state (and, with a preview,
+    #: on each previewed period's road velocity), the rows giving the SBDS deformation and
+    #: its rate from that state, and Mh (inf without the SBDS).
     gain: Any = dataclasses.field(default=None, init=False, compare=False, repr=False)
+    preview_gain: Any = dataclasses.field(default=None, init=False, compare=False, repr=False)
     sbds_rows: Any = dataclasses.field(default=None, init=False, compare=False, repr=False)
     stroke_m: float = dataclasses.field(default=math.inf, init=False, compare=False, repr=False)
 
-    def with_plant(self, plant: PlantModel, *, sbds: bool) -> Law:
-        """A copy with the LQR gain of ``plant`` (see the class docstring). The design is
-        continuous-time (the plant's fastest mode, 21 Hz, is far below the control rate), so
-        the control period does not enter it.
+    def with_plant(self, plant: PlantModel, *, sbds: bool, rate_hz: float | None = None) -> Law:
+        """A copy with the LQR gain of ``plant`` (see the class docstring). Without a
+        preview the design is continuous-time (the plant's fastest mode, 21 Hz, is far
+        below the control rate), so ``rate_hz`` does not enter it; with one it is discrete
+        at ``rate_hz``.
 
         Raises
         ------
         ConfigError
-            The Riccati equation has no stabilising solution for these weights.
+            The Riccati equation has no stabilising solution for these weights; a preview
+            without a control rate (the daemon: no bus frame carries a preview yet).
         """
         import numpy as np  # lazy: the classical laws need neither numpy nor scipy
         import scipy.linalg
@@ -380,19 +397,43 @@ class ClippedLqr(BoundedLaw):
         w = np.diag([1.0, self.q_load, self.q_deflection, self.q_sbds if sbds else 0.0])
         c = np.array([r.state for r in rows])
         d = np.array([r.force for r in rows])
+        n = len(lin.states)
+        preview = 0
+        if self.preview_s > 0.0:
+            if rate_hz is None:
+                raise ConfigError(f"preview_s {self.preview_s:g} s needs a road preview, which no bus frame "
+                                  "carries yet; allowed: 0", key="preview_s")
+            preview = max(1, round(self.preview_s * rate_hz))
+            period = 1.0 / rate_hz
+            ad, bf, br, _ = lin.zoh(period)
+            # z = [x, road velocity of this period and the next preview - 1]: a shift register.
+            a = np.zeros((n + preview, n + preview))
+            a[:n, :n], a[:n, n] = ad, br
+            a[n + np.arange(preview - 1), n + 1 + np.arange(preview - 1)] = 1.0
+            b = np.concatenate([bf, np.zeros(preview)]).reshape(-1, 1)
+            c = np.hstack([c, np.zeros((len(rows), preview))])
+            c[:, n] = [r.road for r in rows]
+        else:
+            a, b = lin.A, lin.b_force.reshape(-1, 1)
         q = c.T @ w @ c
         q, n_cross, r = 0.5 * (q + q.T), (c.T @ w @ d).reshape(-1, 1), np.array([[d @ w @ d + self.r_force]])
-        b = lin.b_force.reshape(-1, 1)
         try:
-            p = scipy.linalg.solve_continuous_are(lin.A, b, q, r, s=n_cross)
-            k = np.linalg.solve(r, b.T @ p + n_cross.T).ravel()
+            if preview:
+                p = scipy.linalg.solve_discrete_are(a, b, q, r, s=n_cross)
+                k = np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a + n_cross.T).ravel()
+                stable = bool(np.all(np.abs(np.linalg.eigvals(ad - bf.reshape(-1, 1) @ k[:n].reshape(1, -1))) < 1))
+            else:
+                p = scipy.linalg.solve_continuous_are(a, b, q, r, s=n_cross)
+                k = np.linalg.solve(r, b.T @ p + n_cross.T).ravel()
+                stable = bool(np.all(np.linalg.eigvals(a - b @ k.reshape(1, -1)).real < 0))
         except (np.linalg.LinAlgError, ValueError) as exc:
             raise ConfigError(f"no stabilising LQR design for these weights ({exc}); allowed: weights that "
                               "leave the plant detectable, e.g. the defaults", key="r_force") from exc
-        if not np.all(np.linalg.eigvals(lin.A - b @ k.reshape(1, -1)).real < 0):
+        if not stable:
             raise ConfigError("the LQR design is not stabilising; allowed: other weights", key="r_force")
         bound = dataclasses.replace(self)
-        object.__setattr__(bound, "gain", k)
+        object.__setattr__(bound, "gain", k[:n])
+        object.__setattr__(bound, "preview_gain", k[n:] if preview else None)
         object.__setattr__(bound, "sbds_rows", np.array([lin.row("sbds_deformation").state,
                                                           lin.row("sbds_rate").state]))
         object.__setattr__(bound, "stroke_m", plant.Mh if sbds else math.inf)
@@ -409,6 +450,10 @@ class ClippedLqr(BoundedLaw):
         if abs(ahead) > self.stop_margin * self.stroke_m and _same_sign(ahead, rate):
             return hi if _same_sign(d, -v) else lo
         force = self.c_base * v - float(self.gain @ x)
+        road = est.road_preview
+        if self.preview_gain is not None and road is not None:
+            m = min(len(road), len(self.preview_gain))  # a short preview: the rest counts as zero
+            force -= float(self.preview_gain[:m] @ road[:m])
         return _per_velocity(abs(force), v, self.v_guard_m_s) if _same_sign(force, v) else lo
 
 

@@ -218,6 +218,50 @@ def test_lqr_gain_is_python_controls_lqr_of_the_plant_model(plant, sbds: bool) -
     assert np.all(np.real(poles) < 0)
 
 
+def test_lqr_preview_state_gain_is_python_controls_discrete_lqr(plant) -> None:
+    # Preview control: the road ahead adds gains on it and leaves the state gain as it is
+    # without a preview, the discrete LQR of the plant at the control rate.
+    import control
+
+    weights = {"q_load": 30.0, "q_deflection": 5e3, "q_sbds": 2e4, "r_force": 3e-9, "c_base": 12_000.0}
+    law = laws.make_law("lqr", {**weights, "preview_s": 0.1}, c_range=(C_MIN, C_MAX)).with_plant(
+        plant, sbds=True, rate_hz=500.0)
+    lin = plant.linear(sbds=True, c_base_n_s_per_m=12_000.0)
+    ad, bf, _, _ = lin.zoh(1.0 / 500.0)
+    rows = [lin.row(n) for n in ("sprung_acc", "dynamic_load", "deflection", "sbds_deformation")]
+    c, d = np.array([r.state for r in rows]), np.array([r.force for r in rows])
+    w = np.diag([1.0, 30.0, 5e3, 2e4])
+    q = c.T @ w @ c
+    k, _, poles = control.dlqr(ad, bf.reshape(-1, 1), 0.5 * (q + q.T), d @ w @ d + 3e-9, (c.T @ w @ d).reshape(-1, 1))
+    np.testing.assert_allclose(law.gain, np.asarray(k).ravel(), rtol=1e-6)
+    assert len(law.preview_gain) == 50 and np.all(np.abs(poles) < 1)
+
+
+def test_lqr_preview_acts_on_the_road_ahead_and_refuses_a_bad_one(plant) -> None:
+    law = laws.make_law("lqr", {"c_base": 12_000.0, "stop_margin": 10.0, "preview_s": 0.02},
+                        c_range=(C_MIN, C_MAX)).with_plant(plant, sbds=True, rate_hz=500.0)
+    x, v = np.zeros(6), 0.2
+    none = law.target_damping(est_state(plant, x, v))
+    ahead = np.full(10, 0.5)
+    with_road = law.target_damping(Estimate(0.0, v, 0.0, 0.0, 0.0, v, state=x, road_preview=ahead))
+    # The wanted force moves by the preview gains' sum times the road velocity, over v.
+    expected = 12_000.0 - float(law.preview_gain @ ahead) / v
+    assert with_road == pytest.approx(min(max(expected, C_MIN), C_MAX)) and with_road != none
+    # A zero road ahead is no preview; a short one counts the rest as zero; NaN: c_max.
+    assert law.target_damping(Estimate(0.0, v, 0.0, 0.0, 0.0, v, state=x, road_preview=np.zeros(10))) == none
+    short = law.target_damping(Estimate(0.0, v, 0.0, 0.0, 0.0, v, state=x, road_preview=ahead[:3]))
+    assert short == pytest.approx(min(max(12_000.0 - float(law.preview_gain[:3] @ ahead[:3]) / v, C_MIN), C_MAX))
+    bad = Estimate(0.0, v, 0.0, 0.0, 0.0, v, state=x, road_preview=np.array([math.nan]))
+    assert law.target_damping(bad) == C_MAX
+
+
+def test_a_preview_law_in_the_daemon_is_refused_naming_the_key(model: ActuatorModel, plant) -> None:
+    # No bus frame carries a road preview: the core (which binds the law without a rate) refuses.
+    config = load_config(None, environ={}, flags={"law": "lqr", "laws.lqr.preview_s": 0.3})
+    with pytest.raises(ConfigError, match=r"laws\.lqr\.preview_s: preview_s 0\.3 s needs a road preview"):
+        ControlCore(config, model, plant)
+
+
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_lqr_asks_for_the_damping_of_its_force_where_that_dissipates(plant, sign: float) -> None:
     # Mirrored (state and velocity negated) the plant asks for the mirrored force: the
