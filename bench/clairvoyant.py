@@ -127,10 +127,10 @@ def _affine(a, b, c, e, r, x, f, vr, out):  # pragma: no cover
 
 @njit(cache=True, error_model="numpy")
 def _forward(u, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0, dead_v,
-             f_cap, xs, sums):  # pragma: no cover
+             f_cap, xs, sums, x0, x_end):  # pragma: no cover
     n = ad.shape[1]
     m = oc.shape[1]
-    x = np.zeros(n)
+    x = x0.copy()
     free, stop = np.zeros(n), np.zeros(n)
     y_free, y_stop = np.zeros(m), np.zeros(m)
     sums[:] = 0.0
@@ -151,6 +151,7 @@ def _forward(u, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, 
         _affine(ad, bf, br, bc, slot, x, f, vr[k], stop)
         for a in range(n):
             x[a] = (1.0 - share) * free[a] + share * stop[a]
+    x_end[:] = x
 
 
 @njit(cache=True, error_model="numpy")
@@ -247,10 +248,15 @@ def design(zr_m: np.ndarray, dt_s: float, *, configuration: str = "sbds", rate_h
 
 
 class Problem:
-    """Sums of squares of the judged outputs for a damping schedule, and their gradient."""
+    """Sums of squares of the judged outputs for a damping schedule, and their gradient,
+    from the state ``x0`` (at rest when None; a receding-horizon use starts each window
+    where the last one's committed periods left the plant, :attr:`final_state`)."""
 
-    def __init__(self, d: Design) -> None:
+    def __init__(self, d: Design, x0: np.ndarray | None = None) -> None:
         self.d = d
+        self.x0 = np.zeros(d.ad.shape[1]) if x0 is None else np.array(x0, dtype=float)
+        #: The state after the road's last step, as the last :meth:`sums` left it.
+        self.final_state = np.zeros(d.ad.shape[1])
         self.periods = -(-len(d.road_v) // d.block)
         self._xs = np.empty((len(d.road_v), d.ad.shape[1]))
         self._sums = np.empty(d.out_c.shape[1])
@@ -260,7 +266,7 @@ class Problem:
 
     def sums(self, u: np.ndarray) -> np.ndarray:
         """Sum over the counted steps of each judged output squared, for damping ``u`` per period."""
-        _forward(u, *self._model, self._xs, self._sums)
+        _forward(u, *self._model, self._xs, self._sums, self.x0, self.final_state)
         return self._sums.copy()
 
     def gradient(self, u: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -39,6 +39,20 @@ def test_the_gradient_is_the_adjoint_of_the_design_model(configuration: str) -> 
     assert grad @ direction == pytest.approx(numeric, rel=1e-4)
 
 
+def test_a_run_split_in_two_windows_is_the_run_in_one() -> None:
+    # The receding-horizon use: a window started from the state the last one left gives
+    # what one run over both gives (each judged output's sum over its own steps).
+    d = cv.design(road(), DT_S)._replace(first=0)
+    u = np.random.default_rng(3).uniform(0.0, d.u_max, -(-len(d.road_v) // d.block))
+    half = (len(u) // 2) * d.block
+    whole = cv.Problem(d).sums(u)
+    head = cv.Problem(d._replace(road_v=d.road_v[:half]))
+    first_half = head.sums(u[:half // d.block])
+    tail = cv.Problem(d._replace(road_v=d.road_v[half:]), x0=head.final_state)
+    np.testing.assert_allclose(first_half + tail.sums(u[half // d.block:]), whole, rtol=1e-9)
+    assert np.any(head.final_state != 0.0)
+
+
 def test_the_design_model_at_a_fixed_damping_is_the_firmware_plants_passive_damper() -> None:
     # The design model (the controller's linear plant, contact blended) against the
     # firmware's plant with its own damper at the same c, simulated independently.
