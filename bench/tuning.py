@@ -469,7 +469,8 @@ _LQR_GAINS = (GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7), 
               GainSpec("c_base", 1_000.0, 46_000.0), GainSpec("stop_margin", 0.5, 2.0, log=False))
 #: What the tuner varies per law, and where (assumed search boxes: the laws' physical
 #: scales; the bounds a config may set are the laws' own, wider ones). ``active`` is the
-#: upper bound's LQR, ``lqr_exact`` the lqr law's gains (:data:`IDEAL`).
+#: upper bound's LQR, ``lqr_exact`` the lqr law's gains, ``lqr_preview`` those and the load's
+#: weight (with the road ahead, the load is what binds on E40) (:data:`IDEAL`).
 TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "fixed": (GainSpec("c", 1_000.0, 46_000.0),),
     "skyhook_onoff": (GainSpec("c_min", 150.0, 20_000.0), GainSpec("c_max", 5_000.0, 46_000.0)),
@@ -480,7 +481,7 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "add": (GainSpec("c_min", 150.0, 20_000.0), GainSpec("c_max", 5_000.0, 46_000.0)),
     "lqr": _LQR_GAINS,
     "lqr_exact": _LQR_GAINS,
-    "lqr_preview": _LQR_GAINS,
+    "lqr_preview": (GainSpec("q_load", 1e-2, 1e4), *_LQR_GAINS),
     "active": (GainSpec("q_load", 1e-2, 1e4), GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7),
                GainSpec("r_force", 1e-11, 1e-6)),
 }
@@ -505,10 +506,17 @@ ACTIVE_GAINS = ("q_load", "q_deflection", "q_sbds", "r_force")
 #: hatches it; the bound is overstated there by that much.
 ACTIVE_WEIGHTS: Mapping[str, float] = {"q_load": 76.5392, "q_deflection": 67160.8, "q_sbds": 91928.0,
                                        "r_force": 4.80823e-08}
+#: The ``lqr_preview`` reference's gains, where the tuner starts and ``--check`` judges it
+#: (tuned: ``sbds-theory tune --law lqr_preview --roads D60,E40,F20 --seeds 1,2
+#: --duration-s 10 --configuration sbds --rate-hz 500 --maxfev 80``, started from a first
+#: tune of the same command with ``--maxfev 60`` from the lqr law's gains, q_load fixed at 0).
+PREVIEW_GAINS: Mapping[str, float] = {"q_load": 1.78564, "q_deflection": 81425.2, "q_sbds": 118142.0,
+                                      "r_force": 4.91604e-08, "c_base": 37900.0, "stop_margin": 1.47}
 
 
 def shipped_gains(law: str) -> dict[str, float]:
-    """The tunable gains of ``law`` as the controller's shipped config has them.
+    """The tunable gains of ``law`` as the controller's shipped config has them (the
+    references not in it: :data:`ACTIVE_WEIGHTS`, :data:`PREVIEW_GAINS`).
 
     Raises
     ------
@@ -519,8 +527,9 @@ def shipped_gains(law: str) -> dict[str, float]:
 
     if law not in TUNABLE:
         raise ConfigError(f"unknown law {law!r}; allowed: {', '.join(TUNABLE)}", key="--law")
-    if law == "active":
-        return {spec.name: float(ACTIVE_WEIGHTS[spec.name]) for spec in TUNABLE[law]}
+    if law in ("active", "lqr_preview"):
+        start = ACTIVE_WEIGHTS if law == "active" else PREVIEW_GAINS
+        return {spec.name: float(start[spec.name]) for spec in TUNABLE[law]}
     params = getattr(ControllerConfig().laws, IDEAL.get(law, law))
     out = {}
     for spec in TUNABLE[law]:
@@ -863,8 +872,8 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
           fixed_c: float | None = None, clairvoyant: bool = False) -> dict[str, Any]:
     """Each law at the controller's shipped gains against the best fixed damper and the
     upper bound (its tuned weights when ``out`` holds them for these settings, else
-    :data:`ACTIVE_WEIGHTS`), and ``lqr_exact`` at the lqr law's gains when lqr is among
-    ``laws``.
+    :data:`ACTIVE_WEIGHTS`), and ``lqr_exact`` at the lqr law's gains and ``lqr_preview``
+    at :data:`PREVIEW_GAINS` when lqr is among ``laws``.
 
     Parameters
     ----------
@@ -900,7 +909,8 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
     references = ("active", *(["clairvoyant"] if clairvoyant else []),
                   *(["lqr_exact", "lqr_preview"] if "lqr" in laws else []))
     for law in (*references, *laws):
-        gains = (active_gains if law == "active" else {"c": baseline.gains["c"]} if law == "clairvoyant" else {})
+        gains = (active_gains if law == "active" else {"c": baseline.gains["c"]} if law == "clairvoyant"
+                 else dict(PREVIEW_GAINS) if law == "lqr_preview" else {})
         t0 = time.monotonic()
         figs = evaluator.figures(law, gains)
         sc = score(figs, baseline.figures)
