@@ -73,6 +73,9 @@ WARMUP_S = 1.0
 #: Bound on the HIL coming up (imports from hostfs inside UML take tens of seconds) [s].
 STARTUP_S = 180.0
 
+#: The daemons whose CPU is split by thread, user/system time and context switches.
+SPLIT_CPU_OF = ("firmware", "controller")
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="bench_loop.py", description=__doc__.splitlines()[0])
@@ -101,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-poll", choices=("on", "off"), default="on",
                    help="on (default): a SCHED_IDLE spinner per CPU during the runs, so no vCPU halts between "
                         "ticks (runtime/idle_poll.py); off: CPUs idle as they will")
+    p.add_argument("--pin", action="store_true",
+                   help="pin the firmware to the first CPU and the controller and bridge to the last (so the "
+                        "controller's and bridge's higher priorities never preempt the firmware)")
     p.add_argument("--json", metavar="FILE", help="also write the figures here")
     p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
     add_debug_argument(p)
@@ -197,7 +203,13 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
             pids["monitor (this)"] = os.getpid()
         else:
             hil.close_monitor()  # it was needed to see the streams VALID; now only the daemons run
+        if args.pin:
+            first, last = min(os.sched_getaffinity(0)), max(os.sched_getaffinity(0))
+            for name, pid in pids.items():
+                if name in ("firmware", "controller", "bridge"):
+                    os.sched_setaffinity(pid, {first if name == "firmware" else last})
         cpu0 = {name: fk.cpu_s(pid) for name, pid in pids.items()}
+        split0 = {name: fk.cpu_split(hil.children[name].proc.pid) for name in SPLIT_CPU_OF}
         if page is not None:
             pids["chromium (page)"] = page
             cpu0["chromium (page)"] = tree_cpu_s(page)
@@ -219,6 +231,11 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         elapsed = time.monotonic() - t0
         cpu = {name: ((tree_cpu_s(pid) if name == "chromium (page)" else fk.cpu_s(pid)) - cpu0[name]) / elapsed
                for name, pid in pids.items()}
+        split = {}
+        for name in SPLIT_CPU_OF:
+            now_split = fk.cpu_split(hil.children[name].proc.pid)
+            # Times and switch counts as rates over the window; the thread count as it is now.
+            split[name] = {k: v if k == "threads" else (v - split0[name][k]) / elapsed for k, v in now_split.items()}
         codes = hil.stop()
     trace = dict(np.load(trace_path))
     err, over, missed = trace["period_error_s"], trace["overrun"], trace["missed"]
@@ -262,6 +279,7 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
                                "p99": pct(lat_monitor, 99) * 1e6},
         "frames_per_s": sent, "frames_per_s_seen": dict(sorted(seen.items())),
         "cpu_pct": {k: 100.0 * v for k, v in cpu.items()},
+        "cpu_split": split, "pinned": bool(args.pin),
     }
 
 
@@ -376,7 +394,13 @@ def print_result(r: dict) -> None:
     print(f"{head}: ticks with a fresh sample {r['fresh_share'] * 100:.1f} %; {lock}")
     for name, lines in r["realtime_setup"].items():
         print(f"{head}: {name} real-time setup: {'; '.join(lines) if lines else 'none'}")
-    print(f"{head}: CPU % of one core " + ", ".join(f"{k} {v:.0f}" for k, v in r["cpu_pct"].items()))
+    print(f"{head}: CPU % of one core " + ", ".join(f"{k} {v:.0f}" for k, v in r["cpu_pct"].items())
+          + (" (pinned: firmware alone on a CPU)" if r.get("pinned") else ""))
+    for name, sp in r["cpu_split"].items():
+        print(f"{head}: {name} CPU split: user {100 * sp['user_s']:.1f} %, system {100 * sp['system_s']:.1f} %; "
+              f"main thread {100 * sp['main_thread_s']:.1f} %, the other {sp['threads'] - 1:.0f} threads "
+              f"{100 * (sp['threads_s'] - sp['main_thread_s']):.1f} %; context switches per s: voluntary "
+              f"{sp['voluntary_switches']:.0f}, involuntary {sp['involuntary_switches']:.0f}")
 
 
 def print_monitor_cost(without: dict, with_monitor: dict) -> None:
