@@ -494,8 +494,9 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
 #: damper's constraints), ``lqr_preview`` the lqr law designed for and given
 #: :data:`PREVIEW_S` of the road ahead, on the true state through an ideal damper.
 IDEAL: Mapping[str, str] = {"active": "lqr", "lqr_exact": "lqr", "lqr_preview": "lqr", "clairvoyant": "fixed"}
-#: The road preview of the ``lqr_preview`` reference [s] (assumed: 3.3 m ahead at 40 km/h,
-#: what a tracked vehicle's leading road wheel gives its rear stations, or a look-ahead sensor).
+#: The road preview of the ``lqr_preview`` reference [s] (assumed; a time, so its distance
+#: grows with speed: 1.7 / 3.3 / 5 m ahead at 20 / 40 / 60 km/h, what a look-ahead sensor
+#: or, for the rear stations and the slower roads, a leading road wheel could give).
 PREVIEW_S = 0.3
 #: The weights the active bound takes (the lqr law's design weights).
 ACTIVE_GAINS = ("q_load", "q_deflection", "q_sbds", "r_force")
@@ -509,7 +510,9 @@ ACTIVE_WEIGHTS: Mapping[str, float] = {"q_load": 76.5392, "q_deflection": 67160.
 #: The ``lqr_preview`` reference's gains, where the tuner starts and ``--check`` judges it
 #: (tuned: ``sbds-theory tune --law lqr_preview --roads D60,E40,F20 --seeds 1,2
 #: --duration-s 10 --configuration sbds --rate-hz 500 --maxfev 80``, started from a first
-#: tune of the same command with ``--maxfev 60`` from the lqr law's gains, q_load fixed at 0).
+#: tune of the same command with ``--maxfev 60`` from the lqr law's gains that left q_load
+#: out, at the law's 0; q_load then starts at its box's lower end. c_base and stop_margin
+#: are the lqr law's: the tuner tried others and found none better).
 PREVIEW_GAINS: Mapping[str, float] = {"q_load": 1.78564, "q_deflection": 81425.2, "q_sbds": 118142.0,
                                       "r_force": 4.91604e-08, "c_base": 37900.0, "stop_margin": 1.47}
 

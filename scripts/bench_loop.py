@@ -75,6 +75,17 @@ STARTUP_S = 180.0
 
 #: The daemons whose CPU is split by thread, user/system time and context switches.
 SPLIT_CPU_OF = ("firmware", "controller")
+#: ``--pin``: the CPU (index into this process's allowed CPUs) each process's threads get.
+PIN_CPU = {"firmware": 0, "controller": -1, "bridge": -1}
+
+
+def pin_threads(pid: int, index: int) -> None:
+    """Pin every thread of ``pid`` to the ``index``-th CPU this process may use (affinity is
+    per thread: pinning the process id alone leaves its other threads free)."""
+    cpu = sorted(os.sched_getaffinity(0))[index]
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            os.sched_setaffinity(int(task.name), {cpu})
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -204,10 +215,9 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         else:
             hil.close_monitor()  # it was needed to see the streams VALID; now only the daemons run
         if args.pin:
-            first, last = min(os.sched_getaffinity(0)), max(os.sched_getaffinity(0))
             for name, pid in pids.items():
-                if name in ("firmware", "controller", "bridge"):
-                    os.sched_setaffinity(pid, {first if name == "firmware" else last})
+                if name in PIN_CPU:
+                    pin_threads(pid, PIN_CPU[name])
         cpu0 = {name: fk.cpu_s(pid) for name, pid in pids.items()}
         split0 = {name: fk.cpu_split(hil.children[name].proc.pid) for name in SPLIT_CPU_OF}
         if page is not None:
@@ -395,7 +405,8 @@ def print_result(r: dict) -> None:
     for name, lines in r["realtime_setup"].items():
         print(f"{head}: {name} real-time setup: {'; '.join(lines) if lines else 'none'}")
     print(f"{head}: CPU % of one core " + ", ".join(f"{k} {v:.0f}" for k, v in r["cpu_pct"].items())
-          + (" (pinned: firmware alone on a CPU)" if r.get("pinned") else ""))
+          + (" (pinned: the firmware's threads on one CPU, the controller's and bridge's on the other; "
+             "the rest, spinners included, on either)" if r.get("pinned") else ""))
     for name, sp in r["cpu_split"].items():
         print(f"{head}: {name} CPU split: user {100 * sp['user_s']:.1f} %, system {100 * sp['system_s']:.1f} %; "
               f"main thread {100 * sp['main_thread_s']:.1f} %, the other {sp['threads'] - 1:.0f} threads "
@@ -441,6 +452,8 @@ def _body(args: argparse.Namespace) -> int:
         raise ConfigError(f"--duration-s {args.duration_s}; allowed: 1..3600 s")
     if not 1 <= args.pairs <= 20 or args.pairs > 1 and not args.live_monitor:
         raise ConfigError(f"--pairs {args.pairs}; allowed: 1..20, more than 1 only with --live-monitor")
+    if args.pin and len(os.sched_getaffinity(0)) < 2:
+        raise ConfigError(f"--pin with {len(os.sched_getaffinity(0))} CPU; allowed: two CPUs or more", key="--pin")
     logging.basicConfig(level=logging.ERROR)
     os.environ["SBDS_BRIDGE_SERVER"] = args.bridge_server
     print(f"bench_loop: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start; "

@@ -417,25 +417,27 @@ def cpu_split(pid: int) -> dict[str, float]:
     """Where a process's CPU time has gone so far: ``user_s`` and ``system_s``, the CPU
     time of its main thread ``main_thread_s`` and of all its threads ``threads_s`` (threads
     gone are not counted), the thread count, and the voluntary and involuntary context
-    switches (/proc/PID/stat, /proc/PID/task/*/stat, /proc/PID/status)."""
+    switches summed over its live threads (/proc/PID/stat, /proc/PID/task/*/stat and status:
+    the switch counts in /proc/PID/status are the main thread's alone)."""
     tick = os.sysconf("SC_CLK_TCK")
     fields = _proc_fields(pid)
     per_thread: dict[int, float] = {}
+    switches = {"voluntary_ctxt_switches": 0.0, "nonvoluntary_ctxt_switches": 0.0}
     for task in Path(f"/proc/{pid}/task").iterdir():
         try:
             f = _proc_fields(f"{pid}/task/{task.name}")
+            status = (task / "status").read_text().splitlines()
         except OSError:
             continue  # the thread ended meanwhile
         per_thread[int(task.name)] = (int(f[11]) + int(f[12])) / tick
-    switches = {}
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(("voluntary_ctxt_switches:", "nonvoluntary_ctxt_switches:")):
-            key, value = line.split(":")
-            switches[key] = float(value)
+        for line in status:
+            key, _, value = line.partition(":")
+            if key in switches:
+                switches[key] += float(value)
     return {"user_s": int(fields[11]) / tick, "system_s": int(fields[12]) / tick,
             "main_thread_s": per_thread.get(pid, 0.0), "threads_s": sum(per_thread.values()),
-            "threads": float(len(per_thread)), "voluntary_switches": switches.get("voluntary_ctxt_switches", 0.0),
-            "involuntary_switches": switches.get("nonvoluntary_ctxt_switches", 0.0)}
+            "threads": float(len(per_thread)), "voluntary_switches": switches["voluntary_ctxt_switches"],
+            "involuntary_switches": switches["nonvoluntary_ctxt_switches"]}
 
 
 def rss_kib(pid: int) -> int:

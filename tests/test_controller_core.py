@@ -237,6 +237,50 @@ def test_lqr_preview_state_gain_is_python_controls_discrete_lqr(plant) -> None:
     assert len(law.preview_gain) == 50 and np.all(np.abs(poles) < 1)
 
 
+def test_lqr_preview_gains_are_the_optimal_control_over_the_previewed_road(plant) -> None:
+    # An independent oracle: over the previewed periods the road is known, and after them
+    # it is zero (its mean), where the cost to go from x is x'Px (the DARE without
+    # preview). So the first control of the finite-horizon least-squares problem over the
+    # preview, with that terminal cost, is the optimum: -(gain @ x + preview_gain @ w).
+    import scipy.linalg
+
+    law = laws.make_law("lqr", {"q_load": 30.0, "q_deflection": 5e3, "q_sbds": 2e4, "r_force": 3e-9,
+                                "c_base": 12_000.0, "preview_s": 0.02}, c_range=(C_MIN, C_MAX)).with_plant(
+        plant, sbds=True, rate_hz=500.0)
+    lin = plant.linear(sbds=True, c_base_n_s_per_m=12_000.0)
+    ad, bf, br, _ = lin.zoh(1.0 / 500.0)
+    rows = [lin.row(n) for n in ("sprung_acc", "dynamic_load", "deflection", "sbds_deformation")]
+    c, d, f = (np.array([getattr(r, k) for r in rows]) for k in ("state", "force", "road"))
+    half_w = np.sqrt(np.diag([1.0, 30.0, 5e3, 2e4]))
+    q = c.T @ half_w ** 2 @ c
+    p = scipy.linalg.solve_discrete_are(ad, bf.reshape(-1, 1), 0.5 * (q + q.T), np.array([[d @ half_w ** 2 @ d
+                                        + 3e-9]]), s=(c.T @ half_w ** 2 @ d).reshape(-1, 1))
+    horizon, n = len(law.preview_gain), ad.shape[0]
+    rng = np.random.default_rng(7)
+    x0, w = rng.standard_normal(n) * 1e-3, rng.standard_normal(horizon) * 0.3
+    # x_k = G_k [x0, w, u] (affine, stacked): rows of the least-squares problem in u.
+    g = np.hstack([np.eye(n), np.zeros((n, 2 * horizon))])
+    blocks, rhs = [], []
+    for k in range(horizon):
+        row = half_w @ (c @ g)
+        row[:, n + horizon + k] += half_w @ d
+        row[:, n + k] += half_w @ f
+        blocks.append(row)
+        rhs.append(np.zeros(4))
+        blocks.append(np.eye(1, n + 2 * horizon, n + horizon + k) * np.sqrt(3e-9))
+        rhs.append(np.zeros(1))
+        nxt = ad @ g
+        nxt[:, n + k] += br
+        nxt[:, n + horizon + k] += bf
+        g = nxt
+    blocks.append(np.linalg.cholesky(p + 1e-30 * np.eye(n)).T @ g)
+    rhs.append(np.zeros(n))
+    a = np.vstack(blocks)
+    known = np.concatenate([x0, w])
+    u = np.linalg.lstsq(a[:, n + horizon:], -(a[:, :n + horizon] @ known), rcond=None)[0]
+    np.testing.assert_allclose(-(law.gain @ x0 + law.preview_gain @ w), u[0], rtol=1e-6)
+
+
 def test_lqr_preview_acts_on_the_road_ahead_and_refuses_a_bad_one(plant) -> None:
     law = laws.make_law("lqr", {"c_base": 12_000.0, "stop_margin": 10.0, "preview_s": 0.02},
                         c_range=(C_MIN, C_MAX)).with_plant(plant, sbds=True, rate_hz=500.0)

@@ -225,8 +225,10 @@ def test_the_exact_state_reference_is_the_lqr_law_through_an_ideal_damper() -> N
 
 
 def test_the_preview_reference_is_given_the_road_ahead() -> None:
-    # The same law and gains, designed for 0.3 s of preview: the road ahead is worth
-    # several percent of sprung acceleration (a zero preview, or none, gives it nothing).
+    # The lqr law at its shipped weights, on the true state, without a preview (its
+    # continuous design) and designed for and given 0.3 s of the road ahead (discrete):
+    # the road ahead is worth several percent of sprung acceleration (fed a zero road
+    # instead, the preview design does not pass this).
     exact = tuning.evaluate_ideal("lqr_exact", {}, E40, 2, duration_s=3.0)
     preview = tuning.evaluate_ideal("lqr_preview", {}, E40, 2, duration_s=3.0)
     assert preview.sprung_acc < 0.95 * exact.sprung_acc
