@@ -212,7 +212,8 @@ def evaluate_ideal(law: str, gains: Mapping[str, float], road: Road, seed: int, 
                    duration_s: float = DEFAULT_DURATION_S, configuration: str = "sbds",
                    rate_hz: float = 500.0) -> RunMetrics:
     """A run of the plant with an ideal element in the absorber's place on a bench road:
-    :func:`active_run` for ``active`` (the upper bound), :func:`exact_state_run` of the lqr
+    :func:`active_run` for ``active`` (the upper bound; ``active_preview`` with
+    :data:`PREVIEW_S` of the road ahead), :func:`exact_state_run` of the lqr
     law for ``lqr_exact`` (and with :data:`PREVIEW_S` of road preview for ``lqr_preview``),
     :func:`bench.clairvoyant.clairvoyant_run` against the fixed
     damper ``gains["c"]`` for ``clairvoyant``.
@@ -228,8 +229,9 @@ def evaluate_ideal(law: str, gains: Mapping[str, float], road: Road, seed: int, 
     if law not in IDEAL:
         raise ConfigError(f"unknown reference {law!r}; allowed: {', '.join(IDEAL)}", key="--law")
     zr = _road_profile(road, seed, duration_s)
-    if law == "active":
-        log = active_run(gains, zr, configuration=configuration, rate_hz=rate_hz)
+    if law in ("active", "active_preview"):
+        log = active_run(gains, zr, configuration=configuration, rate_hz=rate_hz,
+                         preview_s=PREVIEW_S if law == "active_preview" else 0.0)
     elif law == "clairvoyant":
         if set(gains) != {"c"}:
             raise ConfigError("the clairvoyant damper takes the fixed damper's c alone; allowed: c", key="c")
@@ -241,8 +243,18 @@ def evaluate_ideal(law: str, gains: Mapping[str, float], road: Road, seed: int, 
     return run_metrics(log, load_parameters().Mh if configuration == "sbds" else math.inf)
 
 
+def road_ahead(zr_m: np.ndarray, rate_hz: float) -> np.ndarray:
+    """The mean road velocity of each control period [m/s], as the plant steps through
+    the road ``zr_m`` (sampled at the plant step, one command each period from step 0):
+    what a preview design is given of the road ahead."""
+    from firmware_sim.physics.timedomain import DEFAULT_DT_S
+
+    zr = np.asarray(zr_m, dtype=float)
+    return np.diff(zr[::round(1.0 / (rate_hz * DEFAULT_DT_S))]) * rate_hz
+
+
 def active_run(gains: Mapping[str, float], zr_m: np.ndarray, *, configuration: str = "sbds",
-               rate_hz: float = 500.0) -> dict[str, np.ndarray]:
+               rate_hz: float = 500.0, preview_s: float = 0.0) -> dict[str, np.ndarray]:
     """An ideal force actuator in the absorber's place over the road ``zr_m`` (at the
     plant step): the upper bound's plant log.
 
@@ -250,7 +262,8 @@ def active_run(gains: Mapping[str, float], zr_m: np.ndarray, *, configuration: s
     own) driven by ``-K x`` on its true state at ``rate_hz``, held over each period and
     clipped to the absorber's largest force (:attr:`ActuatorModel.max_force_n`); ``K``
     is the LQR of the controller's plant model for the weights in ``gains`` (the lqr
-    law's ``q_load``, ``q_deflection``, ``q_sbds``, ``r_force``).
+    law's ``q_load``, ``q_deflection``, ``q_sbds``, ``r_force``). With ``preview_s``, the
+    lqr law's preview design, given the true road that far ahead (:func:`road_ahead`).
 
     Returns
     -------
@@ -271,13 +284,20 @@ def active_run(gains: Mapping[str, float], zr_m: np.ndarray, *, configuration: s
     if unknown:
         raise ConfigError(f"unknown gain of the active bound; allowed: {', '.join(ACTIVE_GAINS)}",
                           key=min(unknown))
-    law = make_law("lqr", {**gains, "c_base": 0.0}, c_range=(0.0, 1.0)).with_plant(
-        load_plant_model(), sbds=configuration == "sbds")
-    gain = law.gain  # type: ignore[attr-defined]
+    law = make_law("lqr", {**gains, "c_base": 0.0, "preview_s": preview_s}, c_range=(0.0, 1.0)).with_plant(
+        load_plant_model(), sbds=configuration == "sbds", rate_hz=rate_hz)
+    gain, preview_gain = law.gain, law.preview_gain  # type: ignore[attr-defined]
+    ahead = road_ahead(zr_m, rate_hz)
     f_max = load_actuator_model().max_force_n
+    tick = [0]
 
     def command(state: np.ndarray, v_abs: float) -> Callable[[float], float]:
-        force = min(max(-float(gain @ state), -f_max), f_max)
+        force = -float(gain @ state)
+        if preview_gain is not None:
+            w = ahead[tick[0]:tick[0] + len(preview_gain)]
+            force -= float(preview_gain[:len(w)] @ w)
+        tick[0] += 1
+        force = min(max(force, -f_max), f_max)
         return lambda v: force
 
     return ideal_absorber_run(zr_m, command, configuration=configuration, rate_hz=rate_hz)
@@ -311,7 +331,6 @@ def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, c
     from controller.damping import load_actuator_model
     from controller.estimator import Estimate
     from controller.plant_model import load_plant_model
-    from firmware_sim.physics.timedomain import DEFAULT_DT_S
     from protocols.value_tables import Mode
 
     model = load_actuator_model()
@@ -321,16 +340,13 @@ def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, c
     if not bound.needs_state:
         raise ConfigError(f"law {law!r} needs no state; allowed: a model-based law, e.g. lqr", key="--law")
     bound = bound.with_plant(load_plant_model(), sbds=configuration == "sbds", rate_hz=rate_hz)
-    # The road ahead, for a preview design: the mean road velocity of each control period,
-    # as the plant steps through the road (one command each period, from step 0).
-    zr = np.asarray(zr_m, dtype=float)
-    road_ahead = np.diff(zr[::round(1.0 / (rate_hz * DEFAULT_DT_S))]) * rate_hz
+    ahead_all = road_ahead(zr_m, rate_hz)
     preview_gain = getattr(bound, "preview_gain", None)
     previewed = 0 if preview_gain is None else len(preview_gain)
     tick = [0]
 
     def command(state: np.ndarray, v_abs: float) -> Callable[[float], float]:
-        ahead = road_ahead[tick[0]:tick[0] + previewed] if previewed else None
+        ahead = ahead_all[tick[0]:tick[0] + previewed] if previewed else None
         tick[0] += 1
         est = Estimate(0.0, 0.0, 0.0, 0.0, 0.0, v_abs, state=state, road_preview=ahead)
         reach = model.damping_range(Mode.ENERGY, v_abs)
@@ -467,10 +483,13 @@ class GainSpec(NamedTuple):
 
 _LQR_GAINS = (GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7), GainSpec("r_force", 1e-11, 1e-6),
               GainSpec("c_base", 1_000.0, 46_000.0), GainSpec("stop_margin", 0.5, 2.0, log=False))
+_ACTIVE_BOX = (GainSpec("q_load", 1e-2, 1e4), GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7),
+               GainSpec("r_force", 1e-11, 1e-6))
 #: What the tuner varies per law, and where (assumed search boxes: the laws' physical
-#: scales; the bounds a config may set are the laws' own, wider ones). ``active`` is the
-#: upper bound's LQR, ``lqr_exact`` the lqr law's gains, ``lqr_preview`` those and the load's
-#: weight (with the road ahead, the load is what binds on E40) (:data:`IDEAL`).
+#: scales; the bounds a config may set are the laws' own, wider ones). ``active`` (and
+#: ``active_preview``) is the upper bound's LQR, ``lqr_exact`` the lqr law's gains,
+#: ``lqr_preview`` those and the load's weight (with the road ahead, the load is what binds
+#: on E40) (:data:`IDEAL`).
 TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "fixed": (GainSpec("c", 1_000.0, 46_000.0),),
     "skyhook_onoff": (GainSpec("c_min", 150.0, 20_000.0), GainSpec("c_max", 5_000.0, 46_000.0)),
@@ -482,8 +501,8 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "lqr": _LQR_GAINS,
     "lqr_exact": _LQR_GAINS,
     "lqr_preview": (GainSpec("q_load", 1e-2, 1e4), *_LQR_GAINS),
-    "active": (GainSpec("q_load", 1e-2, 1e4), GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7),
-               GainSpec("r_force", 1e-11, 1e-6)),
+    "active": _ACTIVE_BOX,
+    "active_preview": _ACTIVE_BOX,
 }
 #: The references on the plant with an ideal element in the absorber's place, by the name
 #: the tuner and ``--check`` give them, and the law whose design each takes: ``active`` the
@@ -492,8 +511,10 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
 #: (:func:`exact_state_run`, the lqr law's gains), ``clairvoyant`` the damping schedule
 #: optimised with the road known in advance (:mod:`bench.clairvoyant`, held to the fixed
 #: damper's constraints), ``lqr_preview`` the lqr law designed for and given
-#: :data:`PREVIEW_S` of the road ahead, on the true state through an ideal damper.
-IDEAL: Mapping[str, str] = {"active": "lqr", "lqr_exact": "lqr", "lqr_preview": "lqr", "clairvoyant": "fixed"}
+#: :data:`PREVIEW_S` of the road ahead, on the true state through an ideal damper, and
+#: ``active_preview`` the upper bound given the same preview.
+IDEAL: Mapping[str, str] = {"active": "lqr", "active_preview": "lqr", "lqr_exact": "lqr", "lqr_preview": "lqr",
+                            "clairvoyant": "fixed"}
 #: The road preview of the ``lqr_preview`` reference [s] (assumed; a time, so its distance
 #: grows with speed: 1.7 / 3.3 / 5 m ahead at 20 / 40 / 60 km/h, what a look-ahead sensor
 #: or, for the rear stations and the slower roads, a leading road wheel could give).
@@ -530,8 +551,8 @@ def shipped_gains(law: str) -> dict[str, float]:
 
     if law not in TUNABLE:
         raise ConfigError(f"unknown law {law!r}; allowed: {', '.join(TUNABLE)}", key="--law")
-    if law in ("active", "lqr_preview"):
-        start = ACTIVE_WEIGHTS if law == "active" else PREVIEW_GAINS
+    if law in ("active", "active_preview", "lqr_preview"):
+        start = PREVIEW_GAINS if law == "lqr_preview" else ACTIVE_WEIGHTS
         return {spec.name: float(start[spec.name]) for spec in TUNABLE[law]}
     params = getattr(ControllerConfig().laws, IDEAL.get(law, law))
     out = {}
@@ -910,9 +931,9 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
     evaluator.say(f"active bound: {'tuned here' if cached else 'bench.tuning.ACTIVE_WEIGHTS'}")
     rows: dict[str, Any] = {}
     references = ("active", *(["clairvoyant"] if clairvoyant else []),
-                  *(["lqr_exact", "lqr_preview"] if "lqr" in laws else []))
+                  *(["lqr_exact", "lqr_preview", "active_preview"] if "lqr" in laws else []))
     for law in (*references, *laws):
-        gains = (active_gains if law == "active" else {"c": baseline.gains["c"]} if law == "clairvoyant"
+        gains = (active_gains if law in ("active", "active_preview") else {"c": baseline.gains["c"]} if law == "clairvoyant"
                  else dict(PREVIEW_GAINS) if law == "lqr_preview" else {})
         t0 = time.monotonic()
         figs = evaluator.figures(law, gains)
