@@ -403,7 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp = common("tune", "tune a control law on the one-process closed loop against the best fixed damper")
     sp.add_argument("--law", help="law to tune (fixed: the baseline; active: the upper bound; lqr_exact: the lqr "
                                          "law on the true state through an ideal damper; lqr_preview: the same "
-                                         "with the road ahead)")
+                                         "with the road ahead; active_preview: the upper bound with it)")
     sp.add_argument("--check", action="store_true", help="every law at its shipped gains against the baselines")
     sp.add_argument("--laws", help="with --check: comma-separated laws (default all)")
     sp.add_argument("--roads", default="D60,E40,F20", help="CLASS+km/h, comma-separated (default D60,E40,F20)")

@@ -896,8 +896,9 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
           fixed_c: float | None = None, clairvoyant: bool = False) -> dict[str, Any]:
     """Each law at the controller's shipped gains against the best fixed damper and the
     upper bound (its tuned weights when ``out`` holds them for these settings, else
-    :data:`ACTIVE_WEIGHTS`), and ``lqr_exact`` at the lqr law's gains and ``lqr_preview``
-    at :data:`PREVIEW_GAINS` when lqr is among ``laws``.
+    :data:`ACTIVE_WEIGHTS`), and, when lqr is among ``laws``, ``lqr_exact`` at the lqr
+    law's gains, ``lqr_preview`` at :data:`PREVIEW_GAINS` and ``active_preview`` at the
+    upper bound's weights (its share of the bound's improvement is then above 100 %).
 
     Parameters
     ----------
