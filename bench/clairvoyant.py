@@ -275,6 +275,13 @@ class Problem:
         return self._grad.copy()
 
 
+def fixed_damper_sums(d: Design, c_fixed: float) -> np.ndarray:
+    """:meth:`Problem.sums` of the fixed damper as the laws are judged against it on the
+    design model: ``c_fixed * v``, the duty mapping making up for the dead band (so c0 =
+    c_fixed and no electromagnetic part)."""
+    return Problem(d._replace(c0=c_fixed, dead_v=0.0)).sums(np.zeros(-(-len(d.road_v) // d.block)))
+
+
 def optimal_damping(zr_m: np.ndarray, dt_s: float, c_fixed: float, *, configuration: str = "sbds",
                     rate_hz: float = 500.0, settle_s: float = SETTLE_S) -> tuple[np.ndarray, Design]:
     """The electromagnetic damping per control period [N*s/m] that minimises the design
@@ -293,9 +300,7 @@ def optimal_damping(zr_m: np.ndarray, dt_s: float, c_fixed: float, *, configurat
     if not d.c0 <= c_fixed <= d.c0 + d.u_max:
         raise ConfigError(f"fixed damping {c_fixed:g} N*s/m; allowed: {d.c0:g} .. {d.c0 + d.u_max:g}", key="c")
     prob = Problem(d)
-    # The reference is the fixed damper as the laws are judged against it: c_fixed * v,
-    # the duty mapping making up for the dead band (so c0 = c_fixed, no electromagnetic part).
-    ref = Problem(d._replace(c0=c_fixed, dead_v=0.0)).sums(np.zeros(prob.periods))
+    ref = fixed_damper_sums(d, c_fixed)
     w = np.full(prob.periods, (c_fixed - d.c0) / d.u_max)  # the start: the fixed damper
     limit = ((1.0 + CONSTRAINT_SLACK) * (1.0 - MODEL_MARGIN)) ** 2
 
@@ -325,13 +330,10 @@ def replay(zr_m: np.ndarray, schedule: np.ndarray, d: Design, *, configuration: 
     ValueError
         The schedule has fewer periods than the run has control ticks.
     """
-    tick = [0]
-
-    def command(state: np.ndarray, v_abs: float) -> Callable[[float], float]:
-        if tick[0] >= len(schedule):
+    def command(period: int, state: np.ndarray, v_abs: float) -> Callable[[float], float]:
+        if period >= len(schedule):
             raise ValueError(f"schedule of {len(schedule)} periods is shorter than the run's control ticks")
-        u = float(schedule[tick[0]])
-        tick[0] += 1
+        u = float(schedule[period])
         return lambda v: _force(u, v, d.c0, d.dead_v, d.f_cap)[0]
 
     return ideal_absorber_run(zr_m, command, configuration=configuration, rate_hz=rate_hz)

@@ -286,17 +286,12 @@ def active_run(gains: Mapping[str, float], zr_m: np.ndarray, *, configuration: s
                           key=min(unknown))
     law = make_law("lqr", {**gains, "c_base": 0.0, "preview_s": preview_s}, c_range=(0.0, 1.0)).with_plant(
         load_plant_model(), sbds=configuration == "sbds", rate_hz=rate_hz)
-    gain, preview_gain = law.gain, law.preview_gain  # type: ignore[attr-defined]
+    gain = law.gain  # type: ignore[attr-defined]
     ahead = road_ahead(zr_m, rate_hz)
     f_max = load_actuator_model().max_force_n
-    tick = [0]
 
-    def command(state: np.ndarray, v_abs: float) -> Callable[[float], float]:
-        force = -float(gain @ state)
-        if preview_gain is not None:
-            w = ahead[tick[0]:tick[0] + len(preview_gain)]
-            force -= float(preview_gain[:len(w)] @ w)
-        tick[0] += 1
+    def command(period: int, state: np.ndarray, v_abs: float) -> Callable[[float], float]:
+        force = -float(gain @ state) - law.preview_force(ahead[period:])  # type: ignore[attr-defined]
         force = min(max(force, -f_max), f_max)
         return lambda v: force
 
@@ -340,15 +335,13 @@ def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, c
     if not bound.needs_state:
         raise ConfigError(f"law {law!r} needs no state; allowed: a model-based law, e.g. lqr", key="--law")
     bound = bound.with_plant(load_plant_model(), sbds=configuration == "sbds", rate_hz=rate_hz)
-    ahead_all = road_ahead(zr_m, rate_hz)
+    ahead = road_ahead(zr_m, rate_hz)
     preview_gain = getattr(bound, "preview_gain", None)
     previewed = 0 if preview_gain is None else len(preview_gain)
-    tick = [0]
 
-    def command(state: np.ndarray, v_abs: float) -> Callable[[float], float]:
-        ahead = ahead_all[tick[0]:tick[0] + previewed] if previewed else None
-        tick[0] += 1
-        est = Estimate(0.0, 0.0, 0.0, 0.0, 0.0, v_abs, state=state, road_preview=ahead)
+    def command(period: int, state: np.ndarray, v_abs: float) -> Callable[[float], float]:
+        est = Estimate(0.0, 0.0, 0.0, 0.0, 0.0, v_abs, state=state,
+                       road_preview=ahead[period:period + previewed] if previewed else None)
         reach = model.damping_range(Mode.ENERGY, v_abs)
         damping = min(max(bound.target_damping(est), reach.min_n_s_per_m), reach.max_n_s_per_m)
         return lambda v: damping * v
@@ -356,12 +349,13 @@ def exact_state_run(law: str, gains: Mapping[str, float], zr_m: np.ndarray, *, c
     return ideal_absorber_run(zr_m, command, configuration=configuration, rate_hz=rate_hz)
 
 
-def ideal_absorber_run(zr_m: np.ndarray, command: Callable[[np.ndarray, float], Callable[[float], float]], *,
+def ideal_absorber_run(zr_m: np.ndarray, command: Callable[[int, np.ndarray, float], Callable[[float], float]], *,
                        configuration: str, rate_hz: float) -> dict[str, np.ndarray]:
     """The firmware's plant with an ideal element in the absorber's place: each control
-    period ``command(state, v_abs)`` (the controller's plant-model state, true, and the
-    absorber velocity) gives the period's force law, a function of the absorber velocity
-    that each plant step applies. Returns the plant log (as :func:`active_run`)."""
+    period ``command(period, state, v_abs)`` (the period's index from 0, the controller's
+    plant-model state, true, and the absorber velocity) gives the period's force law, a
+    function of the absorber velocity that each plant step applies. Returns the plant log
+    (as :func:`active_run`)."""
     from firmware_sim.physics.parameters import load_parameters
     from firmware_sim.physics.timedomain import Plant
 
@@ -376,7 +370,7 @@ def ideal_absorber_run(zr_m: np.ndarray, command: Callable[[np.ndarray, float], 
     for k in range(len(zr) - 1):
         v_abs = float(v_row @ plant.x)
         if k % steps == 0:
-            force_of = command(rel @ plant.x + road_col * plant.zr, v_abs)
+            force_of = command(k // steps, rel @ plant.x + road_col * plant.zr, v_abs)
         plant.step(zr[k + 1], force_n=force_of(v_abs), cs=0.0)
         y = plant.outputs_now()
         log["t_s"].append((k + 1) * plant.dt_s)

@@ -439,6 +439,15 @@ class ClippedLqr(BoundedLaw):
         object.__setattr__(bound, "stroke_m", plant.Mh if sbds else math.inf)
         return bound
 
+    def preview_force(self, road: Any) -> float:
+        """The force the road ahead ``road`` (mean road velocity per period from this one
+        on, or None) asks for on top of the state's [N]: 0 without a preview design or a
+        preview; a preview shorter than the design's counts the rest as zero."""
+        if self.preview_gain is None or road is None:
+            return 0.0
+        m = min(len(road), len(self.preview_gain))
+        return float(self.preview_gain[:m] @ road[:m])
+
     def _damping(self, est: Estimate, lo: float, hi: float) -> float:
         x, v = est.state, est.v_abs
         if x is None or self.gain is None:
@@ -449,11 +458,7 @@ class ClippedLqr(BoundedLaw):
         ahead = d + self.stop_lookahead_s * rate
         if abs(ahead) > self.stop_margin * self.stroke_m and _same_sign(ahead, rate):
             return hi if _same_sign(d, -v) else lo
-        force = self.c_base * v - float(self.gain @ x)
-        road = est.road_preview
-        if self.preview_gain is not None and road is not None:
-            m = min(len(road), len(self.preview_gain))  # a short preview: the rest counts as zero
-            force -= float(self.preview_gain[:m] @ road[:m])
+        force = self.c_base * v - float(self.gain @ x) - self.preview_force(est.road_preview)
         return _per_velocity(abs(force), v, self.v_guard_m_s) if _same_sign(force, v) else lo
 
 

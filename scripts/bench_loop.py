@@ -219,7 +219,7 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
                 if name in PIN_CPU:
                     pin_threads(pid, PIN_CPU[name])
         cpu0 = {name: fk.cpu_s(pid) for name, pid in pids.items()}
-        split0 = {name: fk.cpu_split(hil.children[name].proc.pid) for name in SPLIT_CPU_OF}
+        split0 = {name: fk.cpu_split(pids[name]) for name in SPLIT_CPU_OF}
         if page is not None:
             pids["chromium (page)"] = page
             cpu0["chromium (page)"] = tree_cpu_s(page)
@@ -243,7 +243,7 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
                for name, pid in pids.items()}
         split = {}
         for name in SPLIT_CPU_OF:
-            now_split = fk.cpu_split(hil.children[name].proc.pid)
+            now_split = fk.cpu_split(pids[name])
             # Times and switch counts as rates over the window; the thread count as it is now.
             split[name] = {k: v if k == "threads" else (v - split0[name][k]) / elapsed for k, v in now_split.items()}
         codes = hil.stop()

@@ -84,7 +84,7 @@ def receding_horizon(zr: np.ndarray, horizon_s: float, preview_s: float, weights
     stride = round(PREDICTION_DT_S / DEFAULT_DT_S)
     coarse = cv.design(zr[::stride], PREDICTION_DT_S)
     steps, periods = len(fine.road_v), -(-len(fine.road_v) // fine.block)
-    ref = cv.Problem(fine._replace(c0=c_fixed, dead_v=0.0)).sums(np.zeros(periods)) / (steps - fine.first)
+    ref = cv.fixed_damper_sums(fine, c_fixed) / (steps - fine.first)
     w = np.array([1.0, *weights]) / ref
     window = round(horizon_s / PREDICTION_DT_S)
     seen = round(preview_s / PREDICTION_DT_S)
