@@ -24,7 +24,7 @@ import numpy as np
 
 from controller.config import load_config
 from controller.core import CommandOut, ControlCore
-from controller.daemon import RECEIVES, ControllerLink, LockstepController
+from controller.daemon import ControllerLink, LockstepController, receives
 from firmware_sim.actuator.circuit import EnergyLedger
 from firmware_sim.physics.parameters import SuspensionParameters
 from firmware_sim.process import FirmwareLink, LockstepPlant
@@ -49,7 +49,7 @@ class ReferenceRun:
 
 def run_reference_loop(zr_m: np.ndarray, *, configuration: str = "sbds", law: str | None = None,
                        rate_hz: float = 500.0, params: SuspensionParameters | None = None, seed: int = 0,
-                       noise: bool = True, flags: Mapping[str, Any] | None = None,
+                       noise: bool = True, flags: Mapping[str, Any] | None = None, preview_s: float = 0.0,
                        progress: Callable[[float], None] | None = None) -> ReferenceRun:
     """Run controller and firmware in lockstep in this process over the whole road.
 
@@ -69,6 +69,8 @@ def run_reference_loop(zr_m: np.ndarray, *, configuration: str = "sbds", law: st
         Sensor noise on.
     flags : mapping, optional
         Further controller config keys (dotted), as ``sbds-controller --set`` takes them.
+    preview_s : float
+        The rig's road preview [s] (``sbds-firmware --preview-s``; 0: none).
     progress : callable, optional
         Called with the fraction done every few hundred periods.
 
@@ -81,14 +83,14 @@ def run_reference_loop(zr_m: np.ndarray, *, configuration: str = "sbds", law: st
                                                   "clock": "lockstep", **dict(flags or {})})
     core = ControlCore.from_config(config)
     sim = FirmwareSim(zr_m, params=params, configuration=configuration, repeat=False,
-                      sensors=Sensors(rate_hz=1000.0, seed=seed, noise=noise), log=True)
+                      sensors=Sensors(rate_hz=1000.0, seed=seed, noise=noise), log=True, preview_s=preview_s)
     channel = f"sbds-offline-{next(_channel_ids)}"
     commands: list[CommandOut] = []
     # The firmware's info lines (unlatch at start-up) are the daemon's log, not this tool's output.
     with firmware_log.at_least("warning"), can.Bus(interface="virtual", channel=channel) as fw_bus, \
             can.Bus(interface="virtual", channel=channel) as ct_bus:
         fw = FirmwareLink(sim, fw_bus, Codec(receives=("ControllerCommand", "ControllerHeartbeat")))
-        ct = ControllerLink(ct_bus, Codec(receives=RECEIVES))
+        ct = ControllerLink(ct_bus, Codec(receives=receives(core)))
         fw.start()
         ct.start()
         plant = LockstepPlant(fw, config.period_s)

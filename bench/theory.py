@@ -402,8 +402,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_duty_sweep)
     sp = common("tune", "tune a control law on the one-process closed loop against the best fixed damper")
     sp.add_argument("--law", help="law to tune (fixed: the baseline; active: the upper bound; lqr_exact: the lqr "
-                                         "law on the true state through an ideal damper; lqr_preview: the same "
-                                         "with the road ahead; active_preview: the upper bound with it)")
+                                         "law on the true state through an ideal damper; lqr_preview: the lqr law with "
+                                         "0.3 s of road preview on a rig that sends it; lqr_preview_exact: that on "
+                                         "the true state through an ideal damper; active_preview: the upper bound "
+                                         "with the preview)")
     sp.add_argument("--check", action="store_true", help="every law at its shipped gains against the baselines")
     sp.add_argument("--laws", help="with --check: comma-separated laws (default all)")
     sp.add_argument("--roads", default="D60,E40,F20", help="CLASS+km/h, comma-separated (default D60,E40,F20)")

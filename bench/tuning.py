@@ -171,7 +171,9 @@ def law_flags(law: str, gains: Mapping[str, float], *, configuration: str, regen
 
 def evaluate(law: str, gains: Mapping[str, float], road: Road, seed: int, *, duration_s: float = DEFAULT_DURATION_S,
              configuration: str = "sbds", rate_hz: float = 500.0, regen: bool = False) -> RunMetrics:
-    """One closed-loop run of ``law`` with ``gains`` on ``road`` (road and sensor noise seed ``seed``).
+    """One closed-loop run of ``law`` (or of a :data:`VARIANTS` entry) with ``gains`` on
+    ``road`` (road and sensor noise seed ``seed``); a law with a road preview (``preview_s``
+    among its gains) on a rig that gives as much.
 
     A plain function of its arguments (picklable, deterministic): map it over workers.
 
@@ -183,9 +185,13 @@ def evaluate(law: str, gains: Mapping[str, float], road: Road, seed: int, *, dur
     from bench.reference_loop import run_reference_loop
     from firmware_sim.physics.parameters import load_parameters
 
+    law, fixed = VARIANTS.get(law, (law, {}))
+    gains = {**fixed, **gains}
     zr = _road_profile(road, seed, duration_s)
+    # A law with a road preview runs on a rig that gives that much of the road ahead.
     run = run_reference_loop(zr, configuration=configuration, law=law, rate_hz=rate_hz, seed=seed,
-                             flags=law_flags(law, gains, configuration=configuration, regen=regen))
+                             flags=law_flags(law, gains, configuration=configuration, regen=regen),
+                             preview_s=gains.get("preview_s", 0.0))
     stroke = load_parameters().Mh if configuration == "sbds" else math.inf
     return run_metrics(run.log, stroke, run.ledger)
 
@@ -214,7 +220,7 @@ def evaluate_ideal(law: str, gains: Mapping[str, float], road: Road, seed: int, 
     """A run of the plant with an ideal element in the absorber's place on a bench road:
     :func:`active_run` for ``active`` (the upper bound; ``active_preview`` with
     :data:`PREVIEW_S` of the road ahead), :func:`exact_state_run` of the lqr
-    law for ``lqr_exact`` (and with :data:`PREVIEW_S` of road preview for ``lqr_preview``),
+    law for ``lqr_exact`` (and with :data:`PREVIEW_S` of road preview for ``lqr_preview_exact``),
     :func:`bench.clairvoyant.clairvoyant_run` against the fixed
     damper ``gains["c"]`` for ``clairvoyant``.
 
@@ -237,7 +243,7 @@ def evaluate_ideal(law: str, gains: Mapping[str, float], road: Road, seed: int, 
             raise ConfigError("the clairvoyant damper takes the fixed damper's c alone; allowed: c", key="c")
         log = clairvoyant_run(zr, gains["c"], configuration=configuration, rate_hz=rate_hz)
     else:
-        if law == "lqr_preview":
+        if law == "lqr_preview_exact":
             gains = {"preview_s": PREVIEW_S, **gains}
         log = exact_state_run(IDEAL[law], gains, zr, configuration=configuration, rate_hz=rate_hz)
     return run_metrics(log, load_parameters().Mh if configuration == "sbds" else math.inf)
@@ -482,8 +488,8 @@ _ACTIVE_BOX = (GainSpec("q_load", 1e-2, 1e4), GainSpec("q_deflection", 1.0, 1e7)
 #: What the tuner varies per law, and where (assumed search boxes: the laws' physical
 #: scales; the bounds a config may set are the laws' own, wider ones). ``active`` (and
 #: ``active_preview``) is the upper bound's LQR, ``lqr_exact`` the lqr law's gains,
-#: ``lqr_preview`` those and the load's weight (with the road ahead, the load is what binds
-#: on E40) (:data:`IDEAL`).
+#: ``lqr_preview`` and ``lqr_preview_exact`` those and the load's weight (with the road ahead,
+#: the load is what binds on E40) (:data:`IDEAL`, :data:`VARIANTS`).
 TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "fixed": (GainSpec("c", 1_000.0, 46_000.0),),
     "skyhook_onoff": (GainSpec("c_min", 150.0, 20_000.0), GainSpec("c_max", 5_000.0, 46_000.0)),
@@ -495,6 +501,7 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "lqr": _LQR_GAINS,
     "lqr_exact": _LQR_GAINS,
     "lqr_preview": (GainSpec("q_load", 1e-2, 1e4), *_LQR_GAINS),
+    "lqr_preview_exact": (GainSpec("q_load", 1e-2, 1e4), *_LQR_GAINS),
     "active": _ACTIVE_BOX,
     "active_preview": _ACTIVE_BOX,
 }
@@ -504,15 +511,18 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
 #: ``lqr_exact`` the lqr law itself on the true state through an ideal damper
 #: (:func:`exact_state_run`, the lqr law's gains), ``clairvoyant`` the damping schedule
 #: optimised with the road known in advance (:mod:`bench.clairvoyant`, held to the fixed
-#: damper's constraints), ``lqr_preview`` the lqr law designed for and given
+#: damper's constraints), ``lqr_preview_exact`` the lqr law designed for and given
 #: :data:`PREVIEW_S` of the road ahead, on the true state through an ideal damper, and
 #: ``active_preview`` the upper bound given the same preview.
-IDEAL: Mapping[str, str] = {"active": "lqr", "active_preview": "lqr", "lqr_exact": "lqr", "lqr_preview": "lqr",
+IDEAL: Mapping[str, str] = {"active": "lqr", "active_preview": "lqr", "lqr_exact": "lqr", "lqr_preview_exact": "lqr",
                             "clairvoyant": "fixed"}
-#: The road preview of the ``lqr_preview`` reference [s] (assumed; a time, so its distance
+#: The road preview of the ``lqr_preview_exact`` reference [s] (assumed; a time, so its distance
 #: grows with speed: 1.7 / 3.3 / 5 m ahead at 20 / 40 / 60 km/h, what a look-ahead sensor
 #: or, for the rear stations and the slower roads, a leading road wheel could give).
 PREVIEW_S = 0.3
+#: Closed-loop runs of a law with settings the tuner keeps: ``lqr_preview`` is the lqr law
+#: with :data:`PREVIEW_S` of road preview, on a rig whose RoadPreview frames give it.
+VARIANTS: Mapping[str, tuple[str, Mapping[str, float]]] = {"lqr_preview": ("lqr", {"preview_s": PREVIEW_S})}
 #: The weights the active bound takes (the lqr law's design weights).
 ACTIVE_GAINS = ("q_load", "q_deflection", "q_sbds", "r_force")
 #: The active bound's weights where a report needs them (tuned: ``sbds-theory tune --law
@@ -522,8 +532,8 @@ ACTIVE_GAINS = ("q_load", "q_deflection", "q_sbds", "r_force")
 #: hatches it; the bound is overstated there by that much.
 ACTIVE_WEIGHTS: Mapping[str, float] = {"q_load": 76.5392, "q_deflection": 67160.8, "q_sbds": 91928.0,
                                        "r_force": 4.80823e-08}
-#: The ``lqr_preview`` reference's gains, where the tuner starts and ``--check`` judges it
-#: (tuned: ``sbds-theory tune --law lqr_preview --roads D60,E40,F20 --seeds 1,2
+#: The ``lqr_preview_exact`` reference's gains, where the tuner starts and ``--check`` judges it
+#: (tuned: ``sbds-theory tune --law lqr_preview_exact --roads D60,E40,F20 --seeds 1,2
 #: --duration-s 10 --configuration sbds --rate-hz 500 --maxfev 80``, started from a first
 #: tune of the same command with ``--maxfev 60`` from the lqr law's gains that left q_load
 #: out, at the law's 0; q_load then starts at its box's lower end. c_base and stop_margin
@@ -545,8 +555,8 @@ def shipped_gains(law: str) -> dict[str, float]:
 
     if law not in TUNABLE:
         raise ConfigError(f"unknown law {law!r}; allowed: {', '.join(TUNABLE)}", key="--law")
-    if law in ("active", "active_preview", "lqr_preview"):
-        start = PREVIEW_GAINS if law == "lqr_preview" else ACTIVE_WEIGHTS
+    if law in ("active", "active_preview", "lqr_preview", "lqr_preview_exact"):
+        start = PREVIEW_GAINS if law in ("lqr_preview", "lqr_preview_exact") else ACTIVE_WEIGHTS
         return {spec.name: float(start[spec.name]) for spec in TUNABLE[law]}
     params = getattr(ControllerConfig().laws, IDEAL.get(law, law))
     out = {}
@@ -794,8 +804,9 @@ def toml_snippet(tuned: Tuned, command: str) -> str:
     if tuned.law in IDEAL:
         return "\n".join([f"# {tuned.law}: a reference, not a controller law; tuned: {command}",
                           *(f"# {k} = {v:.6g}" for k, v in tuned.gains.items())])
-    lines = [f"[laws.{tuned.law}]  # tuned: {command}"]
-    lines += [f"{k} = {v:.6g}" for k, v in tuned.gains.items()]
+    law, fixed = VARIANTS.get(tuned.law, (tuned.law, {}))
+    lines = [f"[laws.{law}]  # tuned: {command}"]
+    lines += [f"{k} = {v:.6g}" for k, v in {**tuned.gains, **fixed}.items()]
     return "\n".join(lines)
 
 
@@ -811,6 +822,7 @@ __all__ = [
     "PENALTY",
     "SETTLE_S",
     "TUNABLE",
+    "VARIANTS",
     "Evaluator",
     "Figures",
     "GainSpec",
@@ -891,7 +903,8 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
     """Each law at the controller's shipped gains against the best fixed damper and the
     upper bound (its tuned weights when ``out`` holds them for these settings, else
     :data:`ACTIVE_WEIGHTS`), and, when lqr is among ``laws``, ``lqr_exact`` at the lqr
-    law's gains, ``lqr_preview`` at :data:`PREVIEW_GAINS` and ``active_preview`` at the
+    law's gains, ``lqr_preview_exact`` and the closed-loop ``lqr_preview`` at
+    :data:`PREVIEW_GAINS` and ``active_preview`` at the
     upper bound's weights (its share of the bound's improvement is then above 100 %).
 
     Parameters
@@ -926,10 +939,10 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
     evaluator.say(f"active bound: {'tuned here' if cached else 'bench.tuning.ACTIVE_WEIGHTS'}")
     rows: dict[str, Any] = {}
     references = ("active", *(["clairvoyant"] if clairvoyant else []),
-                  *(["lqr_exact", "lqr_preview", "active_preview"] if "lqr" in laws else []))
-    for law in (*references, *laws):
+                  *(["lqr_exact", "lqr_preview_exact", "active_preview"] if "lqr" in laws else []))
+    for law in (*references, *laws, *(["lqr_preview"] if "lqr" in laws else [])):
         gains = (active_gains if law in ("active", "active_preview") else {"c": baseline.gains["c"]} if law == "clairvoyant"
-                 else dict(PREVIEW_GAINS) if law == "lqr_preview" else {})
+                 else dict(PREVIEW_GAINS) if law in ("lqr_preview", "lqr_preview_exact") else {})
         t0 = time.monotonic()
         figs = evaluator.figures(law, gains)
         sc = score(figs, baseline.figures)

@@ -42,7 +42,7 @@ import numpy as np
 import numpy.typing as npt
 
 from controller.config import ControllerConfig
-from controller.estimator import Estimate, Estimator, SensorSample
+from controller.estimator import Estimate, Estimator, RoadPreview, SensorSample
 from controller.laws import Law
 from controller.modes import ActuatorStatus, ModeManager
 from controller.scheduler import PeriodStatsSnapshot
@@ -205,6 +205,9 @@ class ControlCore:
                                    motion_ratio_rad_per_m=actuator_model.motion_ratio,
                                    k_theta_rad_per_m=actuator_model.k_theta)
         self.observer = self._observer(config, plant_model) if self.law.needs_state else None
+        #: The road ahead, for a law that takes it (None: the law takes no preview).
+        self.preview = (RoadPreview(self.law.preview_periods, self.period_s, self.sensor_timeout_s)
+                        if self.law.preview_periods else None)
         self._now_s = 0.0
         self._log = RateLimitedLog(logger, interval_s=config.log_interval_s, clock=lambda: self._now_s)
         #: Departures from RUN since construction, by reason (``reset`` keeps them): a fault
@@ -227,7 +230,7 @@ class ControlCore:
                 raise ConfigError(f"law {config.law!r} needs the controller's plant model; none was given",
                                   key="plant_model")
             try:
-                law = law.with_plant(plant, sbds=config.sbds)
+                law = law.with_plant(plant, sbds=config.sbds, rate_hz=config.rate_hz)
             except ConfigError as exc:
                 raise ConfigError(exc.message, key=f"laws.{config.law}.{exc.key or 'r_force'}") from exc
         return law
@@ -272,6 +275,8 @@ class ControlCore:
         self.estimator.reset()
         if self.observer is not None:
             self.observer.reset()
+        if self.preview is not None:
+            self.preview.reset()
         self._v_abs_prev = 0.0
         self.modes.reset()
         self._start_s: float | None = None
@@ -358,6 +363,8 @@ class ControlCore:
             est = self.estimator.update(sample, gap_s)
             if self.observer is not None and est.is_finite():
                 est = est._replace(state=self._observe(sample, est.v_abs))
+            if self.preview is not None:
+                est = est._replace(road_preview=self._road_ahead(sample, now_s - inputs.sensor_age_s, now_s))
             self._last_sample_s = now_s
             self._ever_valid = True
             if est.is_finite():
@@ -379,6 +386,18 @@ class ControlCore:
             self._estimate = None
             self._restart_estimator = True
         return faults
+
+    def _road_ahead(self, sample: SensorSample, sample_s: float, now_s: float) -> npt.NDArray[np.float64] | None:
+        """The road velocity ahead, with this sample's preview (when it brought one) added."""
+        preview = self.preview
+        assert preview is not None
+        if sample.road_height_ahead_m is not None and sample.road_ahead_s is not None:
+            preview.add(sample_s, sample.road_height_ahead_m, sample.road_ahead_s)
+            wanted_s = preview.periods * self.period_s
+            if sample.road_ahead_s < wanted_s - 0.5 * self.period_s:
+                self._log("preview_short", logging.WARNING, "the rig's road preview sees %.3f s ahead, the law "
+                          "takes %.3f s: the rest counts as flat road", sample.road_ahead_s, wanted_s)
+        return preview.velocities(now_s)
 
     def _observe(self, sample: SensorSample, v_abs: float) -> npt.NDArray[np.float64] | None:
         """Feed the observer this sample and the damper force of the last command.

@@ -69,8 +69,16 @@ ARRIVAL_PLAUSIBLE_S = 1.0
 ARRIVAL_AHEAD_S = 0.01
 
 
-#: The messages the controller consumes.
+#: The messages the controller consumes (and RoadPreview when its law takes a preview:
+#: :func:`receives`).
 RECEIVES = ("SensorFrame", "AbsorberFrame", "ActuatorStatus")
+PREVIEW_MESSAGE = "RoadPreview"
+
+
+def receives(core: ControlCore) -> tuple[str, ...]:
+    """The messages a controller with ``core`` consumes: a law without a preview ignores
+    a rig's RoadPreview frames."""
+    return (*RECEIVES, PREVIEW_MESSAGE) if core.preview is not None else RECEIVES
 
 
 class ControllerLink:
@@ -102,6 +110,8 @@ class ControllerLink:
         #: The latest usable AbsorberFrame: (PlantStep, rocker angle [rad], motor speed
         #: [rad/s]); a SensorFrame takes them only when its PlantStep matches.
         self.absorber: tuple[int, float, float] | None = None
+        #: The latest usable RoadPreview, alike: (PlantStep, road height [m], ahead [s]).
+        self.preview: tuple[int, float, float] | None = None
         self.status: ActuatorStatus | None = None
         self.status_s = -math.inf
         self.bus_error = False
@@ -128,7 +138,7 @@ class ControllerLink:
 
     def start(self) -> None:
         """Start the receive streams' clocks now (start-up time is not a silent bus)."""
-        self.codec.reset_receivers(self.clock(), RECEIVES)
+        self.codec.reset_receivers(self.clock())
         self.sync_clocks()
 
     def sync_clocks(self) -> None:
@@ -165,16 +175,18 @@ class ControllerLink:
             if self.sample_fresh and self._plant_run(step) and self.plant_period_s is not None:
                 # Lockstep: a new plant run's receive streams start with its first frame,
                 # whatever came before it (how long this controller listened to an idle rig).
-                self.codec.reset_receivers(self.codec.clock(), RECEIVES)
+                self.codec.reset_receivers(self.codec.clock())
                 frame = self.codec.decode(msg)
                 if frame is None:
                     return False
             if frame.usable:
-                angle = speed = None
+                angle = speed = height = ahead = None
                 if self.absorber is not None and self.absorber[0] == step:
                     _, angle, speed = self.absorber
+                if self.preview is not None and self.preview[0] == step:
+                    _, height, ahead = self.preview
                 self.sample = SensorSample(float(s["SprungAcc"]), float(s["Travel"]), speed,
-                                           bool(s["SensorFault"]), step, angle)
+                                           bool(s["SensorFault"]), step, angle, height, ahead)
                 self.sample_s = self._stamp()
                 self.sample_new = True
                 if self.plant_period_s is None:
@@ -186,6 +198,11 @@ class ControllerLink:
             clipped = frame.usable and (s["AngleClipped"] or s["SpeedClipped"])
             self.absorber = ((int(s["PlantStep"]), float(s["RockerAngle"]), float(s["MotorSpeed"]))
                              if frame.usable and not clipped else None)
+            return False
+        if frame.name == PREVIEW_MESSAGE:
+            s = frame.signals
+            self.preview = ((int(s["PlantStep"]), float(s["RoadHeight"]), float(s["Ahead"]))
+                            if frame.usable and not s["HeightClipped"] else None)
             return False
         if frame.name == "ActuatorStatus" and frame.usable:
             s = frame.signals
@@ -221,7 +238,7 @@ class ControllerLink:
             if self.plant_period_s is not None:  # lockstep: the last run's frames are the past
                 self.status, self.status_s = None, -math.inf
                 self.sample, self.sample_s = None, -math.inf
-                self.absorber = None
+                self.absorber = self.preview = None
         elif step == 0:
             self._plant_step_base += 0x10000
         self.plant_period_index = self._plant_step_base + step
@@ -471,7 +488,7 @@ class LockstepController:
         self._last: CommandOut | None = None
         link.plant_period_s = self.period_s
         link.codec.clock = self.clock
-        link.codec.reset_receivers(self.clock(), RECEIVES)
+        link.codec.reset_receivers(self.clock())
 
     def clock(self) -> float:
         """The plant's clock as the controller counts it [s]."""
@@ -625,7 +642,7 @@ def _body(args: argparse.Namespace) -> int:
                 log.info("realtime_setup", detail=line)
         e2e_config = E2EConfig(no_data_timeout_s=args.no_data_timeout_s)
         with open_bus(args) as bus:
-            link = ControllerLink(bus, Codec(receives=RECEIVES, e2e_config=e2e_config))
+            link = ControllerLink(bus, Codec(receives=receives(core), e2e_config=e2e_config))
             link.start()
             log.info("start", law=config.law, rate_hz=config.rate_hz, clock=config.clock, bus=bus.channel_info)
             sched = None

@@ -21,6 +21,9 @@ came, the rocker angle and the motor speed.
 - SBDS deformation ``zh - zu`` = travel minus the absorber's stroke (rocker angle over
   ``k_theta``), and its rate ``v_rel - v_abs``; 0 without the AbsorberFrame.
 
+- The road ahead (:class:`RoadPreview`, for a preview law): from the RoadPreview frames
+  of a rig that sends them, the mean road velocity of each control period from this one on.
+
 Both filters use the exact (matched) pole ``exp(-w dt)``, so they stay stable and
 meaningful for any step ``dt`` (missed periods, other rates), not only the nominal one.
 
@@ -34,6 +37,7 @@ small ``v_u`` that can be large: groundhook inherits it).
 
 from __future__ import annotations
 
+import collections
 import math
 from typing import NamedTuple
 
@@ -66,6 +70,11 @@ class SensorSample(NamedTuple):
     rocker_angle_rad : float or None
         Rocker-arm angle from its static position [rad] when known (AbsorberFrame of the
         same PlantStep): k_theta times the absorber's stroke.
+    road_height_ahead_m : float or None
+        Road height ``road_ahead_s`` after this sample [m] when the rig sent it (RoadPreview
+        of the same PlantStep).
+    road_ahead_s : float or None
+        How far ahead that height is [s].
     """
 
     a_s: float
@@ -74,6 +83,8 @@ class SensorSample(NamedTuple):
     sensor_fault: bool = False
     plant_step: int | None = None
     rocker_angle_rad: float | None = None
+    road_height_ahead_m: float | None = None
+    road_ahead_s: float | None = None
 
     def is_finite(self) -> bool:
         """Whether the readings the estimator uses are finite numbers."""
@@ -109,7 +120,7 @@ class Estimate(NamedTuple):
         order), when the core runs one (a model-based law).
     road_preview : ndarray or None
         The road velocity ahead [m/s], one mean per control period from this one on, when
-        a preview source gives it (a preview law; none is on the bus yet).
+        the core keeps a :class:`RoadPreview` (a preview law) and the rig sends one.
     """
 
     v_s: float
@@ -236,3 +247,69 @@ class Estimator:
                 deformation = x_rel - angle / self.k_theta_rad_per_m
                 rate = v_rel - v_abs
         return Estimate(self._v_s, v_rel, self._v_s - v_rel, a_s, x_rel, v_abs, deformation, rate)
+
+
+class RoadPreview:
+    """The road ahead from the rig's RoadPreview frames: the mean road velocity of each of
+    the next ``periods`` control periods, what a preview law takes (``Estimate.road_preview``).
+
+    Each sample that brings a preview gives the road height ``ahead_s`` after the sample's
+    time; the heights are kept by the time they belong to. Each period the height at the
+    start of each period ahead is read off them (linear between two, the nearest beyond
+    them: a stretch not yet seen counts as flat) and differenced over the period. With one
+    preview per control period ``ahead_s`` after it, a whole number of periods (lockstep),
+    every height is read at a time it was given for.
+
+    Parameters
+    ----------
+    periods : int
+        Periods ahead the law takes.
+    period_s : float
+        Control period [s].
+    timeout_s : float
+        No preview for this long and there is none (:meth:`velocities` gives None) [s].
+    """
+
+    def __init__(self, periods: int, period_s: float, timeout_s: float) -> None:
+        if periods < 1 or not (period_s > 0.0 and timeout_s > 0.0):
+            raise ValueError(f"road preview of {periods} periods of {period_s!r} s, timeout {timeout_s!r} s; "
+                             "allowed: >= 1 period, a period and timeout > 0")
+        self.periods = periods
+        self.period_s = period_s
+        self.timeout_s = timeout_s
+        self._offsets = np.arange(periods + 1) * period_s
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every height seen."""
+        self._times: collections.deque[float] = collections.deque()
+        self._heights: collections.deque[float] = collections.deque()
+        self._last_sample_s = -math.inf
+        #: How far ahead the newest preview was [s] (nan: none yet).
+        self.ahead_s = math.nan
+
+    def add(self, sample_s: float, height_m: float, ahead_s: float) -> None:
+        """The preview of the sample taken at ``sample_s``: the road is ``height_m`` high
+        ``ahead_s`` later. A non-finite value or a time before the last one is dropped."""
+        t = sample_s + ahead_s
+        if not (math.isfinite(t) and math.isfinite(height_m)) or (self._times and t <= self._times[-1]):
+            return
+        self._times.append(t)
+        self._heights.append(height_m)
+        self._last_sample_s = sample_s
+        self.ahead_s = ahead_s
+
+    def velocities(self, now_s: float) -> npt.NDArray[np.float64] | None:
+        """The mean road velocity of each of the next :attr:`periods` periods from
+        ``now_s`` on [m/s]; None without a preview newer than :attr:`timeout_s`."""
+        if now_s - self._last_sample_s > self.timeout_s:
+            if self._times:
+                self.reset()
+            return None
+        times, heights = self._times, self._heights
+        while len(times) > 1 and times[1] <= now_s:  # the one before now stays: it bounds now
+            times.popleft()
+            heights.popleft()
+        at = np.interp(now_s + self._offsets, np.fromiter(times, float, len(times)),
+                       np.fromiter(heights, float, len(heights)))
+        return np.diff(at) / self.period_s

@@ -115,6 +115,11 @@ class Law:
         """
         return self
 
+    @property
+    def preview_periods(self) -> int:
+        """Control periods of road preview the law takes (``Estimate.road_preview``; 0: none)."""
+        return 0
+
     def bounds(self) -> tuple[float, float]:
         """``(c_min, c_max)`` the law keeps to [N*s/m]."""
         raise NotImplementedError
@@ -323,8 +328,8 @@ class ClippedLqr(BoundedLaw):
     over ``preview_s``, as a shift register (preview control: the state gain is the one
     without preview, and a gain on each previewed period is added). The wanted force
     takes ``preview_gain @ Estimate.road_preview`` off as well; without a preview in the
-    estimate, the previewed road counts as zero, its mean. No bus frame carries a preview
-    yet, so the daemon refuses ``preview_s > 0``; the bench's references use it.
+    estimate, the previewed road counts as zero, its mean. The controller then reads the
+    road ahead from a rig's RoadPreview frames (``sbds-firmware --preview-s``).
 
     End stops: when the SBDS deformation, ``stop_lookahead_s`` ahead at its present rate,
     comes within ``stop_margin`` of the stroke ``Mh`` and is still moving out, the law
@@ -367,7 +372,7 @@ class ClippedLqr(BoundedLaw):
     stop_lookahead_s: float = bounded(0.01, lo=0.0, hi=0.1, unit="s",
                                       doc="extrapolation of the SBDS deformation (assumed: see default.toml)")
     preview_s: float = bounded(0.0, lo=0.0, hi=1.0, unit="s",
-                               doc="road preview the design takes (assumed: none on the bus yet)")
+                               doc="road preview the design takes (assumed: none; a rig with a RoadPreview)")
     v_guard_m_s: float = _guard_field()
     #: Set by :meth:`with_plant`: the gain on the plant model's state (and, with a preview,
     #: on each previewed period's road velocity), the rows giving the SBDS deformation and
@@ -387,7 +392,7 @@ class ClippedLqr(BoundedLaw):
         ------
         ConfigError
             The Riccati equation has no stabilising solution for these weights; a preview
-            without a control rate (the daemon: no bus frame carries a preview yet).
+            without a control rate.
         """
         import numpy as np  # lazy: the classical laws need neither numpy nor scipy
         import scipy.linalg
@@ -401,8 +406,8 @@ class ClippedLqr(BoundedLaw):
         preview = 0
         if self.preview_s > 0.0:
             if rate_hz is None:
-                raise ConfigError(f"preview_s {self.preview_s:g} s needs a road preview, which no bus frame "
-                                  "carries yet; allowed: 0", key="preview_s")
+                raise ConfigError(f"preview_s {self.preview_s:g} s needs the control rate; allowed: 0 "
+                                  "without one", key="preview_s")
             preview = max(1, round(self.preview_s * rate_hz))
             period = 1.0 / rate_hz
             ad, bf, br, _ = lin.zoh(period)
@@ -438,6 +443,10 @@ class ClippedLqr(BoundedLaw):
                                                           lin.row("sbds_rate").state]))
         object.__setattr__(bound, "stroke_m", plant.Mh if sbds else math.inf)
         return bound
+
+    @property
+    def preview_periods(self) -> int:
+        return 0 if self.preview_gain is None else len(self.preview_gain)
 
     def preview_force(self, road: Any) -> float:
         """The force the road ahead ``road`` (mean road velocity per period from this one

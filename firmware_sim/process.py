@@ -54,7 +54,7 @@ from firmware_sim.instruments import RigStation
 from firmware_sim.physics.parameters import load_parameters
 from firmware_sim.physics.roads import RoadSpec, generate_road, load_time_history
 from firmware_sim.sensors import Sensors
-from firmware_sim.simulator import FirmwareSim
+from firmware_sim.simulator import MAX_PREVIEW_S, FirmwareSim
 from protocols.can_codec import Codec
 from protocols.e2e import E2EConfig, E2EState
 from protocols.errors import ConfigError
@@ -69,6 +69,9 @@ from runtime.realtime import FIRMWARE_FIFO_PRIORITY, realtime_setup, startup_hea
 STATUS_PERIOD_S = 0.01
 #: SensorFrame period in real time [s] (DBC cycle time).
 SENSOR_PERIOD_S = 0.001
+#: Real time: a rig with a preview sends its RoadPreview with every this many samples
+#: (its DBC cycle time, 2 ms: at 1 ms it would take the bus past half its bitrate at 1 kHz).
+PREVIEW_EVERY = 2
 #: Lockstep: a controller that leaves a sample of a running plant unanswered this long
 #: (wall clock) is gone, not slow: the ECU trips to PASSIVE [s] (assumed: far beyond what
 #: a loaded machine delays a process, short enough that a lost controller does not stall
@@ -105,7 +108,8 @@ def build_sim(args: argparse.Namespace) -> FirmwareSim:
     datasheet = load_datasheet().replace(**limits)
     return FirmwareSim(road, params=params, configuration=args.suspension, dt_s=args.dt_s,
                        repeat=not args.once, sensors=sensors, log=bool(args.log_npz), soc0=args.soc,
-                       command_timeout_s=args.command_timeout_ms / 1000.0, datasheet=datasheet)
+                       command_timeout_s=args.command_timeout_ms / 1000.0, datasheet=datasheet,
+                       preview_s=args.preview_s)
 
 
 def rig_mode(args: argparse.Namespace) -> bool:
@@ -252,8 +256,12 @@ class FirmwareLink:
         return got
 
     def send_sensors(self, plant_step: int) -> None:
-        """Sample the sensors and send the AbsorberFrame and SensorFrame of ``plant_step``."""
-        frames = self.sim.sensor_frames(plant_step)
+        """Sample the sensors and send the frames of ``plant_step``: its RoadPreview (a rig
+        with a preview; in real time every :data:`PREVIEW_EVERY` samples), AbsorberFrame
+        and SensorFrame."""
+        frames = self.sim.sensor_frames(plant_step, preview=not self.realtime or plant_step % PREVIEW_EVERY == 0)
+        if "RoadPreview" in frames:
+            self.bus.send(self.codec.encode("RoadPreview", frames["RoadPreview"], saturate=True))
         absorber = self.codec.encode("AbsorberFrame", frames["AbsorberFrame"], saturate=True)
         sensor = self.codec.encode("SensorFrame", frames["SensorFrame"], saturate=True)
         # The AbsorberFrame first: the SensorFrame is what a controller answers, and by
@@ -501,6 +509,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--soc", type=float, default=0.5, help="initial storage state of charge")
     p.add_argument("--no-noise", action="store_true", help="ideal sensors (quantisation only)")
     p.add_argument("--command-timeout-ms", type=float, default=50.0)
+    p.add_argument("--preview-s", type=float, default=0.0, metavar="S",
+                   help="the rig's road preview: send the road height this far ahead (RoadPreview; default 0: none)")
     p.add_argument("--max-current-a", type=float, metavar="A",
                    help="the ECU's over-current trip limit (default: the datasheet's max_current_a)")
     p.add_argument("--max-dc-link-v", type=float, metavar="V",
@@ -542,6 +552,8 @@ def _check(args: argparse.Namespace) -> None:
         raise ConfigError(f"--no-data-timeout-s {args.no_data_timeout_s}; allowed: (0, 60]")
     if not 0 <= args.soc <= 1:
         raise ConfigError(f"--soc {args.soc}; allowed: [0, 1]")
+    if not 0 <= args.preview_s <= MAX_PREVIEW_S:
+        raise ConfigError(f"--preview-s {args.preview_s}; allowed: 0 (none) .. {MAX_PREVIEW_S:g} s")
     if not args.run_s > 0:
         raise ConfigError(f"--run-s {args.run_s}; allowed: > 0")
     if not MIN_DT_S <= args.dt_s <= SENSOR_PERIOD_S:

@@ -14,6 +14,7 @@ log, the DAQ and the sensors all read these rows, logged or not, real time or lo
 
 from __future__ import annotations
 
+import math
 import zlib
 
 import numpy as np
@@ -25,7 +26,11 @@ from firmware_sim.ecu import ActuatorEcu
 from firmware_sim.physics.parameters import SuspensionParameters, load_parameters
 from firmware_sim.physics.timedomain import DEFAULT_DT_S, ExtraOutputs, Plant
 from firmware_sim.sensors import Reading, Sensors
+from protocols.errors import ConfigError
 from protocols.value_tables import Mode
+
+#: Longest road preview a rig may give [s] (the RoadPreview frame's Ahead range).
+MAX_PREVIEW_S = 4.095
 
 #: Channels logged at every plant step (the DAQ's view of the rig); all but ``t_s`` are
 #: columns of the kernel's rows.
@@ -150,14 +155,20 @@ class FirmwareSim:
         The ECU's command timeout.
     sprung_fixed, torsion_bar : bool
         Rig set-up (sprung mass clamped; torsion bar connected).
+    preview_s : float
+        How far ahead the rig's road preview sees [s] (its RoadPreview frame, as a
+        look-ahead sensor or a leading road wheel gives it); 0: the rig has none.
     """
 
     def __init__(self, zr_m: np.ndarray, *, params: SuspensionParameters | None = None,
                  configuration: str = "sbds", datasheet: Datasheet | None = None, dt_s: float = DEFAULT_DT_S,
                  repeat: bool = True, sensors: Sensors | None = None, soc0: float = 0.5, log: bool = True,
                  ecu_clock=None, command_timeout_s: float | None = None, sprung_fixed: bool = False,
-                 torsion_bar: bool = True) -> None:
+                 torsion_bar: bool = True, preview_s: float = 0.0) -> None:
+        if not (math.isfinite(preview_s) and 0.0 <= preview_s <= MAX_PREVIEW_S):
+            raise ConfigError(f"preview {preview_s!r} s; allowed: 0 (none) .. {MAX_PREVIEW_S:g} s", key="preview_s")
         self.params = params or load_parameters()
+        self.preview_s = float(preview_s)
         self.dt_s = dt_s
         self.soc0 = soc0
         self.actuator = Actuator(datasheet or load_datasheet(), soc=soc0)
@@ -332,12 +343,30 @@ class FirmwareSim:
         return self.sensors.sample(self.measured("sprung_acc"), self.measured("deflection"),
                                    self.measured("rocker_angle"), self.measured("motor_speed"), self.step_index)
 
-    def sensor_frames(self, plant_step: int) -> dict[str, dict[str, float | int]]:
-        """The signals (DBC names) of the AbsorberFrame and the SensorFrame of one sample of
-        the sensors, in the order they go on the bus."""
+    def road_ahead_m(self, ahead_s: float) -> float:
+        """The road height ``ahead_s`` after now [m]: past the road's end the next lap's
+        when it repeats (shifted as :meth:`advance` shifts it), else its last sample."""
+        index = self._road_index + round(ahead_s / self.dt_s)
+        last = len(self.zr) - 1
+        if index <= last:
+            return float(self.zr[index])
+        if not self.repeat:
+            return float(self.zr[-1])
+        laps, index = divmod(index, last)
+        return float(self.zr[index] + laps * (self.zr[-1] - self.zr[0]))
+
+    def sensor_frames(self, plant_step: int, *, preview: bool = True) -> dict[str, dict[str, float | int]]:
+        """The signals (DBC names) of the frames of one sample of the sensors, in the order
+        they go on the bus: the RoadPreview (a rig with a preview, when ``preview``), the
+        AbsorberFrame and the SensorFrame."""
         r = self.read_sensors()
         step = plant_step & 0xFFFF
-        return {"AbsorberFrame": {"RockerAngle": r.rocker_angle_rad, "MotorSpeed": r.motor_speed_rad_s,
+        ahead = {}
+        if preview and self.preview_s > 0.0:
+            height, clipped = self.sensors.preview(self.road_ahead_m(self.preview_s))
+            ahead = {"RoadPreview": {"RoadHeight": height, "Ahead": self.preview_s,
+                                     "HeightClipped": int(clipped), "PlantStep": step}}
+        return {**ahead, "AbsorberFrame": {"RockerAngle": r.rocker_angle_rad, "MotorSpeed": r.motor_speed_rad_s,
                                   "AngleClipped": int(r.angle_clipped), "SpeedClipped": int(r.speed_clipped),
                                   "PlantStep": step},
                 "SensorFrame": {"Travel": r.travel_m, "SprungAcc": r.sprung_acc_mps2,

@@ -20,6 +20,7 @@ message                CAN ID  data ID  cycle
 ControllerCommand      0x100   0x5B01   control period (2 ms at 500 Hz)
 SensorFrame            0x110   0x5B02   1 ms
 AbsorberFrame          0x111   0x5B05   1 ms (just before the SensorFrame of its PlantStep)
+RoadPreview            0x112   0x5B06   2 ms, only with a preview (just before the AbsorberFrame)
 ActuatorStatus         0x120   0x5B03   10 ms
 ControllerHeartbeat    0x180   0x5B04   100 ms
 =====================  ======  =======  ==========

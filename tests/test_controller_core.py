@@ -18,7 +18,7 @@ from controller import laws
 from controller.config import ControllerConfig, ModeConfig, default_config_path, load_config
 from controller.core import CommandOut, ControlCore, StepInputs, run_offline
 from controller.damping import ActuatorModel, load_actuator_model
-from controller.estimator import Estimate, Estimator, SensorSample
+from controller.estimator import Estimate, Estimator, RoadPreview, SensorSample
 from controller.modes import ActuatorStatus, ModeManager
 from controller.scheduler import PeriodStats
 from protocols.can_codec import Codec
@@ -299,11 +299,54 @@ def test_lqr_preview_acts_on_the_road_ahead_and_refuses_a_bad_one(plant) -> None
     assert law.target_damping(bad) == C_MAX
 
 
-def test_a_preview_law_in_the_daemon_is_refused_naming_the_key(model: ActuatorModel, plant) -> None:
-    # No bus frame carries a road preview: the core (which binds the law without a rate) refuses.
-    config = load_config(None, environ={}, flags={"law": "lqr", "laws.lqr.preview_s": 0.3})
-    with pytest.raises(ConfigError, match=r"laws\.lqr\.preview_s: preview_s 0\.3 s needs a road preview"):
-        ControlCore(config, model, plant)
+def test_road_preview_reads_the_road_ahead_at_the_times_it_was_given_for() -> None:
+    # Lockstep: one height per period, given 5 periods ahead of its sample.
+    period, ahead = 0.002, 5
+    road = np.random.default_rng(3).normal(0.0, 0.01, 60)  # the road at the start of each period
+    preview = RoadPreview(ahead, period, timeout_s=3 * period)
+    got = []
+    for k in range(40):
+        preview.add(k * period, road[k + ahead], ahead * period)
+        got.append(preview.velocities(k * period))
+    # Filled: each period's mean velocity from the heights at its two ends (float time keys).
+    for k in range(ahead, 40):
+        np.testing.assert_allclose(got[k], np.diff(road[k:k + ahead + 1]) / period, rtol=1e-9, atol=1e-9)
+    # Before it is filled, the stretch not yet seen counts as flat road.
+    np.testing.assert_allclose(got[0], 0.0)
+    # (at period 2 the heights from period 5 on were given: the periods from there are known)
+    np.testing.assert_allclose(got[2][:3], 0.0, atol=1e-9)
+    np.testing.assert_allclose(got[2][3:], np.diff(road[ahead:ahead + 3]) / period, rtol=1e-9)
+    # A law that takes more than the rig gives: the far periods count as flat.
+    short = RoadPreview(8, period, timeout_s=1.0)
+    for k in range(20):
+        short.add(k * period, road[k + ahead], ahead * period)
+    far = short.velocities(19 * period)
+    np.testing.assert_allclose(far[:ahead], np.diff(road[19:19 + ahead + 1]) / period, rtol=1e-9)
+    np.testing.assert_allclose(far[ahead:], 0.0, atol=1e-9)
+    # Silent past the timeout: no preview; non-finite or out-of-order heights are dropped.
+    assert preview.velocities(39 * period + 4 * period) is None
+    preview.add(50 * period, math.nan, ahead * period)
+    assert preview.velocities(50 * period) is None
+    with pytest.raises(ValueError, match="allowed: >= 1 period"):
+        RoadPreview(0, period, 1.0)
+
+
+def test_a_preview_law_in_the_core_reads_the_road_ahead_from_its_samples(model: ActuatorModel, plant) -> None:
+    from controller.daemon import RECEIVES, receives
+
+    config = load_config(None, environ={}, flags={"law": "lqr", "laws.lqr.preview_s": 0.02})
+    core = ControlCore(config, model, plant)
+    assert core.preview is not None and core.preview.periods == 10 and receives(core) == (*RECEIVES, "RoadPreview")
+    assert receives(ControlCore(load_config(None, environ={}, flags={"law": "lqr"}), model, plant)) == RECEIVES
+    # A road rising at 0.1 m/s, its height 0.02 s ahead of each sample.
+    period = config.period_s
+    samples = [SensorSample(0.0, 0.0, 0.0, False, k, 0.0, 0.1 * (k * period + 0.02), 0.02) for k in range(40)]
+    run_offline(core, samples)
+    np.testing.assert_allclose(core._estimate.road_preview, 0.1, rtol=1e-9)
+    # Samples without a preview: after the sensor timeout there is none.
+    run_offline(core, [s._replace(road_height_ahead_m=None, road_ahead_s=None) for s in samples[:20]],
+                start_s=40 * period)
+    assert core._estimate is not None and core._estimate.road_preview is None
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])

@@ -82,6 +82,7 @@ FIRMWARE_BAD = {
     "--dt-s 0": (["--dt-s", "0"], ["--dt-s 0.0", "allowed: [1e-06, 0.001] s"]),
     "--road-duration-s 0": (["--road-duration-s", "0"], ["--road-duration-s 0.0", "allowed: a finite number > 0"]),
     "--seed -1": (["--seed", "-1"], ["--seed -1", "allowed: an integer >= 0"]),
+    "--preview-s 5": (["--preview-s", "5"], ["--preview-s 5.0", "allowed: 0 (none) .. 4.095 s"]),
     "-i remote without channel": (["-i", "remote"], ["remote", "channel", "ws://127.0.0.1:PORT/"]),
 }
 

@@ -20,9 +20,10 @@ DB = load_database()
 NAMES = [m.name for m in DB.messages]
 
 
-def test_four_messages_classic_frames_with_unique_ids_and_data_ids():
+def test_six_messages_classic_frames_with_unique_ids_and_data_ids():
     codec = Codec()
-    assert set(NAMES) == {"ControllerCommand", "SensorFrame", "AbsorberFrame", "ActuatorStatus", "ControllerHeartbeat"}
+    assert set(NAMES) == {"ControllerCommand", "SensorFrame", "AbsorberFrame", "RoadPreview", "ActuatorStatus",
+                          "ControllerHeartbeat"}
     for m in DB.messages:
         assert not m.is_extended_frame and m.frame_id <= 0x7FF
         assert m.length <= 8

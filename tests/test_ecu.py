@@ -11,6 +11,7 @@ from firmware_sim.actuator.datasheet import load_datasheet
 from firmware_sim.ecu import UNLATCH_FRAMES
 from firmware_sim.simulator import FirmwareSim
 from protocols.can_codec import Codec
+from protocols.errors import ConfigError
 from protocols.e2e import E2EState
 from protocols.value_tables import Mode
 from tests.clocks import FakeClock
@@ -317,3 +318,25 @@ def test_a_repeating_road_wraps_in_place_and_continuous():
     assert road[0] == 0.0 and road[-1] == 0.01  # not shifted with it
     assert sim.zr[0] == pytest.approx(0.02, abs=1e-12)  # two laps of 10 mm each
     assert sim.plant.zr == pytest.approx(sim.zr[sim._road_index], abs=1e-15)
+
+
+def test_the_road_preview_is_the_road_ahead_across_the_wrap_and_held_past_the_end():
+    road = np.linspace(0.0, 0.01, 2_001)  # 0.2 s rising 10 mm
+    sim = FirmwareSim(road, log=False, repeat=True, preview_s=0.05)
+    sim.advance(1_900)  # 0.19 s: 0.05 s ahead is 0.04 s into the next lap, shifted by its rise
+    assert sim.road_ahead_m(0.05) == pytest.approx(0.01 + road[400], abs=1e-12)
+    frames = sim.sensor_frames(7)
+    assert list(frames) == ["RoadPreview", "AbsorberFrame", "SensorFrame"]
+    preview = frames["RoadPreview"]
+    assert preview["PlantStep"] == 7 and preview["Ahead"] == 0.05 and preview["HeightClipped"] == 0
+    assert preview["RoadHeight"] == pytest.approx(0.01 + road[400], abs=1e-5)  # in the frame's 1e-5 m steps
+    said = sim.road_ahead_m(0.05)
+    sim.advance(500)  # across the wrap the preview saw coming: the plant's road is what it said
+    assert sim.plant.zr == pytest.approx(said, abs=1e-15)
+    assert list(sim.sensor_frames(8, preview=False)) == ["AbsorberFrame", "SensorFrame"]
+    once = FirmwareSim(road, log=False, repeat=False, preview_s=0.05)
+    once.advance(1_900)
+    assert once.road_ahead_m(0.05) == road[-1]  # a road that ends: its last height, held
+    assert list(FirmwareSim(road, log=False).sensor_frames(0)) == ["AbsorberFrame", "SensorFrame"]  # no preview
+    with pytest.raises(ConfigError, match=r"preview 5.0 s; allowed: 0 \(none\) .. 4.095 s"):
+        FirmwareSim(road, log=False, preview_s=5.0)

@@ -22,18 +22,24 @@ def road_args(duration_s: float) -> list[str]:
     return ["--road", "E", "--speed-kmh", "40", "--road-duration-s", str(duration_s), "--seed", "0", "--once"]
 
 
-@pytest.mark.parametrize(("law", "duration"), [("skyhook", 10.0), ("lqr", 3.0)])
-def test_lockstep_closed_loop_matches_one_process_run(law, duration, bus_spec, tmp_path):  # noqa: F811
+@pytest.mark.parametrize(("law", "duration", "preview_s"), [("skyhook", 10.0, 0.0), ("lqr", 3.0, 0.0),
+                                                          ("lqr", 3.0, 0.3)])
+def test_lockstep_closed_loop_matches_one_process_run(law, duration, preview_s, bus_spec, tmp_path):  # noqa: F811
     # The daemons with their defaults: in lockstep their watchdogs and E2E checks run on
     # the plant's clock, so the run is the reference to the last bit. The lqr law's
     # observer integrates every frame it is given: over CAN and in one process it must see
     # the same frames in the same order, or the runs drift apart.
     # The single-CPU socketcan tier drives 2 s at most: each lockstep period there is a
     # round trip through one slow core, and the long run's equality is the host tier's.
+    # With a road preview the rig sends its RoadPreview frames and the law reads them.
     if fk.single_cpu_tier(bus_spec.kind):
+        if preview_s:
+            pytest.skip("the road preview's frames take the same path on every bus: the host tier's run covers it")
         duration = min(duration, 2.0)
-    fw_args = ["--clock", "lockstep", "--run-s", str(duration), "--log-npz", "fw.npz", *road_args(duration)]
-    ct_args = ["--clock", "lockstep", "--law", law]
+    fw_args = ["--clock", "lockstep", "--run-s", str(duration), "--log-npz", "fw.npz", *road_args(duration),
+               "--preview-s", str(preview_s)]
+    flags = {f"laws.{law}.preview_s": preview_s} if preview_s else {}
+    ct_args = ["--clock", "lockstep", "--law", law, *(f"--set={k}={v}" for k, v in flags.items())]
     with Hil(tmp_path, bus=BusChoice(bus_spec.interface, bus_spec.channel), firmware_args=fw_args,
              controller_args=ct_args) as hil:
         assert hil.wait("firmware", timeout_s=300) == 0
@@ -41,15 +47,17 @@ def test_lockstep_closed_loop_matches_one_process_run(law, duration, bus_spec, t
     assert codes == {"controller": 0, "firmware": 0}
     on = np.load(tmp_path / "fw.npz")
     road = generate_road(RoadSpec(road_class="E", speed_kmh=40, duration_s=duration, seed=0))
-    off = run_reference_loop(road.zr_m, law=law).log
+    off = run_reference_loop(road.zr_m, law=law, flags=flags, preview_s=preview_s).log
     n = len(off["t_s"])
     assert n >= int(duration / 1e-4) - 40 and len(on["t_s"]) >= n
     for name in LOG_CHANNELS:
         differ = np.flatnonzero(on[name][:n] != off[name][:n])
         print(f"{bus_spec.kind} {law}: {name}: {differ.size} of {n} steps differ from the one-process run")
         assert differ.size == 0, f"{name} first differs at step {differ[0]}"
-    # The law really acted: the actuator left PASSIVE and the duty varied.
+    # The law really acted: the actuator left PASSIVE and the duty varied; so did the preview.
     assert np.mean(on["mode"] != 0) > 0.5 and np.std(on["duty"]) > 0.01
+    if preview_s:
+        assert not np.array_equal(on["duty"][:n], run_reference_loop(road.zr_m, law=law).log["duty"][:n])
 
 
 def test_offline_hil_keeps_the_firmwares_info_lines_to_itself(capsys):

@@ -75,7 +75,8 @@ def test_tunable_gains_are_the_laws_fields_and_start_from_the_shipped_config() -
     from controller.laws import LAWS
 
     for law, specs in tuning.TUNABLE.items():
-        fields = {f.name for f in dataclasses.fields(LAWS["lqr" if law in tuning.IDEAL else law])}
+        base = tuning.IDEAL.get(law) or tuning.VARIANTS.get(law, (law,))[0]
+        fields = {f.name for f in dataclasses.fields(LAWS[base])}
         assert {s.name for s in specs} <= fields, law
         start = tuning.shipped_gains(law)
         assert set(start) == {s.name for s in specs}
@@ -220,7 +221,7 @@ def test_the_exact_state_reference_is_the_lqr_law_through_an_ideal_damper() -> N
         assert getattr(run, name) == pytest.approx(rms, rel=2e-3), name
     with pytest.raises(ConfigError, match="needs no state"):
         tuning.exact_state_run("fixed", {}, zr)
-    with pytest.raises(ConfigError, match="allowed: active, active_preview, lqr_exact, lqr_preview, clairvoyant"):
+    with pytest.raises(ConfigError, match="allowed: active, active_preview, lqr_exact, lqr_preview_exact, clairvoyant"):
         tuning.evaluate_ideal("lqr", {}, E40, 2, duration_s=3.0)
 
 
@@ -230,13 +231,13 @@ def test_the_preview_reference_is_given_the_road_ahead() -> None:
     # the road ahead is worth several percent of sprung acceleration (fed a zero road
     # instead, the preview design does not pass this).
     exact = tuning.evaluate_ideal("lqr_exact", {}, E40, 2, duration_s=3.0)
-    preview = tuning.evaluate_ideal("lqr_preview", {}, E40, 2, duration_s=3.0)
+    preview = tuning.evaluate_ideal("lqr_preview_exact", {}, E40, 2, duration_s=3.0)
     assert preview.sprung_acc < 0.95 * exact.sprung_acc
     # The upper bound too: the same weights given the road ahead.
     active = tuning.evaluate_ideal("active", dict(tuning.ACTIVE_WEIGHTS), E40, 2, duration_s=3.0)
     active_preview = tuning.evaluate_ideal("active_preview", dict(tuning.ACTIVE_WEIGHTS), E40, 2, duration_s=3.0)
     assert active_preview.sprung_acc < 0.9 * active.sprung_acc
-    assert tuning.PREVIEW_S == 0.3 and tuning.IDEAL["lqr_preview"] == "lqr"
+    assert tuning.PREVIEW_S == 0.3 and tuning.IDEAL["lqr_preview_exact"] == "lqr"
 
 
 @pytest.mark.parametrize("argv", [
@@ -280,7 +281,7 @@ def test_pareto_sweeps_the_harvest_weight_with_regeneration(tmp_path) -> None:
 
 def test_check_judges_every_law_against_the_fixed_damper_and_the_active_bound(tmp_path) -> None:
     a_s = {"fixed": 10.0, "active": 7.0, "active_preview": 5.0, "clairvoyant": 6.0, "lqr_exact": 8.2,
-           "lqr_preview": 7.9, "lqr": 8.5, "add": 9.5}
+           "lqr_preview_exact": 7.9, "lqr_preview": 8.0, "lqr": 8.5, "add": 9.5}
     asked = {}
 
     class Fake(FakeEvaluator):
@@ -296,8 +297,10 @@ def test_check_judges_every_law_against_the_fixed_damper_and_the_active_bound(tm
     assert rows["lqr"][6] == pytest.approx(50.0) and rows["active"][6] == pytest.approx(100.0)
     # With lqr among the laws, its exact-state and preview references are judged too; the
     # clairvoyant damper only when asked for.
-    assert rows["lqr_exact"][2] == pytest.approx(-18.0) and rows["lqr_preview"][2] == pytest.approx(-21.0)
+    assert rows["lqr_exact"][2] == pytest.approx(-18.0) and rows["lqr_preview_exact"][2] == pytest.approx(-21.0)
     assert rows["active_preview"][2] == pytest.approx(-50.0) and asked["active_preview"] == asked["active"]
+    # ... and the lqr law with the road preview in the closed loop, at the preview gains.
+    assert rows["lqr_preview"][2] == pytest.approx(-20.0) and asked["lqr_preview"] == dict(tuning.PREVIEW_GAINS)
     assert "clairvoyant" not in rows and math.isnan(rows["lqr"][7])
     assert (tmp_path / "check.json").is_file() and (tmp_path / "check.png").is_file()
     # Asked for, it is held to the fixed damper judged against, and each law's share of
