@@ -16,6 +16,7 @@ A campaign is one TOML file::
     # damping_n_s_per_m = 7300.0        # fixed law's damping; left out: the suspension's cs
     # regen = false                     # the controller may regenerate (default: the study's load box)
     # harvest_weight = 0.0              # the law's harvest weight (bounded laws; 0: as designed)
+    # preview_s = 0.0                   # the rig's road preview and the law's (lqr) [s]; 0: none
 
     [campaign.targets]                  # what the run must show: the report's verdict (optional)
     sprung_acc_change_pct = -5.0        # RMS, SBDS against original, every test run both ways [%]
@@ -31,6 +32,7 @@ A campaign is one TOML file::
     configurations = ["sbds", "original"]   # one test run each (default: the procedure's)
     # name = "..."                      # replaces the procedure name in the test names
     # control_law = "..."               # per-test override of the default
+    # gains = {q_load = 1.8}            # the law's parameters for this test (controller --set)
 
 A parameter listed in the procedure's ``sweep_keys`` may be a list (``frequency_hz = [1, 5]``):
 one test per value; left out, it takes the procedure's sweep defaults (the paper's points).
@@ -43,12 +45,13 @@ A ``[test.matrix]`` table expands its test into every combination of its keys' v
     kh = {factors = [0.5, 0.75, 1.25, 1.5]}   # a suspension parameter: factors of the run's value
     Mh = [0.03, 0.05]                          # ... or its values [SI]
     seed = [1, 2, 3]                           # a procedure parameter: its values
-    control_law = ["fixed", "skyhook"]         # and control_law, damping_n_s_per_m, regen, harvest_weight
+    control_law = ["fixed", "skyhook"]         # and control_law, damping_n_s_per_m, regen, harvest_weight,
+                                               # preview_s
 
 A key whose values are tables sets every key of each table together (its own name is only
 a label). Test names get a suffix per matrix key that the procedure's label does not show
 (``random_road_E40_kh0.5x_sbds``, ``..._seed2_...``, ``..._skyhook_...``, ``..._regen_...``,
-``..._harvest0.5_...``).
+``..._harvest0.5_...``, ``..._preview0.3s_...``).
 
 Everything is validated before anything is written: unknown keys, wrong types, unknown
 road classes or procedures, negative durations, missing replay files, duplicate test names
@@ -72,7 +75,7 @@ from typing import Any, ClassVar
 from bench.procedures import PROCEDURE_NAMES, procedure_class, procedure_classes
 from bench.procedures.base import DAQ_RATE_HZ, Drive, Procedure
 from controller.config import CLOCKS
-from controller.laws import LAW_NAMES
+from controller.laws import LAW_NAMES, LAWS, parse_law
 from firmware_sim.physics.parameters import PUBLIC_KEYS, SuspensionParameters, load_parameters
 from protocols.errors import ConfigError
 from runtime.cli import ArgumentParser, add_debug_argument, run_main
@@ -80,9 +83,13 @@ from runtime.config import TomlLines, bounded, from_mapping, load_toml
 
 #: Keys of a ``[[test]]`` table that are not procedure parameters.
 TEST_KEYS: tuple[str, ...] = ("protocol", "name", "configurations", "control_law", "damping_n_s_per_m", "regen",
-                              "harvest_weight", "matrix")
+                              "harvest_weight", "preview_s", "gains", "matrix")
 #: Keys of a ``[test.matrix]`` besides procedure and suspension parameters.
-MATRIX_RUN_KEYS: tuple[str, ...] = ("control_law", "damping_n_s_per_m", "regen", "harvest_weight")
+MATRIX_RUN_KEYS: tuple[str, ...] = ("control_law", "damping_n_s_per_m", "regen", "harvest_weight", "preview_s")
+
+#: The laws that take a road preview (``preview_s``).
+PREVIEW_LAWS: tuple[str, ...] = tuple(name for name, law in LAWS.items()
+                                      if "preview_s" in {f.name for f in dataclasses.fields(law)})
 
 #: Fields the ``out`` template may use.
 OUT_FIELDS: tuple[str, ...] = ("name", "timestamp")
@@ -117,6 +124,9 @@ class CampaignDefaults:
         everything, and its comparisons must not depend on the storage).
     harvest_weight : float
         The law's harvest weight (``controller.laws.BoundedLaw``; 0: the law as designed).
+    preview_s : float
+        The rig's road preview (``sbds-firmware --preview-s``) and the law's
+        (``laws.lqr.preview_s``) [s] (assumed 0: the study's rig has none).
     """
 
     control_law: str = bounded("fixed", choices=LAW_NAMES, doc="controller law")
@@ -127,6 +137,7 @@ class CampaignDefaults:
     damping_n_s_per_m: float | None = bounded(None, lo=0.0, hi=1e6, unit="N*s/m", doc="fixed law damping")
     regen: bool = bounded(False, doc="the controller may regenerate")
     harvest_weight: float = bounded(0.0, lo=0.0, hi=1.0, doc="the law's harvest weight")
+    preview_s: float = bounded(0.0, lo=0.0, hi=1.0, unit="s", doc="road preview of the rig and the law")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,6 +225,10 @@ class TestSpec:
         The controller may regenerate.
     harvest_weight : float
         The law's harvest weight.
+    preview_s : float
+        The rig's road preview and the law's [s] (0: none).
+    gains : tuple of (str, float)
+        The law's parameters this test sets (its table's ``gains``; none: the shipped).
     index : int
         Position of its ``[[test]]`` table (0-based).
     line : int or None
@@ -235,6 +250,8 @@ class TestSpec:
     parameters: tuple[tuple[str, str, float], ...] = ()
     regen: bool = False
     harvest_weight: float = 0.0
+    preview_s: float = 0.0
+    gains: tuple[tuple[str, float], ...] = ()
 
     def suspension(self, params: SuspensionParameters) -> SuspensionParameters:
         """``params`` with this test's suspension parameters from its matrix applied:
@@ -275,7 +292,9 @@ class TestSpec:
         out = self.procedure.meta()
         out.update(configuration=self.configuration, control_law=self.control_law, clock=self.clock,
                    rate_hz=self.rate_hz, loop_rate_hz=self.loop_rate_hz, regen=self.regen,
-                   harvest_weight=self.harvest_weight)
+                   harvest_weight=self.harvest_weight, preview_s=self.preview_s)
+        if self.gains:
+            out["gains"] = dict(self.gains)
         if self.damping_n_s_per_m is not None:
             out["damping_n_s_per_m"] = self.damping_n_s_per_m
         if self.parameters:
@@ -426,6 +445,8 @@ def _suffix(key: str, value: Any) -> str:
         return "_regen" if value else "_noregen"
     if key == "harvest_weight":
         return f"_harvest{value:g}" if _number(value) else f"_harvest{value}"
+    if key == "preview_s":
+        return f"_preview{value:g}s" if _number(value) else f"_preview{value}"
     return f"_{key}{value}"
 
 
@@ -532,6 +553,23 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
             if harvest and law == "fixed":
                 raise err("harvest_weight", "the fixed law has no harvest weight; allowed: 0 with control_law "
                           "'fixed', a number in [0, 1] with the others")
+            preview = run.get("preview_s", d.preview_s)
+            if not _number(preview) or not 0.0 <= preview <= 1.0:
+                raise err("preview_s", f"{preview!r} is not allowed; allowed: a number in [0, 1] s")
+            gains = run.get("gains", {})
+            odd = (repr(gains) if not isinstance(gains, dict) else
+                   next((f"{k} = {v!r}" for k, v in gains.items() if not _number(v)), None))
+            if odd is not None:
+                raise err("gains", f"{odd} is not allowed; allowed: a table of the law's parameters and numbers, "
+                          "e.g. {q_load = 1.8}")
+            try:
+                parse_law(law, gains, prefix="gains")
+            except ConfigError as exc:
+                raise err("gains", f"{exc.key.removeprefix('gains.')}: {exc.message}" if exc.key
+                          else exc.message) from None
+            if preview and law not in PREVIEW_LAWS:
+                raise err("preview_s", f"the {law} law takes no road preview; allowed: 0 with control_law "
+                          f"{law!r}, a number in [0, 1] s with {', '.join(PREVIEW_LAWS)}")
             for values in _expand(run, cls):
                 if "seed" in fields and "seed" not in values:
                     values["seed"] = d.seed
@@ -551,7 +589,8 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
                     seen[name] = i
                     out.append(TestSpec(name, proc, conf, law, d.clock, d.rate_hz, d.loop_rate_hz,
                                         None if damping is None else float(damping), i, lines.header("test", i),
-                                        point.parameters, regen, float(harvest)))
+                                        point.parameters, regen, float(harvest), float(preview),
+                                        tuple((k, float(v)) for k, v in gains.items())))
     return tuple(out)
 
 

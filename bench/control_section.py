@@ -33,9 +33,18 @@ from bench.testdata import TestAnalysis
 TARGET_PCT = -15.0
 
 
+def law_label(meta: Mapping[str, Any]) -> str:
+    """A test's law as the report names it: with its road preview (``lqr+preview0.3s``)
+    and its own gains (``lqr[q_load=1.79,...]``), so that no two settings share a row."""
+    law, preview = str(meta.get("control_law")), float(meta.get("preview_s") or 0.0)
+    gains = meta.get("gains") or {}
+    own = f"[{','.join(f'{k}={v:.3g}' for k, v in gains.items())}]" if gains else ""
+    return f"{law}{own}+preview{preview:g}s" if preview else f"{law}{own}"
+
+
 def varies_control(analyses: Sequence[TestAnalysis]) -> bool:
     """Whether the tests compare control laws or regeneration (a control campaign)."""
-    laws = {a.meta.get("control_law") for a in analyses}
+    laws = {law_label(a.meta) for a in analyses}
     return len(laws) > 1 or any(a.meta.get("regen") or a.meta.get("harvest_weight") for a in analyses)
 
 
@@ -65,7 +74,7 @@ def _groups(analyses: Sequence[TestAnalysis]) -> dict[tuple[str, str, bool, floa
     out: dict[tuple[str, str, bool, float, str], list[TestAnalysis]] = {}
     for a in analyses:
         key = (_road(a), a.configuration, bool(a.meta.get("regen")), float(a.meta.get("harvest_weight") or 0.0),
-               str(a.meta.get("control_law")))
+               law_label(a.meta))
         out.setdefault(key, []).append(a)
     return out
 
@@ -199,4 +208,4 @@ def _pareto(section: SectionInput, groups: Mapping[tuple[str, str, bool, float, 
     return ([Block("h3", "Comfort against harvest")] + blocks) if blocks else []
 
 
-__all__ = ["TARGET_PCT", "control_section", "law_changes", "varies_control"]
+__all__ = ["TARGET_PCT", "control_section", "law_changes", "law_label", "varies_control"]

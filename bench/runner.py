@@ -144,6 +144,10 @@ class CampaignRunner:
             args += ["--set", f"laws.fixed.c={c!r}"]
         elif spec.harvest_weight:
             args += ["--set", f"laws.{law}.harvest_weight={spec.harvest_weight!r}"]
+        if spec.preview_s:
+            args += ["--set", f"laws.{law}.preview_s={spec.preview_s!r}"]
+        for name, value in spec.gains:
+            args += ["--set", f"laws.{law}.{name}={value!r}"]
         return args
 
     def _ensure_controller(self, hil: Hil, spec: TestSpec, damping: float | None = None) -> None:
@@ -158,14 +162,15 @@ class CampaignRunner:
                 fh.write(json.dumps({"from_mono": t0, "to_mono": time.monotonic(), "args": args}) + "\n")
 
     def session_key(self, spec: TestSpec) -> tuple[Any, ...]:
-        """What one HIL fixes for its lifetime: the clock, the loop rate and the suspension
-        (the law and the damping change per test with a controller restart)."""
+        """What one HIL fixes for its lifetime: the clock, the loop rate, the suspension and
+        the rig's road preview (the law and the damping change per test with a controller
+        restart)."""
         return self.session_key_of(self.params, spec)
 
     @staticmethod
     def session_key_of(params: SuspensionParameters, spec: TestSpec) -> tuple[Any, ...]:
         """:meth:`session_key` for the run parameters ``params``."""
-        return (spec.clock, spec.loop_rate_hz, spec.suspension(params))
+        return (spec.clock, spec.loop_rate_hz, spec.suspension(params), spec.preview_s)
 
     def parameters_file(self, spec: TestSpec) -> Path:
         """The parameter file the firmware runs ``spec`` with (its matrix applied)."""
@@ -179,12 +184,12 @@ class CampaignRunner:
         return path
 
     def start_hil(self, first: TestSpec | None = None) -> Hil:
-        """Firmware in rig mode with the clock, loop rate and suspension of ``first``
-        (default: the campaign's first test), no controller yet."""
+        """Firmware in rig mode with the clock, loop rate, suspension and road preview of
+        ``first`` (default: the campaign's first test), no controller yet."""
         first = first or self.campaign.tests[0]
         fw_args = ["--clock", first.clock, "--rate-hz", f"{first.loop_rate_hz:g}", "--rig-port", "0",
                    "--daq-port", "0", "--params", str(self.parameters_file(first)), "--seed",
-                   str(self.campaign.header.defaults.seed)]
+                   str(self.campaign.header.defaults.seed), "--preview-s", f"{first.preview_s!r}"]
         hil_dir = self.run_dir / "hil"
         if (hil_dir / "firmware.log").exists():  # an earlier HIL of this run: keep its log
             n = len(list(hil_dir.glob("firmware-*.log"))) + 1

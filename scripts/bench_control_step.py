@@ -7,6 +7,10 @@ Per law: the best batch (the hot step, as on a quiet machine) and the median bat
 ``--batch`` consecutive steps over ``--steps`` steps, in microseconds per step.
 
     python scripts/bench_control_step.py [--laws skyhook,lqr] [--rate-hz 1000] [--steps 20000] [--batch 50]
+        [--preview-s 0.3]
+
+With ``--preview-s`` the lqr law also runs with that road preview, its samples bringing
+the road height that far ahead (the RoadPreview of a rig that sends one).
 """
 
 from __future__ import annotations
@@ -36,20 +40,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate (default 1000)")
     p.add_argument("--steps", type=int, default=20_000, help="steps per law (default 20000)")
     p.add_argument("--batch", type=int, default=50, help="steps per timed batch (default 50)")
+    p.add_argument("--preview-s", type=float, default=0.0, help="also the lqr law with this road preview [s]")
     add_debug_argument(p)
     return p
 
 
-def frames(n: int, period_s: float) -> list[StepInputs]:
-    """A body bouncing at 1.5 Hz and a wheel at 11 Hz, with their AbsorberFrame."""
+def frames(n: int, period_s: float, preview_s: float = 0.0) -> list[StepInputs]:
+    """A body bouncing at 1.5 Hz and a wheel at 11 Hz, with their AbsorberFrame (and with
+    ``preview_s`` a road rising 0.1 m/s, that far ahead)."""
     status = ActuatorStatus(1, 0.5)
     out = []
     for k in range(n):
         t = k * period_s
         travel = 0.02 * math.sin(2 * math.pi * 1.5 * t) + 0.004 * math.sin(2 * math.pi * 11.0 * t)
         speed = 120.0 * (0.19 * math.cos(2 * math.pi * 1.5 * t) + 0.18 * math.cos(2 * math.pi * 11.0 * t))
+        ahead = (0.1 * (t + preview_s), preview_s) if preview_s else (None, None)
         out.append(StepInputs(SensorSample(-1.8 * math.sin(2 * math.pi * 1.5 * t), travel, speed, False, k & 0xFFFF,
-                                           2.5 * 0.7 * travel), actuator=status))
+                                           2.5 * 0.7 * travel, *ahead), actuator=status))
     return out
 
 
@@ -61,17 +68,23 @@ def _body(args: argparse.Namespace) -> int:
                           f"{', '.join(LAW_NAMES)}")
     if not 10 <= args.steps <= 10_000_000 or not 1 <= args.batch <= args.steps:
         raise ConfigError("--steps must be 10..1e7 and --batch 1..steps")
+    if not 0.0 <= args.preview_s <= 1.0:
+        raise ConfigError(f"--preview-s {args.preview_s:g}; allowed: 0 (none) .. 1 s (the law's range)")
     print(f"control step, {args.rate_hz:g} Hz, {args.steps} steps in batches of {args.batch} [us per step]")
-    for law in laws:
-        core = ControlCore.from_config(load_config(None, environ={}, flags={"law": law, "rate_hz": args.rate_hz}))
-        inputs = frames(args.steps, core.period_s)
+    runs = [(law, law, 0.0) for law in laws]
+    if args.preview_s and "lqr" in laws:
+        runs.append((f"lqr+{args.preview_s:g}s", "lqr", args.preview_s))
+    for label, law, preview_s in runs:
+        flags = {"law": law, "rate_hz": args.rate_hz, **({"laws.lqr.preview_s": preview_s} if preview_s else {})}
+        core = ControlCore.from_config(load_config(None, environ={}, flags=flags))
+        inputs = frames(args.steps, core.period_s, preview_s)
         batches = []
         for b in range(0, args.steps - args.batch + 1, args.batch):
             t0 = time.perf_counter()
             for k in range(b, b + args.batch):
                 core.step(inputs[k], k * core.period_s)
             batches.append((time.perf_counter() - t0) / args.batch)
-        print(f"  {law:14s} best {min(batches) * 1e6:7.1f}   median {statistics.median(batches) * 1e6:7.1f}",
+        print(f"  {label:14s} best {min(batches) * 1e6:7.1f}   median {statistics.median(batches) * 1e6:7.1f}",
               flush=True)
     return 0
 

@@ -118,6 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pin", action="store_true",
                    help="pin the firmware to the first CPU and the controller and bridge to the last (so the "
                         "controller's and bridge's higher priorities never preempt the firmware)")
+    p.add_argument("--preview-s", type=float, default=0.0, metavar="S",
+                   help="the rig sends a road preview this far ahead and the controller's lqr law takes it "
+                        "(default 0: none)")
     p.add_argument("--json", metavar="FILE", help="also write the figures here")
     p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
     add_debug_argument(p)
@@ -201,6 +204,9 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
     rate = f"{rate_hz:g}"
     fw_args = ["--clock", "realtime", "--rate-hz", rate, "--latency-npz", str(latency_path)]
     ct_args = ["--clock", "realtime", "--rate-hz", rate, "--timing-npz", str(trace_path)]
+    if args.preview_s:
+        fw_args += ["--preview-s", f"{args.preview_s!r}"]
+        ct_args += ["--law", "lqr", "--set", f"laws.lqr.preview_s={args.preview_s!r}"]
     print(f"{bus} {rate} Hz{' with sbds-monitor' if live_monitor else ''}: {args.duration_s:g} s ...", flush=True)
     frames: list[tuple[float, int, bytes]] = []
     with Hil(workdir, bus=choice, firmware_args=fw_args, controller_args=ct_args,
@@ -450,6 +456,8 @@ def _body(args: argparse.Namespace) -> int:
     wanted = rates(args.rates)
     if not 1 <= args.duration_s <= 3600:
         raise ConfigError(f"--duration-s {args.duration_s}; allowed: 1..3600 s")
+    if not 0.0 <= args.preview_s <= 1.0:
+        raise ConfigError(f"--preview-s {args.preview_s}; allowed: 0 (none) .. 1 s (the lqr law's range)")
     if not 1 <= args.pairs <= 20 or args.pairs > 1 and not args.live_monitor:
         raise ConfigError(f"--pairs {args.pairs}; allowed: 1..20, more than 1 only with --live-monitor")
     if args.pin and len(os.sched_getaffinity(0)) < 2:

@@ -408,12 +408,38 @@ def test_the_shipped_control_campaign_covers_laws_roads_configurations_and_regen
     ("regen = 1", "test[0].regen", "allowed: true or false"),
     ("harvest_weight = 1.5", "test[0].harvest_weight", "allowed: a number in [0, 1]"),
     ('harvest_weight = 0.5\ncontrol_law = "fixed"', "test[0].harvest_weight", "the fixed law has no harvest weight"),
+    ("preview_s = 0.3", "test[0].preview_s", "the fixed law takes no road preview; allowed: 0 with control_law "
+                                              "'fixed', a number in [0, 1] s with lqr"),
+    ('preview_s = 2.0\ncontrol_law = "lqr"', "test[0].preview_s", "allowed: a number in [0, 1] s"),
+    ("gains = {c = -1.0}", "test[0].gains", "c: -1.0 N*s/m is out of range"),
+    ("gains = {q_load = 1.0}", "test[0].gains", "q_load: unknown key; allowed: c"),
+    ('gains = {c = "firm"}', "test[0].gains", "c = 'firm' is not allowed; allowed: a table of the law's parameters"),
 ])
-def test_bad_regeneration_keys_name_the_key(tmp_path, line, key, words):
+def test_bad_run_keys_name_the_key(tmp_path, line, key, words):
     text = BASE.replace("duration_s = 4.0\n", f"duration_s = 4.0\n{line}\n", 1)
     with pytest.raises(ConfigError) as info:
         cp.load_campaign(_write(tmp_path, text))
     assert info.value.key == key and words in str(info.value) and "\n" not in str(info.value)
+
+
+def test_the_preview_campaign_runs_its_preview_tests_on_a_rig_with_the_preview(params):
+    from bench.runner import CampaignRunner
+    from bench.tuning import PREVIEW_GAINS
+
+    c = cp.load_campaign(CAMPAIGNS / "preview.toml", params=params)
+    preview = [t for t in c.tests if t.preview_s]
+    assert len(c.tests) == 27 and len(preview) == 9 and {t.preview_s for t in preview} == {0.3}
+    assert {(t.control_law, t.preview_s) for t in c.tests} == {("fixed", 0.0), ("lqr", 0.0), ("lqr", 0.3)}
+    t = c.test("random_road_E40_seed2_preview0.3s_sbds")
+    assert all(PREVIEW_GAINS[k] == v for k, v in t.gains) and len(t.gains) == 4
+    runner = type("R", (), {"params": params})()
+    args = CampaignRunner._controller_args(runner, t, None)
+    assert "laws.lqr.preview_s=0.3" in args and "laws.lqr.q_load=1.78564" in args
+    plain = c.test("random_road_E40_seed2_lqr_sbds")
+    assert not any("preview_s" in a or "q_load" in a for a in CampaignRunner._controller_args(runner, plain, None))
+    # The preview is the rig's: its tests need a HIL of their own.
+    assert CampaignRunner.session_key_of(params, t) != CampaignRunner.session_key_of(params, plain)
+    assert t.meta()["preview_s"] == 0.3 and t.meta()["gains"]["q_load"] == 1.78564 and "gains" not in plain.meta()
 
 
 def test_a_cluster_gets_the_tests_grouped_by_hil_settings_as_the_serial_run(tmp_path, params, monkeypatch):

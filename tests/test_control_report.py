@@ -86,6 +86,16 @@ def test_laws_are_compared_with_the_fixed_damper_of_their_group(tmp_path, monkey
     assert rows["lqr"][4] == "3" and "active bound" not in rows
 
 
+def test_a_law_with_a_road_preview_or_its_own_gains_gets_a_row_of_its_own(tmp_path) -> None:
+    pairs = [_road_test("fixed1", "fixed", seed=1, regen=True, a_s=10.0), _road_test("lqr1", "lqr", seed=1, regen=True,
+                                                                                    a_s=9.0)]
+    pairs.append(_road_test("lqr_pv1", "lqr", seed=1, regen=True, a_s=8.0))
+    pairs[-1][0].meta.update(preview_s=0.3, gains={"q_load": 1.78564})
+    rows = {r[3]: r for r in _table(cs.control_section(_section(tmp_path, pairs)), "road").rows}
+    assert rows["lqr"][6] == "-10.00" and rows["lqr[q_load=1.79]+preview0.3s"][6] == "-20.00"
+    assert cs.law_label({"control_law": "lqr", "preview_s": 0.3}) == "lqr+preview0.3s"
+
+
 def test_the_active_bound_runs_on_the_fixed_tests_drives_once(tmp_path, monkeypatch) -> None:
     pairs = [_road_test("fixed1", "fixed", seed=1, a_s=12.0, with_drive=True),
              _road_test("lqr1", "lqr", seed=1, a_s=11.0, defl=0.04, with_drive=True)]
