@@ -278,6 +278,8 @@ class RoadPreview:
         self.period_s = period_s
         self.timeout_s = timeout_s
         self._offsets = np.arange(periods + 1) * period_s
+        #: Previews taken since construction (``reset`` keeps the count).
+        self.taken = 0
         self.reset()
 
     def reset(self) -> None:
@@ -296,6 +298,7 @@ class RoadPreview:
             return
         self._times.append(t)
         self._heights.append(height_m)
+        self.taken += 1
         self._last_sample_s = sample_s
         self.ahead_s = ahead_s
 

@@ -146,6 +146,7 @@ class FirmwareLink:
         #: [s]: the sensor-to-command latency; None: not recorded.
         self.latency: array.array | None = None
         self.sensors_sent = 0
+        self.previews_sent = 0
         self.status_sent = 0
         #: Authentic ControllerHeartbeats received (a lockstep controller announces itself so).
         self.heartbeats = 0
@@ -262,6 +263,7 @@ class FirmwareLink:
         frames = self.sim.sensor_frames(plant_step, preview=not self.realtime or plant_step % PREVIEW_EVERY == 0)
         if "RoadPreview" in frames:
             self.bus.send(self.codec.encode("RoadPreview", frames["RoadPreview"], saturate=True))
+            self.previews_sent += 1
         absorber = self.codec.encode("AbsorberFrame", frames["AbsorberFrame"], saturate=True)
         sensor = self.codec.encode("SensorFrame", frames["SensorFrame"], saturate=True)
         # The AbsorberFrame first: the SensorFrame is what a controller answers, and by
@@ -651,7 +653,8 @@ def _serve(args: argparse.Namespace, sim: FirmwareSim, bus: Any, station: RigSta
         if args.latency_npz and link.latency is not None:
             pairs = np.frombuffer(link.latency, dtype=float).reshape(-1, 2)
             np.savez(args.latency_npz, stamp_s=pairs[:, 0], latency_s=pairs[:, 1],
-                     sensors_sent=link.sensors_sent, status_sent=link.status_sent, commands=link.commands,
+                     sensors_sent=link.sensors_sent, previews_sent=link.previews_sent, status_sent=link.status_sent,
+                     commands=link.commands,
                      run_wall_s=time.monotonic() - run_start)
         log.info("stop", plant_time_s=round(sim.time_s, 4), commands=link.commands,
                  rejected=sim.ecu.counters.rejected, refused=sim.ecu.counters.refused,

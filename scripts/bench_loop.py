@@ -268,7 +268,8 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
     run_s = float(ecu["run_wall_s"])
     periods = trace["overrun"].size + int(trace["missed"].sum())
     sent = {"SensorFrame": int(ecu["sensors_sent"]) / run_s, "ActuatorStatus": int(ecu["status_sent"]) / run_s,
-            "ControllerCommand": trace["overrun"].size / (periods / rate_hz)}
+            "ControllerCommand": trace["overrun"].size / (periods / rate_hz),
+            **({"RoadPreview": int(ecu["previews_sent"]) / run_s} if int(ecu["previews_sent"]) else {})}
     seen: dict[str, float] = {}
     lat_monitor = np.asarray([])
     if args.monitor:
