@@ -23,7 +23,8 @@ How to use it in a test module::
 
 Import all three names: ``bus_pair`` needs ``bus_spec``, whose remote case needs
 ``remote_bridge`` (session-scoped; tests/conftest.py ``no_leaks`` starts it before its
-snapshot of child processes).
+snapshot of child processes). ``bridge_spec`` is the bridge alone, for a test of logic
+that the bus only carries.
 """
 
 from __future__ import annotations
@@ -87,6 +88,14 @@ def bus_spec(request: pytest.FixtureRequest) -> BusSpec:
         pytest.skip(f"socketcan {DEFAULT_CHANNEL} not available ({problem}); "
                     f"run under scripts/uml-vcan.sh to test it")
     return BusSpec("socketcan", "socketcan", DEFAULT_CHANNEL)
+
+
+@pytest.fixture
+def bridge_spec(remote_bridge: RemoteBridge) -> BusSpec:
+    """The loopback bridge alone, for a test of logic the bus only carries (a mode rule, a
+    trip): its socketcan run would check nothing the bus-parametrised tests beside it do
+    not, at some 20 s each in the single-vCPU socketcan tier."""
+    return BusSpec("remote", "remote", remote_bridge.url)
 
 
 @pytest.fixture

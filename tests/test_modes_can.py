@@ -13,7 +13,7 @@ from bench.launch import BusChoice, Hil
 from controller.damping import load_actuator_model
 from protocols.value_tables import ControllerState, Mode
 from tests import faultkit as fk
-from tests.buses import bus_spec, remote_bridge  # noqa: F401  (fixtures)
+from tests.buses import bridge_spec, bus_spec, remote_bridge  # noqa: F401  (fixtures)
 
 pytestmark = pytest.mark.slow
 
@@ -53,21 +53,23 @@ def test_energy_regen_and_passive_requested_through_the_ecu(bus_spec, tmp_path):
     assert int(stop["refused"]) == 0  # the manager plans along the allowed edges
 
 
-def test_without_regeneration_allowed_it_stays_in_energy(bus_spec, tmp_path):  # noqa: F811
-    log, stop = closed_loop(tmp_path, bus_spec, [*SWITCHING, "--set", "modes.allow_regen=false"])
+# The next two are the mode manager's rules, which the frames of the test above carry
+# on both buses: the bridge alone runs them.
+def test_without_regeneration_allowed_it_stays_in_energy(bridge_spec, tmp_path):  # noqa: F811
+    log, stop = closed_loop(tmp_path, bridge_spec, [*SWITCHING, "--set", "modes.allow_regen=false"])
     running = log["mode"].astype(int)[np.argmax(log["mode"] != Mode.PASSIVE):]
     assert set(running.tolist()) == {Mode.ENERGY}
     assert log["soc"][-1] == log["soc"][0] and int(stop["refused"]) == 0
 
 
-def test_storage_full_makes_the_controller_fall_back_to_energy(bus_spec, tmp_path):  # noqa: F811
+def test_storage_full_makes_the_controller_fall_back_to_energy(bridge_spec, tmp_path):  # noqa: F811
     # A full storage: ActuatorStatus carries STORAGE_FULL (and a state of charge of 1)
     # from the first frame; the controller asks for ENERGY where it would regenerate, so
     # the ECU refuses nothing. (The STORAGE_FULL bit alone, at a lower state of charge:
     # test_controller_core.test_no_regen_on_fault_full_storage_or_config.)
-    log, stop = closed_loop(tmp_path, bus_spec, [*SWITCHING, "--set", "modes.allow_regen=true",
-                                                 "--set", "modes.regen_soc_high=1.0",
-                                                 "--set", "modes.regen_soc_low=0.99"], soc=1.0)
+    log, stop = closed_loop(tmp_path, bridge_spec, [*SWITCHING, "--set", "modes.allow_regen=true",
+                                                    "--set", "modes.regen_soc_high=1.0",
+                                                    "--set", "modes.regen_soc_low=0.99"], soc=1.0)
     running = log["mode"].astype(int)[np.argmax(log["mode"] != Mode.PASSIVE):]
     assert set(running.tolist()) == {Mode.ENERGY}
     assert np.all(log["soc"] == 1.0) and int(stop["refused"]) == 0

@@ -39,6 +39,8 @@ CASES = {
 @pytest.mark.parametrize("case", list(CASES))
 def test_a_drive_over_the_limit_trips_the_ecu_to_passive_and_the_controller_follows(case, bus_spec,  # noqa: F811
                                                                                      tmp_path):
+    if case == "over-voltage" and bus_spec.kind == "socketcan":
+        pytest.skip("the trip is the ECU's, the same for either limit: the socketcan tier runs the over-current case")
     fw_limit, law, channel, limit, bit = CASES[case]
     seconds = 3.0
     fw_args = ["--clock", "lockstep", "--rate-hz", f"{RATE_HZ:g}", "--run-s", str(seconds), "--log-npz", "fw.npz",
