@@ -75,7 +75,7 @@ from typing import Any, ClassVar
 from bench.procedures import PROCEDURE_NAMES, procedure_class, procedure_classes
 from bench.procedures.base import DAQ_RATE_HZ, Drive, Procedure
 from controller.config import CLOCKS
-from controller.laws import LAW_NAMES, LAWS, parse_law
+from controller.laws import LAW_NAMES, LAWS, MAX_LAW_PREVIEW_S, parse_law
 from firmware_sim.physics.parameters import PUBLIC_KEYS, SuspensionParameters, load_parameters
 from protocols.errors import ConfigError
 from runtime.cli import ArgumentParser, add_debug_argument, run_main
@@ -90,6 +90,11 @@ MATRIX_RUN_KEYS: tuple[str, ...] = ("control_law", "damping_n_s_per_m", "regen",
 #: The laws that take a road preview (``preview_s``).
 PREVIEW_LAWS: tuple[str, ...] = tuple(name for name, law in LAWS.items()
                                       if "preview_s" in {f.name for f in dataclasses.fields(law)})
+
+#: Law parameters a test sets with a key of its own, not through ``gains`` (``c`` for the
+#: fixed law): the runner and the HIL's session key follow those keys.
+DEDICATED_GAINS: Mapping[str, str] = {"c": "damping_n_s_per_m", "harvest_weight": "harvest_weight",
+                                      "preview_s": "preview_s"}
 
 #: Fields the ``out`` template may use.
 OUT_FIELDS: tuple[str, ...] = ("name", "timestamp")
@@ -137,7 +142,7 @@ class CampaignDefaults:
     damping_n_s_per_m: float | None = bounded(None, lo=0.0, hi=1e6, unit="N*s/m", doc="fixed law damping")
     regen: bool = bounded(False, doc="the controller may regenerate")
     harvest_weight: float = bounded(0.0, lo=0.0, hi=1.0, doc="the law's harvest weight")
-    preview_s: float = bounded(0.0, lo=0.0, hi=1.0, unit="s", doc="road preview of the rig and the law")
+    preview_s: float = bounded(0.0, lo=0.0, hi=MAX_LAW_PREVIEW_S, unit="s", doc="road preview of the rig and the law")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -554,14 +559,18 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
                 raise err("harvest_weight", "the fixed law has no harvest weight; allowed: 0 with control_law "
                           "'fixed', a number in [0, 1] with the others")
             preview = run.get("preview_s", d.preview_s)
-            if not _number(preview) or not 0.0 <= preview <= 1.0:
-                raise err("preview_s", f"{preview!r} is not allowed; allowed: a number in [0, 1] s")
+            if not _number(preview) or not 0.0 <= preview <= MAX_LAW_PREVIEW_S:
+                raise err("preview_s", f"{preview!r} is not allowed; allowed: a number in [0, {MAX_LAW_PREVIEW_S:g}] s")
             gains = run.get("gains", {})
             odd = (repr(gains) if not isinstance(gains, dict) else
                    next((f"{k} = {v!r}" for k, v in gains.items() if not _number(v)), None))
             if odd is not None:
                 raise err("gains", f"{odd} is not allowed; allowed: a table of the law's parameters and numbers, "
                           "e.g. {q_load = 1.8}")
+            own_key = next((k for k in gains if k in DEDICATED_GAINS and (k != "c" or law == "fixed")), None)
+            if own_key is not None:
+                raise err("gains", f"{own_key} has a key of its own; allowed: {DEDICATED_GAINS[own_key]} instead, "
+                          "and the law's other parameters here")
             try:
                 parse_law(law, gains, prefix="gains")
             except ConfigError as exc:
@@ -569,7 +578,7 @@ def _tests(data: Mapping[str, Any], head: CampaignHeader, file: str, text: str, 
                           else exc.message) from None
             if preview and law not in PREVIEW_LAWS:
                 raise err("preview_s", f"the {law} law takes no road preview; allowed: 0 with control_law "
-                          f"{law!r}, a number in [0, 1] s with {', '.join(PREVIEW_LAWS)}")
+                          f"{law!r}, a number in [0, {MAX_LAW_PREVIEW_S:g}] s with {', '.join(PREVIEW_LAWS)}")
             for values in _expand(run, cls):
                 if "seed" in fields and "seed" not in values:
                     values["seed"] = d.seed

@@ -38,7 +38,7 @@ def law_label(meta: Mapping[str, Any]) -> str:
     and its own gains (``lqr[q_load=1.79,...]``), so that no two settings share a row."""
     law, preview = str(meta.get("control_law")), float(meta.get("preview_s") or 0.0)
     gains = meta.get("gains") or {}
-    own = f"[{','.join(f'{k}={v:.3g}' for k, v in gains.items())}]" if gains else ""
+    own = f"[{','.join(f'{k}={v:g}' for k, v in gains.items())}]" if gains else ""
     return f"{law}{own}+preview{preview:g}s" if preview else f"{law}{own}"
 
 

@@ -806,7 +806,9 @@ def toml_snippet(tuned: Tuned, command: str) -> str:
                           *(f"# {k} = {v:.6g}" for k, v in tuned.gains.items())])
     law, fixed = VARIANTS.get(tuned.law, (tuned.law, {}))
     lines = [f"[laws.{law}]  # tuned: {command}"]
-    lines += [f"{k} = {v:.6g}" for k, v in {**tuned.gains, **fixed}.items()]
+    lines += [f"{k} = {v:.6g}" for k, v in tuned.gains.items()]
+    # A variant's own settings need the rig too (a preview needs sbds-firmware --preview-s).
+    lines += [f"# {k} = {v:.6g}  # {tuned.law}: with a rig that gives it" for k, v in fixed.items()]
     return "\n".join(lines)
 
 

@@ -63,6 +63,8 @@ logger = logging.getLogger(__name__)
 COMMANDABLE_MODES = frozenset({Mode.PASSIVE, Mode.ENERGY, Mode.REGEN})
 _NO_FAULT = ControllerFaultBits(0)
 _SENSOR_FAULTS = ControllerFaultBits.SENSOR_INVALID | ControllerFaultBits.SENSOR_TIMEOUT
+#: The RoadPreview's cycle in real time [s] (its DBC GenMsgCycleTime; tests/test_dbc.py).
+PREVIEW_CYCLE_S = 0.002
 
 
 #: Largest value of the heartbeat's 16-bit microsecond and 8-bit counter signals.
@@ -205,8 +207,10 @@ class ControlCore:
                                    motion_ratio_rad_per_m=actuator_model.motion_ratio,
                                    k_theta_rad_per_m=actuator_model.k_theta)
         self.observer = self._observer(config, plant_model) if self.law.needs_state else None
-        #: The road ahead, for a law that takes it (None: the law takes no preview).
-        self.preview = (RoadPreview(self.law.preview_periods, self.period_s, self.sensor_timeout_s)
+        #: The road ahead, for a law that takes it (None: the law takes no preview). No
+        #: preview for the sensor timeout, or for three RoadPreview cycles, means none.
+        self.preview = (RoadPreview(self.law.preview_periods, self.period_s,
+                                    max(self.sensor_timeout_s, 3 * PREVIEW_CYCLE_S))
                         if self.law.preview_periods else None)
         self._now_s = 0.0
         self._log = RateLimitedLog(logger, interval_s=config.log_interval_s, clock=lambda: self._now_s)
@@ -275,8 +279,7 @@ class ControlCore:
         self.estimator.reset()
         if self.observer is not None:
             self.observer.reset()
-        if self.preview is not None:
-            self.preview.reset()
+        self.forget_road_preview()
         self._v_abs_prev = 0.0
         self.modes.reset()
         self._start_s: float | None = None
@@ -295,6 +298,11 @@ class ControlCore:
         self.state = ControllerState.INIT
         self.last_command = CommandOut(Mode.PASSIVE, 0.0, self.modes.passive_damping_n_s_per_m, _NO_FAULT,
                                        ControllerState.INIT)
+
+    def forget_road_preview(self) -> None:
+        """Forget the road ahead seen so far (a new plant run: its road is another)."""
+        if self.preview is not None:
+            self.preview.reset()
 
     def stop(self) -> None:
         """Command PASSIVE from now on (SIGTERM/SIGINT path); state STOPPING."""
@@ -364,7 +372,7 @@ class ControlCore:
             if self.observer is not None and est.is_finite():
                 est = est._replace(state=self._observe(sample, est.v_abs))
             if self.preview is not None:
-                est = est._replace(road_preview=self._road_ahead(sample, now_s - inputs.sensor_age_s, now_s))
+                self._take_preview(sample, now_s - inputs.sensor_age_s)
             self._last_sample_s = now_s
             self._ever_valid = True
             if est.is_finite():
@@ -387,17 +395,28 @@ class ControlCore:
             self._restart_estimator = True
         return faults
 
-    def _road_ahead(self, sample: SensorSample, sample_s: float, now_s: float) -> npt.NDArray[np.float64] | None:
-        """The road velocity ahead, with this sample's preview (when it brought one) added."""
+    def _take_preview(self, sample: SensorSample, sample_s: float) -> None:
+        """Keep the road height this sample (taken at ``sample_s``) brought, if any."""
         preview = self.preview
         assert preview is not None
-        if sample.road_height_ahead_m is not None and sample.road_ahead_s is not None:
-            preview.add(sample_s, sample.road_height_ahead_m, sample.road_ahead_s)
-            wanted_s = preview.periods * self.period_s
-            if sample.road_ahead_s < wanted_s - 0.5 * self.period_s:
-                self._log("preview_short", logging.WARNING, "the rig's road preview sees %.3f s ahead, the law "
-                          "takes %.3f s: the rest counts as flat road", sample.road_ahead_s, wanted_s)
-        return preview.velocities(now_s)
+        if sample.road_height_ahead_m is None or sample.road_ahead_s is None:
+            return
+        preview.add(sample_s, sample.road_height_ahead_m, sample.road_ahead_s)
+        wanted_s = preview.periods * self.period_s
+        # (a sample a few after its preview's sees the road that much nearer: two cycles' slack)
+        if sample.road_ahead_s < wanted_s - 2 * PREVIEW_CYCLE_S - 0.5 * self.period_s:
+            self._log("preview_short", logging.WARNING, "the rig's road preview sees %.3f s ahead, the law "
+                      "takes %.3f s: the rest counts as flat road", sample.road_ahead_s, wanted_s)
+
+    def _with_road_ahead(self, est: Estimate) -> Estimate:
+        """``est`` with the road ahead from now (every period, a new sample or not)."""
+        assert self.preview is not None
+        road = self.preview.velocities(self._now_s)
+        if road is None:
+            self._log("preview_missing", logging.WARNING, "law %s takes %.3f s of road preview; no RoadPreview "
+                      "came for %.0f ms (a rig without sbds-firmware --preview-s?): the law acts without it",
+                      self.config.law, self.preview.periods * self.period_s, 1e3 * self.preview.timeout_s)
+        return est._replace(road_preview=road)
 
     def _observe(self, sample: SensorSample, v_abs: float) -> npt.NDArray[np.float64] | None:
         """Feed the observer this sample and the damper force of the last command.
@@ -440,7 +459,8 @@ class ControlCore:
             else:
                 state = ControllerState.PASSIVE if self._ever_ran else ControllerState.INIT
         else:
-            target = self.law.target_damping(self._estimate)
+            est = self._estimate if self.preview is None else self._with_road_ahead(self._estimate)
+            target = self.law.target_damping(est)
             decision = self.modes.decide(target, fault_active=False, status=status,
                                          velocity_m_s=self._estimate.v_abs)
             state = ControllerState.RUN

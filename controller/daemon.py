@@ -73,6 +73,9 @@ ARRIVAL_AHEAD_S = 0.01
 #: :func:`receives`).
 RECEIVES = ("SensorFrame", "AbsorberFrame", "ActuatorStatus")
 PREVIEW_MESSAGE = "RoadPreview"
+#: A RoadPreview serves the SensorFrames up to this many samples after its own (assumed:
+#: its 2 ms cycle is two 1 ms samples; a lost frame or two still leave the road ahead known).
+PREVIEW_LAG_SAMPLES = 4
 
 
 def receives(core: ControlCore) -> tuple[str, ...]:
@@ -89,7 +92,7 @@ class ControllerLink:
     bus : can.BusABC
         Opened by the entry point and passed in.
     codec : Codec, optional
-        Receives SensorFrame and ActuatorStatus.
+        Receives :data:`RECEIVES` (and RoadPreview for a preview law: :func:`receives`).
     clock : callable
         Monotonic clock [s].
     """
@@ -110,8 +113,11 @@ class ControllerLink:
         #: The latest usable AbsorberFrame: (PlantStep, rocker angle [rad], motor speed
         #: [rad/s]); a SensorFrame takes them only when its PlantStep matches.
         self.absorber: tuple[int, float, float] | None = None
-        #: The latest usable RoadPreview, alike: (PlantStep, road height [m], ahead [s]).
-        self.preview: tuple[int, float, float] | None = None
+        #: The latest usable RoadPreview: (PlantStep, road height [m], ahead [s]). Every
+        #: SensorFrame up to :data:`PREVIEW_LAG_SAMPLES` samples later takes it, its ahead
+        #: shortened by the samples between (a rig sends it with every other sample in real
+        #: time, and a 500 Hz loop may see only the ones between).
+        self.road_preview_frame: tuple[int, float, float] | None = None
         self.status: ActuatorStatus | None = None
         self.status_s = -math.inf
         self.bus_error = False
@@ -183,8 +189,8 @@ class ControllerLink:
                 angle = speed = height = ahead = None
                 if self.absorber is not None and self.absorber[0] == step:
                     _, angle, speed = self.absorber
-                if self.preview is not None and self.preview[0] == step:
-                    _, height, ahead = self.preview
+                if self.road_preview_frame is not None:
+                    height, ahead = self._preview_for(step)
                 self.sample = SensorSample(float(s["SprungAcc"]), float(s["Travel"]), speed,
                                            bool(s["SensorFault"]), step, angle, height, ahead)
                 self.sample_s = self._stamp()
@@ -201,8 +207,9 @@ class ControllerLink:
             return False
         if frame.name == PREVIEW_MESSAGE:
             s = frame.signals
-            self.preview = ((int(s["PlantStep"]), float(s["RoadHeight"]), float(s["Ahead"]))
-                            if frame.usable and not s["HeightClipped"] else None)
+            # A clipped height is a wrong one: better none.
+            self.road_preview_frame = ((int(s["PlantStep"]), float(s["RoadHeight"]), float(s["Ahead"]))
+                                       if frame.usable and not s["HeightClipped"] else None)
             return False
         if frame.name == "ActuatorStatus" and frame.usable:
             s = frame.signals
@@ -210,6 +217,18 @@ class ControllerLink:
                                          float(s["AppliedDuty"]), float(s["MotorSpeed"]))
             self.status_s = self._stamp()
         return False
+
+    def _preview_for(self, step: int) -> tuple[float | None, float | None]:
+        """The latest RoadPreview as seen from the sample of ``step``: its height and how far
+        ahead of this sample that is, or (None, None) when it is older than
+        :data:`PREVIEW_LAG_SAMPLES` samples (or from a later one)."""
+        assert self.road_preview_frame is not None
+        sent, height, ahead = self.road_preview_frame
+        lag = (step - sent) & 0xFFFF
+        if lag > PREVIEW_LAG_SAMPLES:
+            return None, None
+        sample_period = self.plant_period_s or self.codec.cycle_time_s("SensorFrame")
+        return height, ahead - lag * sample_period
 
     def _plant_run(self, step: int) -> bool:
         """Follow the plant's run by the PlantStep of a fresh SensorFrame.
@@ -219,7 +238,8 @@ class ControllerLink:
         new plant run (a first frame, a restarted firmware, a drive's START at PlantStep
         0), which starts :attr:`plant_period_index` at its PlantStep and, in lockstep,
         forgets the last run's sample, absorber frame and actuator status. (A real-time
-        plant skips periods when late; only lockstep acts on :attr:`plant_restarted`.)
+        plant skips periods when late: lockstep restarts the core on :attr:`plant_restarted`,
+        real time only forgets the road preview.)
 
         Returns
         -------
@@ -238,7 +258,8 @@ class ControllerLink:
             if self.plant_period_s is not None:  # lockstep: the last run's frames are the past
                 self.status, self.status_s = None, -math.inf
                 self.sample, self.sample_s = None, -math.inf
-                self.absorber = self.preview = None
+                self.absorber = None
+            self.road_preview_frame = None  # the road ahead of the last run is not this one's
         elif step == 0:
             self._plant_step_base += 0x10000
         self.plant_period_index = self._plant_step_base + step
@@ -424,6 +445,9 @@ def run_realtime(core: ControlCore, link: ControllerLink, config: ControllerConf
                 while not link.drain(0.0, until_sample=True) and link.clock() < end:
                     pass
                 waited = link.clock() - began
+            if link.plant_restarted:
+                link.plant_restarted = False
+                core.forget_road_preview()  # heights of the last run's road ahead, not this one's
             inputs = link.inputs(tick.now, overrun=sched.overrun_tripped)
             cmd = core.step(inputs, tick.now)
             link.send_command(cmd)

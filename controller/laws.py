@@ -304,6 +304,11 @@ class AccelerationDriven(BoundedLaw):
         return hi if _same_sign(est.a_s, est.v_abs) else lo
 
 
+#: The longest road preview a law takes [s] (assumed: on this plant the preview gains have
+#: decayed well within it; 0.5 and 0.8 s give the same figures).
+MAX_LAW_PREVIEW_S = 1.0
+
+
 def _weight_field(default: float, doc: str, unit: str) -> Any:
     return bounded(default, lo=0.0, hi=1e12, unit=unit, doc=doc)
 
@@ -371,7 +376,7 @@ class ClippedLqr(BoundedLaw):
                                                            "(tuned: see default.toml; > 1: within a contact)")
     stop_lookahead_s: float = bounded(0.01, lo=0.0, hi=0.1, unit="s",
                                       doc="extrapolation of the SBDS deformation (assumed: see default.toml)")
-    preview_s: float = bounded(0.0, lo=0.0, hi=1.0, unit="s",
+    preview_s: float = bounded(0.0, lo=0.0, hi=MAX_LAW_PREVIEW_S, unit="s",
                                doc="road preview the design takes (assumed: none; a rig with a RoadPreview)")
     v_guard_m_s: float = _guard_field()
     #: Set by :meth:`with_plant`: the gain on the plant model's state (and, with a preview,

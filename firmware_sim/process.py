@@ -260,7 +260,7 @@ class FirmwareLink:
         """Sample the sensors and send the frames of ``plant_step``: its RoadPreview (a rig
         with a preview; in real time every :data:`PREVIEW_EVERY` samples), AbsorberFrame
         and SensorFrame."""
-        frames = self.sim.sensor_frames(plant_step, preview=not self.realtime or plant_step % PREVIEW_EVERY == 0)
+        frames = self.sim.sensor_frames(plant_step, with_preview=not self.realtime or plant_step % PREVIEW_EVERY == 0)
         if "RoadPreview" in frames:
             self.bus.send(self.codec.encode("RoadPreview", frames["RoadPreview"], saturate=True))
             self.previews_sent += 1

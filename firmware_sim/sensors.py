@@ -46,10 +46,10 @@ ROCKER_ANGLE = Channel(noise_rms=5e-5, full_scale=0.65)
 #: Motor speed: 0.05 rad/s RMS noise, +-320 rad/s (assumed: resolver-derived speed; 320
 #: rad/s is 2.7 m/s of absorber velocity through i_g k_theta = 120 rad/m).
 MOTOR_SPEED = Channel(noise_rms=0.05, full_scale=320.0)
-#: Road preview: noiseless, +-5.24 m in 1e-5 m steps, the RoadPreview frame's (assumed: on
-#: the rig the preview is the exciter's own drive, known exactly; a vehicle's look-ahead
+#: Road preview: noiseless, 20 bits of 1e-5 m (+-5.24 m), the RoadPreview frame's (assumed:
+#: on the rig the preview is the exciter's own drive, known exactly; a vehicle's look-ahead
 #: sensor would add noise).
-ROAD_PREVIEW = Channel(noise_rms=0.0, full_scale=5.24, bits=20)
+ROAD_PREVIEW = Channel(noise_rms=0.0, full_scale=2**19 * 1e-5, bits=20)
 
 
 #: Noise samples drawn per generator call.
@@ -131,7 +131,7 @@ class Sensors:
         speed, speed_clip = self._convert(motor_speed_rad_s, self.motor_speed)
         return Reading(a, x, angle, speed, a_clip, x_clip, angle_clip, speed_clip, plant_step)
 
-    def preview(self, road_height_m: float) -> tuple[float, bool]:
+    def road_height(self, road_height_m: float) -> tuple[float, bool]:
         """Convert the road height ahead into the preview's reading and its clip flag (it
         draws noise only when its channel has some: none by default, so a rig with a
         preview draws the same noise for the other channels as one without)."""

@@ -168,7 +168,8 @@ class FirmwareSim:
         if not (math.isfinite(preview_s) and 0.0 <= preview_s <= MAX_PREVIEW_S):
             raise ConfigError(f"preview {preview_s!r} s; allowed: 0 (none) .. {MAX_PREVIEW_S:g} s", key="preview_s")
         self.params = params or load_parameters()
-        self.preview_s = float(preview_s)
+        #: In the RoadPreview's 1 ms steps: the height sent is the one its Ahead says.
+        self.preview_s = round(preview_s, 3)
         self.dt_s = dt_s
         self.soc0 = soc0
         self.actuator = Actuator(datasheet or load_datasheet(), soc=soc0)
@@ -344,8 +345,10 @@ class FirmwareSim:
                                    self.measured("rocker_angle"), self.measured("motor_speed"), self.step_index)
 
     def road_ahead_m(self, ahead_s: float) -> float:
-        """The road height ``ahead_s`` after now [m]: past the road's end the next lap's
-        when it repeats (shifted as :meth:`advance` shifts it), else its last sample."""
+        """The road height ``ahead_s`` (>= 0) after now [m]: past the road's end the next
+        lap's when it repeats (shifted as :meth:`advance` shifts it), else its last sample."""
+        if not ahead_s >= 0.0:
+            raise ValueError(f"ahead {ahead_s!r} s; allowed: >= 0")
         index = self._road_index + round(ahead_s / self.dt_s)
         last = len(self.zr) - 1
         if index <= last:
@@ -355,15 +358,15 @@ class FirmwareSim:
         laps, index = divmod(index, last)
         return float(self.zr[index] + laps * (self.zr[-1] - self.zr[0]))
 
-    def sensor_frames(self, plant_step: int, *, preview: bool = True) -> dict[str, dict[str, float | int]]:
+    def sensor_frames(self, plant_step: int, *, with_preview: bool = True) -> dict[str, dict[str, float | int]]:
         """The signals (DBC names) of the frames of one sample of the sensors, in the order
-        they go on the bus: the RoadPreview (a rig with a preview, when ``preview``), the
+        they go on the bus: the RoadPreview (a rig with a preview, ``with_preview``), the
         AbsorberFrame and the SensorFrame."""
         r = self.read_sensors()
         step = plant_step & 0xFFFF
         ahead = {}
-        if preview and self.preview_s > 0.0:
-            height, clipped = self.sensors.preview(self.road_ahead_m(self.preview_s))
+        if with_preview and self.preview_s > 0.0:
+            height, clipped = self.sensors.road_height(self.road_ahead_m(self.preview_s))
             ahead = {"RoadPreview": {"RoadHeight": height, "Ahead": self.preview_s,
                                      "HeightClipped": int(clipped), "PlantStep": step}}
         return {**ahead, "AbsorberFrame": {"RockerAngle": r.rocker_angle_rad, "MotorSpeed": r.motor_speed_rad_s,

@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from controller.config import load_config  # noqa: E402
 from controller.core import ControlCore, StepInputs  # noqa: E402
 from controller.estimator import SensorSample  # noqa: E402
-from controller.laws import LAW_NAMES  # noqa: E402
+from controller.laws import LAW_NAMES, MAX_LAW_PREVIEW_S  # noqa: E402
 from controller.modes import ActuatorStatus  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
 from runtime.cli import ArgumentParser, add_debug_argument, run_main  # noqa: E402
@@ -68,12 +68,15 @@ def _body(args: argparse.Namespace) -> int:
                           f"{', '.join(LAW_NAMES)}")
     if not 10 <= args.steps <= 10_000_000 or not 1 <= args.batch <= args.steps:
         raise ConfigError("--steps must be 10..1e7 and --batch 1..steps")
-    if not 0.0 <= args.preview_s <= 1.0:
-        raise ConfigError(f"--preview-s {args.preview_s:g}; allowed: 0 (none) .. 1 s (the law's range)")
+    if not 0.0 <= args.preview_s <= MAX_LAW_PREVIEW_S:
+        raise ConfigError(f"--preview-s {args.preview_s:g}; allowed: 0 (none) .. {MAX_LAW_PREVIEW_S:g} s (a law's)")
+    if args.preview_s and "lqr" not in laws:
+        raise ConfigError(f"--preview-s {args.preview_s:g} with --laws {args.laws}; allowed: laws that include lqr "
+                          "(the law that takes a preview)")
     print(f"control step, {args.rate_hz:g} Hz, {args.steps} steps in batches of {args.batch} [us per step]")
     runs = [(law, law, 0.0) for law in laws]
     if args.preview_s and "lqr" in laws:
-        runs.append((f"lqr+{args.preview_s:g}s", "lqr", args.preview_s))
+        runs.append((f"lqr+preview{args.preview_s:g}s", "lqr", args.preview_s))
     for label, law, preview_s in runs:
         flags = {"law": law, "rate_hz": args.rate_hz, **({"laws.lqr.preview_s": preview_s} if preview_s else {})}
         core = ControlCore.from_config(load_config(None, environ={}, flags=flags))

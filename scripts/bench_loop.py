@@ -55,6 +55,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.launch import BusChoice, Hil  # noqa: E402
+from controller.laws import MAX_LAW_PREVIEW_S  # noqa: E402
 from protocols.can_codec import Codec  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
 from runtime.bus import BRIDGE_SERVERS, RemoteBridge  # noqa: E402
@@ -457,8 +458,8 @@ def _body(args: argparse.Namespace) -> int:
     wanted = rates(args.rates)
     if not 1 <= args.duration_s <= 3600:
         raise ConfigError(f"--duration-s {args.duration_s}; allowed: 1..3600 s")
-    if not 0.0 <= args.preview_s <= 1.0:
-        raise ConfigError(f"--preview-s {args.preview_s}; allowed: 0 (none) .. 1 s (the lqr law's range)")
+    if not 0.0 <= args.preview_s <= MAX_LAW_PREVIEW_S:
+        raise ConfigError(f"--preview-s {args.preview_s}; allowed: 0 (none) .. {MAX_LAW_PREVIEW_S:g} s (a law's)")
     if not 1 <= args.pairs <= 20 or args.pairs > 1 and not args.live_monitor:
         raise ConfigError(f"--pairs {args.pairs}; allowed: 1..20, more than 1 only with --live-monitor")
     if args.pin and len(os.sched_getaffinity(0)) < 2:

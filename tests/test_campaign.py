@@ -411,9 +411,12 @@ def test_the_shipped_control_campaign_covers_laws_roads_configurations_and_regen
     ("preview_s = 0.3", "test[0].preview_s", "the fixed law takes no road preview; allowed: 0 with control_law "
                                               "'fixed', a number in [0, 1] s with lqr"),
     ('preview_s = 2.0\ncontrol_law = "lqr"', "test[0].preview_s", "allowed: a number in [0, 1] s"),
-    ("gains = {c = -1.0}", "test[0].gains", "c: -1.0 N*s/m is out of range"),
+    ('control_law = "lqr"\ngains = {r_force = -1.0}', "test[0].gains", "r_force: -1.0 (m/s^2/N)^2 is out of range"),
     ("gains = {q_load = 1.0}", "test[0].gains", "q_load: unknown key; allowed: c"),
     ('gains = {c = "firm"}', "test[0].gains", "c = 'firm' is not allowed; allowed: a table of the law's parameters"),
+    ("gains = {c = 9000.0}", "test[0].gains", "c has a key of its own; allowed: damping_n_s_per_m instead"),
+    ('control_law = "lqr"\ngains = {preview_s = 0.3}', "test[0].gains",
+     "preview_s has a key of its own; allowed: preview_s instead"),
 ])
 def test_bad_run_keys_name_the_key(tmp_path, line, key, words):
     text = BASE.replace("duration_s = 4.0\n", f"duration_s = 4.0\n{line}\n", 1)

@@ -92,7 +92,7 @@ def test_a_law_with_a_road_preview_or_its_own_gains_gets_a_row_of_its_own(tmp_pa
     pairs.append(_road_test("lqr_pv1", "lqr", seed=1, regen=True, a_s=8.0))
     pairs[-1][0].meta.update(preview_s=0.3, gains={"q_load": 1.78564})
     rows = {r[3]: r for r in _table(cs.control_section(_section(tmp_path, pairs)), "road").rows}
-    assert rows["lqr"][6] == "-10.00" and rows["lqr[q_load=1.79]+preview0.3s"][6] == "-20.00"
+    assert rows["lqr"][6] == "-10.00" and rows["lqr[q_load=1.78564]+preview0.3s"][6] == "-20.00"
     assert cs.law_label({"control_law": "lqr", "preview_s": 0.3}) == "lqr+preview0.3s"
 
 

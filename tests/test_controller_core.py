@@ -331,7 +331,8 @@ def test_road_preview_reads_the_road_ahead_at_the_times_it_was_given_for() -> No
         RoadPreview(0, period, 1.0)
 
 
-def test_a_preview_law_in_the_core_reads_the_road_ahead_from_its_samples(model: ActuatorModel, plant) -> None:
+def test_a_preview_law_in_the_core_reads_the_road_ahead_from_its_samples(model: ActuatorModel, plant,
+                                                                          caplog) -> None:
     from controller.daemon import RECEIVES, receives
 
     config = load_config(None, environ={}, flags={"law": "lqr", "laws.lqr.preview_s": 0.02})
@@ -342,11 +343,58 @@ def test_a_preview_law_in_the_core_reads_the_road_ahead_from_its_samples(model: 
     period = config.period_s
     samples = [SensorSample(0.0, 0.0, 0.0, False, k, 0.0, 0.1 * (k * period + 0.02), 0.02) for k in range(40)]
     run_offline(core, samples)
-    np.testing.assert_allclose(core._estimate.road_preview, 0.1, rtol=1e-9)
-    # Samples without a preview: after the sensor timeout there is none.
+    np.testing.assert_allclose(core.preview.velocities(39 * period), 0.1, rtol=1e-9)
+    assert "preview_missing" not in caplog.text
+    # Samples without a preview: after the timeout there is none, and the log says so.
     run_offline(core, [s._replace(road_height_ahead_m=None, road_ahead_s=None) for s in samples[:20]],
                 start_s=40 * period)
-    assert core._estimate is not None and core._estimate.road_preview is None
+    assert core.preview.velocities(59 * period) is None and core.state is ControllerState.RUN
+    assert "takes 0.020 s of road preview; no RoadPreview came" in caplog.text
+    core.reset()
+    assert core.preview.taken == 40 and core.preview.velocities(0.0) is None  # forgotten
+
+
+@pytest.mark.parametrize("rate_hz", [1000.0, 500.0])
+def test_the_law_sees_the_rigs_road_ahead_through_the_frames(model: ActuatorModel, plant, rate_hz: float) -> None:
+    # Real time: the firmware's frames, a RoadPreview 0.05 s ahead with every other 1 ms
+    # sample, into the controller's link and core. At 500 Hz the core steps on the samples
+    # between (a phase-locked loop may see only those): each must still see the road
+    # ahead, the heights keyed at the times they were given for, read off as the core's
+    # contract says (linear between, then differenced per period).
+    import can
+
+    from controller.daemon import ControllerLink, receives
+    from firmware_sim.physics.roads import RoadSpec, generate_road
+    from firmware_sim.sensors import Sensors
+    from firmware_sim.simulator import FirmwareSim
+
+    zr = generate_road(RoadSpec("E", 40.0, 1.0, seed=4)).zr_m
+    sim = FirmwareSim(zr, log=False, repeat=False, preview_s=0.05, sensors=Sensors(noise=False))
+    config = load_config(None, environ={}, flags={"law": "lqr", "rate_hz": rate_hz, "laws.lqr.preview_s": 0.02})
+    core = ControlCore(config, model, plant)
+    now = [0.0]
+    every, checked = round(1000.0 / rate_hz), 0
+    with can.Bus(interface="virtual", channel=f"preview-{rate_hz}") as tx, \
+            can.Bus(interface="virtual", channel=f"preview-{rate_hz}") as rx:
+        sender = Codec()
+        link = ControllerLink(rx, Codec(receives=receives(core), clock=lambda: now[0]), clock=lambda: now[0])
+        link.start()
+        for k in range(300):
+            now[0] = k * 1e-3
+            for name, signals in sim.sensor_frames(k, with_preview=k % 2 == 0).items():
+                tx.send(sender.encode(name, signals, saturate=True))
+            link.drain(0.0)
+            if k % every == every - 1:
+                core.step(link.inputs(now[0]), now[0])
+            if k % every == every - 1 and k > 60:  # the heights 0.05 s ahead cover the next 0.02 s
+                given = np.arange(0, k + 1, 2)  # the samples that sent one, and their heights
+                heights = np.round(zr[np.minimum(given * 10 + 500, len(zr) - 1)] / 1e-5) * 1e-5
+                at = np.interp(now[0] + np.arange(core.preview.periods + 1) * core.period_s, given * 1e-3 + 0.05,
+                               heights)
+                np.testing.assert_allclose(core.preview.velocities(now[0]), np.diff(at) / core.period_s, atol=1e-9)
+                checked += 1
+            sim.advance(10)
+    assert checked > 100 and core.state is ControllerState.RUN
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])

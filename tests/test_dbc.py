@@ -207,6 +207,20 @@ def test_worst_case_frame_bits_formula():
         busload.worst_case_frame_bits(9)
 
 
+def test_the_road_previews_constants_are_the_dbcs():
+    from controller.core import PREVIEW_CYCLE_S
+    from firmware_sim.process import PREVIEW_EVERY, SENSOR_PERIOD_S
+    from firmware_sim.sensors import ROAD_PREVIEW
+    from firmware_sim.simulator import MAX_PREVIEW_S
+
+    codec = Codec()
+    message = DB.get_message_by_name("RoadPreview")
+    ahead, height = message.get_signal_by_name("Ahead"), message.get_signal_by_name("RoadHeight")
+    assert MAX_PREVIEW_S == ahead.maximum and codec.cycle_time_s("RoadPreview") == PREVIEW_CYCLE_S
+    assert PREVIEW_EVERY * SENSOR_PERIOD_S == pytest.approx(PREVIEW_CYCLE_S)
+    assert ROAD_PREVIEW.lsb == pytest.approx(height.scale) and ROAD_PREVIEW.full_scale == pytest.approx(-height.minimum)
+
+
 @pytest.mark.parametrize("rate_hz", [busload.DEFAULT_CONTROL_RATE_HZ, 1000.0])
 def test_bus_load_at_most_half_of_1_mbit(rate_hz):
     load = busload.bus_load(rate_hz, 1_000_000)

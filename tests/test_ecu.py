@@ -333,7 +333,7 @@ def test_the_road_preview_is_the_road_ahead_across_the_wrap_and_held_past_the_en
     said = sim.road_ahead_m(0.05)
     sim.advance(500)  # across the wrap the preview saw coming: the plant's road is what it said
     assert sim.plant.zr == pytest.approx(said, abs=1e-15)
-    assert list(sim.sensor_frames(8, preview=False)) == ["AbsorberFrame", "SensorFrame"]
+    assert list(sim.sensor_frames(8, with_preview=False)) == ["AbsorberFrame", "SensorFrame"]
     once = FirmwareSim(road, log=False, repeat=False, preview_s=0.05)
     once.advance(1_900)
     assert once.road_ahead_m(0.05) == road[-1]  # a road that ends: its last height, held

@@ -56,8 +56,11 @@ def test_lockstep_closed_loop_matches_one_process_run(law, duration, preview_s, 
         assert differ.size == 0, f"{name} first differs at step {differ[0]}"
     # The law really acted: the actuator left PASSIVE and the duty varied; so did the preview.
     assert np.mean(on["mode"] != 0) > 0.5 and np.std(on["duty"]) > 0.01
-    if preview_s:
-        assert not np.array_equal(on["duty"][:n], run_reference_loop(road.zr_m, law=law).log["duty"][:n])
+    if preview_s:  # ... to the good: the road ahead lowers the sprung acceleration after the first second
+        without = run_reference_loop(road.zr_m, law=law).log
+        late = on["t_s"][:n] >= 1.0
+        rms = [float(np.sqrt(np.mean(log["sprung_acc"][:n][late] ** 2))) for log in (on, without)]
+        assert rms[0] < 0.99 * rms[1], rms
 
 
 def test_offline_hil_keeps_the_firmwares_info_lines_to_itself(capsys):

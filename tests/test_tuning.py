@@ -240,6 +240,26 @@ def test_the_preview_reference_is_given_the_road_ahead() -> None:
     assert tuning.PREVIEW_S == 0.3 and tuning.IDEAL["lqr_preview_exact"] == "lqr"
 
 
+def test_the_closed_loop_preview_variant_runs_on_a_rig_that_gives_the_preview(monkeypatch) -> None:
+    from bench import reference_loop
+
+    seen = {}
+
+    def fake_loop(zr, **kwargs):
+        seen.update(kwargs)
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(reference_loop, "run_reference_loop", fake_loop)
+    with pytest.raises(RuntimeError, match="stop here"):
+        tuning.evaluate("lqr_preview", dict(tuning.PREVIEW_GAINS), E40, 1, duration_s=3.0)
+    assert seen["law"] == "lqr" and seen["preview_s"] == tuning.PREVIEW_S
+    assert seen["flags"]["laws.lqr.preview_s"] == tuning.PREVIEW_S and seen["flags"]["laws.lqr.q_load"] == 1.78564
+    # Its tuned gains are the lqr law's; the preview is left to the rig (commented).
+    tuned = tuning.Tuned("lqr_preview", {"q_load": 2.0}, {}, tuning.Score(0.8, True, {}), 1)
+    assert tuning.toml_snippet(tuned, "CMD").splitlines() == [
+        "[laws.lqr]  # tuned: CMD", "q_load = 2", "# preview_s = 0.3  # lqr_preview: with a rig that gives it"]
+
+
 @pytest.mark.parametrize("argv", [
     ["tune"],
     ["tune", "--law", "pid"],
