@@ -540,6 +540,8 @@ ACTIVE_WEIGHTS: Mapping[str, float] = {"q_load": 76.5392, "q_deflection": 67160.
 #: are the lqr law's: the tuner tried others and found none better).
 PREVIEW_GAINS: Mapping[str, float] = {"q_load": 1.78564, "q_deflection": 81425.2, "q_sbds": 118142.0,
                                       "r_force": 4.91604e-08, "c_base": 37900.0, "stop_margin": 1.47}
+#: The names that start from, and are judged at, :data:`PREVIEW_GAINS`.
+AT_PREVIEW_GAINS = ("lqr_preview", "lqr_preview_exact")
 
 
 def shipped_gains(law: str) -> dict[str, float]:
@@ -555,8 +557,8 @@ def shipped_gains(law: str) -> dict[str, float]:
 
     if law not in TUNABLE:
         raise ConfigError(f"unknown law {law!r}; allowed: {', '.join(TUNABLE)}", key="--law")
-    if law in ("active", "active_preview", "lqr_preview", "lqr_preview_exact"):
-        start = PREVIEW_GAINS if law in ("lqr_preview", "lqr_preview_exact") else ACTIVE_WEIGHTS
+    if law in ("active", "active_preview", *AT_PREVIEW_GAINS):
+        start = PREVIEW_GAINS if law in AT_PREVIEW_GAINS else ACTIVE_WEIGHTS
         return {spec.name: float(start[spec.name]) for spec in TUNABLE[law]}
     params = getattr(ControllerConfig().laws, IDEAL.get(law, law))
     out = {}
@@ -944,7 +946,7 @@ def check(laws: Sequence[str], evaluator: Evaluator, out: Path, *, fixed_maxfev:
                   *(["lqr_exact", "lqr_preview_exact", "active_preview"] if "lqr" in laws else []))
     for law in (*references, *laws, *(["lqr_preview"] if "lqr" in laws else [])):
         gains = (active_gains if law in ("active", "active_preview") else {"c": baseline.gains["c"]} if law == "clairvoyant"
-                 else dict(PREVIEW_GAINS) if law in ("lqr_preview", "lqr_preview_exact") else {})
+                 else dict(PREVIEW_GAINS) if law in AT_PREVIEW_GAINS else {})
         t0 = time.monotonic()
         figs = evaluator.figures(law, gains)
         sc = score(figs, baseline.figures)

@@ -72,6 +72,7 @@ ARRIVAL_AHEAD_S = 0.01
 #: The messages the controller consumes (and RoadPreview when its law takes a preview:
 #: :func:`receives`).
 RECEIVES = ("SensorFrame", "AbsorberFrame", "ActuatorStatus")
+#: The message of a rig's road preview.
 PREVIEW_MESSAGE = "RoadPreview"
 #: A RoadPreview serves the SensorFrames up to this many samples after its own (assumed:
 #: its 2 ms cycle is two 1 ms samples; a lost frame or two still leave the road ahead known).

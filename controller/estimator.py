@@ -20,7 +20,6 @@ came, the rocker angle and the motor speed.
   the sprung mass and the SBDS node, and the travel rate is not its velocity.
 - SBDS deformation ``zh - zu`` = travel minus the absorber's stroke (rocker angle over
   ``k_theta``), and its rate ``v_rel - v_abs``; 0 without the AbsorberFrame.
-
 - The road ahead (:class:`RoadPreview`, for a preview law): from the RoadPreview frames
   of a rig that sends them, the mean road velocity of each control period from this one on.
 
@@ -71,10 +70,10 @@ class SensorSample(NamedTuple):
         Rocker-arm angle from its static position [rad] when known (AbsorberFrame of the
         same PlantStep): k_theta times the absorber's stroke.
     road_height_ahead_m : float or None
-        Road height ``road_ahead_s`` after this sample [m] when the rig sent it (RoadPreview
-        of the same PlantStep).
+        Road height ``road_ahead_s`` after this sample [m] when the rig sends a preview (its
+        latest RoadPreview, of this PlantStep or a few before).
     road_ahead_s : float or None
-        How far ahead that height is [s].
+        How far ahead of this sample that height is [s].
     """
 
     a_s: float
@@ -287,8 +286,6 @@ class RoadPreview:
         self._times: collections.deque[float] = collections.deque()
         self._heights: collections.deque[float] = collections.deque()
         self._last_sample_s = -math.inf
-        #: How far ahead the newest preview was [s] (nan: none yet).
-        self.ahead_s = math.nan
 
     def add(self, sample_s: float, height_m: float, ahead_s: float) -> None:
         """The preview of the sample taken at ``sample_s``: the road is ``height_m`` high
@@ -300,7 +297,6 @@ class RoadPreview:
         self._heights.append(height_m)
         self.taken += 1
         self._last_sample_s = sample_s
-        self.ahead_s = ahead_s
 
     def velocities(self, now_s: float) -> npt.NDArray[np.float64] | None:
         """The mean road velocity of each of the next :attr:`periods` periods from

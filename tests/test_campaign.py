@@ -434,7 +434,10 @@ def test_the_preview_campaign_runs_its_preview_tests_on_a_rig_with_the_preview(p
     assert len(c.tests) == 27 and len(preview) == 9 and {t.preview_s for t in preview} == {0.3}
     assert {(t.control_law, t.preview_s) for t in c.tests} == {("fixed", 0.0), ("lqr", 0.0), ("lqr", 0.3)}
     t = c.test("random_road_E40_seed2_preview0.3s_sbds")
-    assert all(PREVIEW_GAINS[k] == v for k, v in t.gains) and len(t.gains) == 4
+    # Its gains on top of the shipped lqr law's are PREVIEW_GAINS, every one of them.
+    from controller.config import ControllerConfig
+    shipped = ControllerConfig().laws.lqr
+    assert {k: dict(t.gains).get(k, getattr(shipped, k)) for k in PREVIEW_GAINS} == dict(PREVIEW_GAINS)
     runner = type("R", (), {"params": params})()
     args = CampaignRunner._controller_args(runner, t, None)
     assert "laws.lqr.preview_s=0.3" in args and "laws.lqr.q_load=1.78564" in args
