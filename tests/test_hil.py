@@ -35,6 +35,9 @@ def test_lockstep_closed_loop_matches_one_process_run(law, duration, preview_s, 
     if fk.single_cpu_tier(bus_spec.kind):
         if preview_s:
             pytest.skip("the road preview's frames take the same path on every bus: the host tier's run covers it")
+        if law != "lqr":
+            pytest.skip("one law on vcan0 in the single-CPU tier: lqr, whose observer needs every frame in "
+                        "order; the other laws' equality is the host tier's")
         duration = min(duration, 2.0)
     fw_args = ["--clock", "lockstep", "--run-s", str(duration), "--log-npz", "fw.npz", *road_args(duration),
                "--preview-s", str(preview_s)]
