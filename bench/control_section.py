@@ -35,7 +35,7 @@ TARGET_PCT = -15.0
 
 def law_label(meta: Mapping[str, Any]) -> str:
     """A test's law as the report names it: with its road preview (``lqr+preview0.3s``)
-    and its own gains (``lqr[q_load=1.79,...]``), so that no two settings share a row."""
+    and its own gains (``lqr[q_load=1.78564,...]``), so that no two settings share a row."""
     law, preview = str(meta.get("control_law")), float(meta.get("preview_s") or 0.0)
     gains = meta.get("gains") or {}
     own = f"[{','.join(f'{k}={v:g}' for k, v in gains.items())}]" if gains else ""

@@ -483,7 +483,9 @@ class GainSpec(NamedTuple):
 
 _LQR_GAINS = (GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7), GainSpec("r_force", 1e-11, 1e-6),
               GainSpec("c_base", 1_000.0, 46_000.0), GainSpec("stop_margin", 0.5, 2.0, log=False))
-_ACTIVE_BOX = (GainSpec("q_load", 1e-2, 1e4), GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7),
+_Q_LOAD = GainSpec("q_load", 1e-2, 1e4)
+_PREVIEW_BOX = (_Q_LOAD, *_LQR_GAINS)
+_ACTIVE_BOX = (_Q_LOAD, GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1.0, 1e7),
                GainSpec("r_force", 1e-11, 1e-6))
 #: What the tuner varies per law, and where (assumed search boxes: the laws' physical
 #: scales; the bounds a config may set are the laws' own, wider ones). ``active`` (and
@@ -500,8 +502,8 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "add": (GainSpec("c_min", 150.0, 20_000.0), GainSpec("c_max", 5_000.0, 46_000.0)),
     "lqr": _LQR_GAINS,
     "lqr_exact": _LQR_GAINS,
-    "lqr_preview": (GainSpec("q_load", 1e-2, 1e4), *_LQR_GAINS),
-    "lqr_preview_exact": (GainSpec("q_load", 1e-2, 1e4), *_LQR_GAINS),
+    "lqr_preview": _PREVIEW_BOX,
+    "lqr_preview_exact": _PREVIEW_BOX,
     "active": _ACTIVE_BOX,
     "active_preview": _ACTIVE_BOX,
 }

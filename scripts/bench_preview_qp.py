@@ -188,17 +188,13 @@ def _body(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     with concurrent.futures.ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(_job, items))
-    by: dict[tuple[str, str], list[tuning.RunMetrics]] = {}
+    by: dict[str, dict[str, list[tuning.RunMetrics]]] = {"fixed": {}, "qp": {}}
     for (kind, road, _, _, _), res in zip(items, results):
-        by.setdefault((kind, road.label), []).append(res)
+        by[kind].setdefault(road.label, []).append(res)
+    figures = {kind: {label: tuning.RoadFigures.mean(runs) for label, runs in per.items()} for kind, per in by.items()}
+    judged = tuning.score(figures["qp"], figures["fixed"])  # as tune --check judges a law
     for road in roads:
-        mine, ref = by[("qp", road.label)], by[("fixed", road.label)]
-
-        def mean(runs: list[tuning.RunMetrics], name: str) -> float:
-            return float(np.mean([getattr(r, name) for r in runs]))
-
-        ch = {k: 100.0 * (mean(mine, k) / mean(ref, k) - 1.0) for k in tuning.METRICS}
-        ch["stop_engagements"] = mean(mine, "stop_engagements") - mean(ref, "stop_engagements")
+        ch = judged.change_pct[road.label]
         print(f"  {road.label}: sprung acc {ch['sprung_acc']:+.2f} %, load {ch['dynamic_load']:+.2f} %, deflection "
               f"{ch['deflection']:+.2f} %, end stops {ch['stop_engagements']:+.1f} "
               f"({'constraints met' if tuning.meets_constraints(ch) else 'constraints NOT met'})", flush=True)

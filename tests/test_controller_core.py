@@ -327,6 +327,9 @@ def test_road_preview_reads_the_road_ahead_at_the_times_it_was_given_for() -> No
     assert preview.velocities(39 * period + 4 * period) is None
     preview.add(50 * period, math.nan, ahead * period)
     assert preview.velocities(50 * period) is None
+    preview.add(60 * period, 0.5, ahead * period)
+    preview.add(59 * period, 9.0, ahead * period)  # for an earlier time than the last: dropped
+    np.testing.assert_allclose(preview.velocities(60 * period), 0.0)  # the one height kept: flat
     with pytest.raises(ValueError, match="allowed: >= 1 period"):
         RoadPreview(0, period, 1.0)
 
