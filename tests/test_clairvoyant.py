@@ -1,4 +1,5 @@
-"""The clairvoyant damper (bench/clairvoyant.py): design model, adjoint, optimum, replay."""
+"""The design model over a horizon (controller/horizon.py: passes, adjoint, solver) and the
+clairvoyant damper built on it (bench/clairvoyant.py: optimum, replay)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import pytest
 
 from bench import clairvoyant as cv
 from bench import tuning
+from controller import horizon
 from protocols.errors import ConfigError
 
 E40 = tuning.Road("E", 40.0)
@@ -18,7 +20,7 @@ def road(seconds: float = 3.0, seed: int = 2) -> np.ndarray:
     return tuning._road_profile(E40, seed, seconds)
 
 
-def rms(prob: cv.Problem, u: np.ndarray) -> np.ndarray:
+def rms(prob: horizon.Problem, u: np.ndarray) -> np.ndarray:
     counted = len(prob.d.road_v) - prob.d.first
     return np.sqrt(prob.sums(u) / counted)
 
@@ -27,7 +29,7 @@ def rms(prob: cv.Problem, u: np.ndarray) -> np.ndarray:
 def test_the_gradient_is_the_adjoint_of_the_design_model(configuration: str) -> None:
     # E 40 drives the SBDS into its stops within the first seconds, so the contact
     # blend's terms are in the gradient too.
-    prob = cv.Problem(cv.design(road(), DT_S, configuration=configuration))
+    prob = horizon.Problem(cv.design(road(), DT_S, configuration=configuration))
     rng = np.random.default_rng(5)
     u = rng.uniform(0.0, prob.d.u_max, prob.periods)
     weights = rng.uniform(0.5, 2.0, prob.d.out_c.shape[1])
@@ -45,12 +47,38 @@ def test_a_run_split_in_two_windows_is_the_run_in_one() -> None:
     d = cv.design(road(), DT_S)._replace(first=0)
     u = np.random.default_rng(3).uniform(0.0, d.u_max, -(-len(d.road_v) // d.block))
     half = (len(u) // 2) * d.block
-    whole = cv.Problem(d).sums(u)
-    head = cv.Problem(d._replace(road_v=d.road_v[:half]))
+    whole = horizon.Problem(d).sums(u)
+    head = horizon.Problem(d._replace(road_v=d.road_v[:half]))
     first_half = head.sums(u[:half // d.block])
-    tail = cv.Problem(d._replace(road_v=d.road_v[half:]), x0=head.final_state)
+    tail = horizon.Problem(d._replace(road_v=d.road_v[half:]), x0=head.final_state)
     np.testing.assert_allclose(first_half + tail.sums(u[half // d.block:]), whole, rtol=1e-9)
     assert np.any(head.final_state != 0.0)
+
+
+def test_the_solver_reaches_the_optimum_of_a_window_and_stays_in_the_box() -> None:
+    # The receding-horizon law's solver, on a window of E 40 with the outputs weighted over
+    # the fixed damper's mean squares (as the law weights them): each step lowers the
+    # cost, and many steps reach what scipy's L-BFGS-B finds from the same start (a local
+    # optimum of a non-convex cost). The law takes a few steps a period, warm-started.
+    import scipy.optimize
+
+    d = cv.design(road(1.5), 1e-3)._replace(first=0)
+    prob = horizon.Problem(d)
+    weights = np.array([1.0, 0.0, 0.5, 1.0]) / cv.fixed_damper_sums(d, C_FIXED)
+
+    def cost(share: np.ndarray) -> float:
+        return float(weights @ prob.sums(share * d.u_max))
+
+    start = np.full(prob.periods, 0.3)
+    best = scipy.optimize.minimize(lambda s: (cost(s), prob.gradient(s * d.u_max, weights) * d.u_max), start,
+                                   jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * prob.periods).fun
+    costs = [cost(start)]
+    for iterations in (5, 30, 300):
+        share, step = horizon.plan(prob, weights, start, iterations)
+        assert 0.0 <= share.min() and share.max() <= 1.0 and horizon.MIN_STEP <= step <= horizon.MAX_STEP
+        costs.append(cost(share))
+    assert costs == sorted(costs, reverse=True) and costs[1] < costs[0] - 0.3 * (costs[0] - best)
+    assert costs[-1] == pytest.approx(best, rel=0.02)
 
 
 def test_the_design_model_at_a_fixed_damping_is_the_firmware_plants_passive_damper() -> None:
@@ -61,7 +89,7 @@ def test_the_design_model_at_a_fixed_damping_is_the_firmware_plants_passive_damp
 
     zr = road()
     d = cv.design(zr, DT_S)
-    linear = cv.Problem(d._replace(c0=C_FIXED, dead_v=0.0))  # F = C_FIXED * v: no electromagnetic part
+    linear = horizon.Problem(d._replace(c0=C_FIXED, dead_v=0.0))  # F = C_FIXED * v: no electromagnetic part
     model = rms(linear, np.zeros(linear.periods))
     ref = simulate(Plant.from_parameters(load_parameters().replace(cs=C_FIXED), "sbds"), zr)
     keep = ref.t_s >= tuning.SETTLE_S
@@ -79,10 +107,10 @@ def test_the_force_law_is_the_actuator_models_damping() -> None:
     d = cv.design(road(1.5), DT_S)
     for u in (0.0, 5_000.0, 30_000.0):
         for v in (-0.5, -0.05, -0.005, 0.003, 0.02, 0.3):
-            force = cv._force(u, v, d.c0, d.dead_v, d.f_cap)[0]
+            force = horizon._force(u, v, d.c0, d.dead_v, d.f_cap)[0]
             assert force == pytest.approx((model.c0 + model.delivery(v) * u) * v, rel=1e-12, abs=1e-12)
     # Past the current cap the electromagnetic force stops growing: no gradient in u.
-    assert cv._force(d.u_max, 10.0, d.c0, d.dead_v, d.f_cap) == pytest.approx((d.c0 * 10.0 + d.f_cap, d.c0, 0.0))
+    assert horizon._force(d.u_max, 10.0, d.c0, d.dead_v, d.f_cap) == pytest.approx((d.c0 * 10.0 + d.f_cap, d.c0, 0.0))
 
 
 def test_the_replay_applies_each_period_where_the_design_model_does() -> None:
@@ -91,7 +119,7 @@ def test_the_replay_applies_each_period_where_the_design_model_does() -> None:
     # firmware's plant; a schedule one period late does not.
     zr = road()
     d = cv.design(zr, DT_S, configuration="original")
-    prob = cv.Problem(d)
+    prob = horizon.Problem(d)
     schedule = np.random.default_rng(3).uniform(0.0, d.u_max, prob.periods)
     model = rms(prob, schedule)
     run = tuning.run_metrics(cv.replay(zr, schedule, d, configuration="original"), np.inf)
@@ -103,8 +131,8 @@ def test_the_replay_applies_each_period_where_the_design_model_does() -> None:
 
 def test_the_optimum_beats_the_fixed_damper_within_the_constraints() -> None:
     schedule, d = cv.optimal_damping(road(), DT_S, C_FIXED)
-    prob = cv.Problem(d)
-    fixed = cv.Problem(d._replace(c0=C_FIXED, dead_v=0.0))
+    prob = horizon.Problem(d)
+    fixed = horizon.Problem(d._replace(c0=C_FIXED, dead_v=0.0))
     ratio = rms(prob, schedule) / rms(fixed, np.zeros(fixed.periods))
     assert ratio[0] < 0.9
     assert np.all(ratio[1:] <= 1.0 + tuning.CONSTRAINT_SLACK + 1e-3), ratio
