@@ -183,15 +183,17 @@ def evaluate(law: str, gains: Mapping[str, float], road: Road, seed: int, *, dur
         Unknown law or gain, a gain out of range, a bad road.
     """
     from bench.reference_loop import run_reference_loop
+    from controller.laws import parse_law
     from firmware_sim.physics.parameters import load_parameters
 
     law, fixed = VARIANTS.get(law, (law, {}))
     gains = {**fixed, **gains}
     zr = _road_profile(road, seed, duration_s)
-    # A law with a road preview runs on a rig that gives that much of the road ahead.
+    # A law with a road preview (its own default or a gain) runs on a rig that gives that
+    # much of the road ahead.
     run = run_reference_loop(zr, configuration=configuration, law=law, rate_hz=rate_hz, seed=seed,
                              flags=law_flags(law, gains, configuration=configuration, regen=regen),
-                             preview_s=gains.get("preview_s", 0.0))
+                             preview_s=getattr(parse_law(law, gains), "preview_s", 0.0))
     stroke = load_parameters().Mh if configuration == "sbds" else math.inf
     return run_metrics(run.log, stroke, run.ledger)
 
@@ -491,7 +493,7 @@ _ACTIVE_BOX = (_Q_LOAD, GainSpec("q_deflection", 1.0, 1e7), GainSpec("q_sbds", 1
 #: scales; the bounds a config may set are the laws' own, wider ones). ``active`` (and
 #: ``active_preview``) is the upper bound's LQR, ``lqr_exact`` the lqr law's gains,
 #: ``lqr_preview`` and ``lqr_preview_exact`` those and the load's weight (with the road ahead,
-#: the load is what binds on E40) (:data:`IDEAL`, :data:`VARIANTS`).
+#: the load is what binds on E40) (:data:`IDEAL`, :data:`VARIANTS`); ``mpc`` its cost's weights.
 TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "fixed": (GainSpec("c", 1_000.0, 46_000.0),),
     "skyhook_onoff": (GainSpec("c_min", 150.0, 20_000.0), GainSpec("c_max", 5_000.0, 46_000.0)),
@@ -506,6 +508,7 @@ TUNABLE: Mapping[str, tuple[GainSpec, ...]] = {
     "lqr_preview_exact": _PREVIEW_BOX,
     "active": _ACTIVE_BOX,
     "active_preview": _ACTIVE_BOX,
+    "mpc": (GainSpec("w_load", 1e-2, 1e2), GainSpec("w_deflection", 1e-2, 1e2), GainSpec("w_sbds", 1e-2, 1e2)),
 }
 #: The references on the plant with an ideal element in the absorber's place, by the name
 #: the tuner and ``--check`` give them, and the law whose design each takes: ``active`` the

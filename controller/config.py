@@ -106,6 +106,7 @@ class LawTables:
     hybrid: _laws.Hybrid = _law_default("hybrid")
     add: _laws.AccelerationDriven = _law_default("add")
     lqr: _laws.ClippedLqr = _law_default("lqr")
+    mpc: _laws.RecedingHorizon = _law_default("mpc")
 
 
 @dataclasses.dataclass(frozen=True)

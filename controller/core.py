@@ -279,6 +279,7 @@ class ControlCore:
         self.estimator.reset()
         if self.observer is not None:
             self.observer.reset()
+        self.law.reset()
         self.forget_road_preview()
         self._v_abs_prev = 0.0
         self.modes.reset()
@@ -365,6 +366,7 @@ class ControlCore:
                 self.estimator.reset()
                 if self.observer is not None:
                     self.observer.reset()
+                self.law.reset()
                 self._warm_samples = 0
                 self._restart_estimator = False
                 gap_s = self.period_s

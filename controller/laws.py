@@ -30,6 +30,9 @@ add             acceleration-driven damper: ``c_max`` if ``a_s * v_abs > 0`` els
 lqr             clipped-optimal: the force of an LQR on the observer's full state (inertial
                 mass and SBDS included) over ``v_abs`` where it dissipates, clipped; near
                 an SBDS end stop the damping that pulls the SBDS back (:class:`ClippedLqr`)
+mpc             model-predictive: the damping over the next ``horizon_s`` that the plant
+                model says is best, from the observer's state and the road preview; the
+                first period's applied (:class:`RecedingHorizon`)
 ==============  ===========================================================================
 
 The continuous laws divide by ``max(|v_abs|, v_guard_m_s)``: near ``v_abs = 0`` the ratio
@@ -119,6 +122,10 @@ class Law:
     def preview_periods(self) -> int:
         """Control periods of road preview the law takes (``Estimate.road_preview``; 0: none)."""
         return 0
+
+    def reset(self) -> None:
+        """Forget what the law carries between periods: nothing, but for the
+        receding-horizon law's warm start (the core calls this with the observer's reset)."""
 
     def bounds(self) -> tuple[float, float]:
         """``(c_min, c_max)`` the law keeps to [N*s/m]."""
@@ -307,6 +314,9 @@ class AccelerationDriven(BoundedLaw):
 #: The longest road preview a law takes [s] (assumed: on this plant the preview gains have
 #: decayed well within it; 0.5 and 0.8 s give the same figures).
 MAX_LAW_PREVIEW_S = 1.0
+#: Step of :class:`RecedingHorizon`'s design model, at most [s] (assumed: the plant's
+#: fastest mode, 21 Hz, is far slower; 10x the plant's own step).
+HORIZON_STEP_S = 1e-3
 
 
 def _weight_field(default: float, doc: str, unit: str) -> Any:
@@ -476,9 +486,161 @@ class ClippedLqr(BoundedLaw):
         return _per_velocity(abs(force), v, self.v_guard_m_s) if _same_sign(force, v) else lo
 
 
+class _Plan:
+    """What :class:`RecedingHorizon` carries from one period to the next: the design
+    problem (its state and road buffers filled each period), the cost's weights, and the
+    solver's warm start (the last plan shifted by a period, and its last spectral step)."""
+
+    def __init__(self, problem: Any, weights: Any, start: Any) -> None:
+        self.problem, self.weights, self.start = problem, weights, start
+        self.reset()
+
+    def reset(self) -> None:
+        self.share, self.step = self.start.copy(), 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RecedingHorizon(BoundedLaw):
+    """Model-predictive damping with road preview: each period, the damping over the next
+    ``horizon_s`` that the controller's plant model says minimises the cost, from the
+    observer's state and the road ahead; the first period's damping is applied.
+
+    Design (once, in :meth:`with_plant`): :mod:`controller.horizon`'s model of the plant
+    (inertial mass, SBDS and its end stops blended), at a step of about
+    :data:`HORIZON_STEP_S` (a whole number of steps a control period), with the absorber
+    as the damping it is asked for: ``F = c v_abs``, ``c`` in ``[c_min, c_max]`` each
+    period (the duty mapping delivers what is commanded). The damper can only take
+    energy out, so the plan is in the damping, not the force, and is exact about the
+    semi-active limits. The cost is the sum over the window of ``a_s^2 + w_load L^2 +
+    w_deflection (zs - zu)^2 + w_sbds (zh - zu)^2``, each term over its mean square on
+    the plant damped by ``c_reference`` under a white road velocity (derived: a discrete
+    Lyapunov equation), so the weights are shares of each output's usual size.
+
+    Each step (:meth:`target_damping`): :func:`controller.horizon.plan`, ``iterations``
+    steps of a projected gradient from the last plan shifted by one period. The road
+    velocity is ``Estimate.road_preview`` for the periods it covers and zero (its mean)
+    after. That warm start is the one thing the law carries between periods; the core
+    clears it with the observer (:meth:`reset`), and a run of the same estimates gives
+    the same dampings. Without a state, or unbound, the law asks for ``c_reference``.
+
+    Attributes
+    ----------
+    horizon_s : float
+        Length of the window planned [s].
+    preview_s : float
+        Road preview taken from the rig's RoadPreview frames [s] (at most ``horizon_s``).
+    w_load, w_deflection, w_sbds : float
+        Weights of the relative dynamic load, the deflection and the SBDS deformation,
+        each over its mean square, against the sprung acceleration's.
+    c_reference : float
+        Damping of the plant the cost's terms are normalised on, and the law's damping
+        without a state [N*s/m].
+    iterations : int
+        Solver steps a period.
+    """
+
+    name: ClassVar[str] = "mpc"
+    needs_state: ClassVar[bool] = True
+
+    horizon_s: float = bounded(0.3, lo=0.01, hi=MAX_LAW_PREVIEW_S, unit="s",
+                               doc="window planned (assumed: the preview's length)")
+    preview_s: float = bounded(0.3, lo=0.0, hi=MAX_LAW_PREVIEW_S, unit="s",
+                               doc="road preview taken (assumed: a rig with a RoadPreview of 0.3 s)")
+    w_load: float = bounded(5.0, lo=0.0, hi=1e6, doc="weight of the dynamic load's share (tuned by hand: "
+                                                    "see default.toml)")
+    w_deflection: float = bounded(0.5, lo=0.0, hi=1e6, doc="weight of the deflection's share (assumed: "
+                                                          "scripts/bench_preview_mpc.py's)")
+    w_sbds: float = bounded(1.0, lo=0.0, hi=1e6, doc="weight of the SBDS deformation's share (assumed: "
+                                                    "scripts/bench_preview_mpc.py's)")
+    c_reference: float = _damping_field(16_798.0, "damping the cost is normalised on (tuned: the best fixed "
+                                                  "damper of sbds-theory tune --check)")
+    iterations: int = bounded(5, lo=1, hi=100, doc="solver steps a period (tuned: E40 20 s seed 1 gives "
+                                                   "-19.9 % at 5, -20.9 % at 15 on the true state)")
+    #: Set by :meth:`with_plant`: control periods of road preview, design steps a period,
+    #: and the plan carried between periods.
+    periods: int = dataclasses.field(default=0, init=False, compare=False, repr=False)
+    block: int = dataclasses.field(default=1, init=False, compare=False, repr=False)
+    work: Any = dataclasses.field(default=None, init=False, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.preview_s > self.horizon_s:
+            raise ConfigError(f"preview_s {self.preview_s:g} s exceeds horizon_s {self.horizon_s:g} s; allowed: "
+                              "a preview within the window", key="preview_s")
+
+    def with_plant(self, plant: PlantModel, *, sbds: bool, rate_hz: float | None = None) -> Law:
+        """A copy bound to ``plant`` at the control rate ``rate_hz`` (see the class
+        docstring); its first plan is made here, so the solver is compiled before the loop.
+
+        Raises
+        ------
+        ConfigError
+            No control rate; bounds unset.
+        """
+        import numpy as np
+        import scipy.linalg
+
+        from controller import horizon
+
+        if rate_hz is None:
+            raise ConfigError("the mpc law needs the control rate; allowed: a rate_hz", key="rate_hz")
+        lo, hi = self.bounds()
+        block = max(1, round(1.0 / (rate_hz * HORIZON_STEP_S)))
+        dt_s = 1.0 / (rate_hz * block)
+        periods = max(1, round(self.horizon_s * rate_hz))
+        design = horizon.design_model(plant, dt_s, block, sbds=sbds, c0=lo, dead_v=0.0, f_cap=math.inf,
+                                      u_max=max(hi - lo, 1e-9), road_v=np.zeros(periods * block))
+        # Each term's mean square on the plant damped by c_reference, per unit road velocity
+        # variance (only their ratios enter the plan).
+        lin = plant.linear(sbds=sbds, c_base_n_s_per_m=self.c_reference)
+        ad, _, br, _ = lin.zoh(dt_s)
+        cov = scipy.linalg.solve_discrete_lyapunov(ad, np.outer(br, br))
+        judged = (*horizon.JUDGED, *(("sbds_deformation",) if sbds else ()))
+        size = np.array([lin.row(n).state @ cov @ lin.row(n).state + lin.row(n).road ** 2 for n in judged])
+        weights = np.array([1.0, self.w_load, self.w_deflection, self.w_sbds][:len(judged)]) / size
+        start = np.full(periods, min(max((self.c_reference - lo) / (hi - lo), 0.0), 1.0) if hi > lo else 0.0)
+        bound = dataclasses.replace(self)
+        object.__setattr__(bound, "periods", max(1, round(self.preview_s * rate_hz)) if self.preview_s else 0)
+        object.__setattr__(bound, "block", block)
+        object.__setattr__(bound, "work", _Plan(horizon.Problem(design), weights, start))
+        horizon.plan(bound.work.problem, weights, start, 1)  # compile (or load) the passes now
+        return bound
+
+    @property
+    def preview_periods(self) -> int:
+        return self.periods
+
+    def reset(self) -> None:
+        if self.work is not None:
+            self.work.reset()
+
+    def _damping(self, est: Estimate, lo: float, hi: float) -> float:
+        import numpy as np
+
+        from controller import horizon
+
+        work = self.work
+        if est.state is None or work is None:
+            return self.c_reference
+        problem = work.problem
+        problem.x0[:] = est.state
+        road = problem.d.road_v
+        road[:] = 0.0
+        if est.road_preview is not None:
+            ahead = est.road_preview[:min(len(est.road_preview), self.periods, len(road) // self.block)]
+            road[:len(ahead) * self.block] = ahead.repeat(self.block)
+        with np.errstate(all="ignore"):  # a state far outside the model's range: judged below
+            share, step = horizon.plan(problem, work.weights, work.share, self.iterations, work.step)
+        if not math.isfinite(share[0]):
+            work.reset()
+            return self.c_reference
+        work.share[:-1], work.share[-1], work.step = share[1:], share[-1], step
+        return lo + float(share[0]) * (hi - lo)
+
+
 #: Laws by config name.
 LAWS: Mapping[str, type[Law]] = {cls.name: cls for cls in (
-    FixedDamping, SkyhookOnOff, Skyhook, Groundhook, Hybrid, AccelerationDriven, ClippedLqr)}
+    FixedDamping, SkyhookOnOff, Skyhook, Groundhook, Hybrid, AccelerationDriven, ClippedLqr, RecedingHorizon)}
 #: The allowed config names, in documentation order.
 LAW_NAMES: tuple[str, ...] = tuple(LAWS)
 

@@ -431,8 +431,9 @@ def test_the_preview_campaign_runs_its_preview_tests_on_a_rig_with_the_preview(p
 
     c = cp.load_campaign(CAMPAIGNS / "preview.toml", params=params)
     preview = [t for t in c.tests if t.preview_s]
-    assert len(c.tests) == 27 and len(preview) == 9 and {t.preview_s for t in preview} == {0.3}
-    assert {(t.control_law, t.preview_s) for t in c.tests} == {("fixed", 0.0), ("lqr", 0.0), ("lqr", 0.3)}
+    assert len(c.tests) == 36 and len(preview) == 18 and {t.preview_s for t in preview} == {0.3}
+    assert {(t.control_law, t.preview_s) for t in c.tests} == {("fixed", 0.0), ("lqr", 0.0), ("lqr", 0.3),
+                                                              ("mpc", 0.3)}
     t = c.test("random_road_E40_seed2_preview0.3s_sbds")
     # Its gains on top of the shipped lqr law's are PREVIEW_GAINS, every one of them.
     from controller.config import ControllerConfig
@@ -445,6 +446,9 @@ def test_the_preview_campaign_runs_its_preview_tests_on_a_rig_with_the_preview(p
     assert not any("preview_s" in a or "q_load" in a for a in CampaignRunner._controller_args(runner, plain, None))
     # The preview is the rig's: its tests need a HIL of their own.
     assert CampaignRunner.session_key_of(params, t) != CampaignRunner.session_key_of(params, plain)
+    mpc = c.test("random_road_E40_seed2_mpc_preview0.3s_sbds")  # the same rig as lqr's preview tests
+    assert CampaignRunner.session_key_of(params, mpc) == CampaignRunner.session_key_of(params, t)
+    assert "laws.mpc.preview_s=0.3" in CampaignRunner._controller_args(runner, mpc, None)
     assert t.meta()["preview_s"] == 0.3 and t.meta()["gains"]["q_load"] == 1.78564 and "gains" not in plain.meta()
 
 

@@ -299,6 +299,49 @@ def test_lqr_preview_acts_on_the_road_ahead_and_refuses_a_bad_one(plant) -> None
     assert law.target_damping(bad) == C_MAX
 
 
+def mpc_law(plant, **params: float) -> laws.RecedingHorizon:
+    law = laws.make_law("mpc", params, c_range=(C_MIN, C_MAX)).with_plant(plant, sbds=True, rate_hz=500.0)
+    assert isinstance(law, laws.RecedingHorizon)
+    return law
+
+
+def test_mpc_plans_from_the_state_and_the_road_ahead_and_forgets_its_plan_on_reset(plant) -> None:
+    law = mpc_law(plant)
+    assert law.preview_periods == 150 and law.block == 2  # 0.3 s at 500 Hz; 1 ms design steps
+    moving = np.zeros(6)
+    moving[3:] = 0.05, 0.1, 0.12  # vs, vu, vh (after zs-zu, zu-zr, zh-zu): the absorber compressing
+    e = est_state(plant, moving, 0.05 - 0.12)
+    first = law.target_damping(e)
+    assert C_MIN < first < C_MAX
+    warm = law.target_damping(e)  # from the first plan, shifted: a different start
+    law.reset()
+    assert law.target_damping(e) == first != warm
+    assert mpc_law(plant).target_damping(e) == first  # a fresh law plans as a reset one
+    law.reset()
+    bump = law.target_damping(e._replace(road_preview=np.full(law.preview_periods, 0.5)))
+    assert bump != first  # the road ahead enters the plan
+    # No state: the reference damping; a bad preview: c_max, as every law.
+    assert law.target_damping(est(0.1, 0.1)) == law.c_reference
+    assert law.target_damping(e._replace(road_preview=np.array([math.nan]))) == C_MAX
+
+
+@settings(max_examples=50, deadline=None)
+@given(state=st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6), v=st.floats(),
+       ahead=st.one_of(st.none(), st.lists(st.floats(), min_size=0, max_size=200)))
+def test_mpc_is_always_finite_and_within_bounds(plant, state: list[float], v: float, ahead) -> None:
+    law = mpc_law(plant)
+    road = None if ahead is None else np.array(ahead, dtype=float)
+    c = law.target_damping(Estimate(0.0, v, 0.0, 0.0, 0.0, v, state=np.array(state), road_preview=road))
+    assert math.isfinite(c) and C_MIN <= c <= C_MAX
+
+
+def test_mpc_refuses_a_preview_past_its_window_and_a_plan_without_a_rate(plant) -> None:
+    with pytest.raises(ConfigError, match="preview_s 0.5 s exceeds horizon_s 0.3 s; allowed"):
+        laws.make_law("mpc", {"preview_s": 0.5}, c_range=(C_MIN, C_MAX))
+    with pytest.raises(ConfigError, match="needs the control rate"):
+        laws.make_law("mpc", c_range=(C_MIN, C_MAX)).with_plant(plant, sbds=True)
+
+
 def test_road_preview_reads_the_road_ahead_at_the_times_it_was_given_for() -> None:
     # Lockstep: one height per period, given 5 periods ahead of its sample.
     period, ahead = 0.002, 5
@@ -752,6 +795,17 @@ def test_core_with_the_lqr_law_observes_and_acts(model: ActuatorModel, plant) ->
     core.reset()
     assert np.all(core.observer.state == 0.0)
     assert run_offline(core, [absorber_sample(k) for k in range(300)]) == out  # deterministic
+
+
+def test_core_with_the_mpc_law_plans_and_a_reset_forgets_the_plan(model: ActuatorModel, plant) -> None:
+    core = ControlCore(ControllerConfig(law="mpc", warmup_periods=5), model, plant)
+    out = run_offline(core, [absorber_sample(k) for k in range(150)])
+    lo, hi = core.law.bounds()
+    assert all(o.state is ControllerState.RUN for o in out[6:])
+    assert all(lo * (1 - 1e-9) <= o.target_damping <= hi * (1 + 1e-9) for o in out)
+    assert len({round(o.target_damping) for o in out[6:]}) >= 10
+    core.reset()  # the warm start goes with the observer: the same run again
+    assert run_offline(core, [absorber_sample(k) for k in range(150)]) == out
 
 
 def test_a_model_based_law_without_a_plant_model_is_a_config_error(model: ActuatorModel) -> None:

@@ -23,7 +23,7 @@ def road_args(duration_s: float) -> list[str]:
 
 
 @pytest.mark.parametrize(("law", "duration", "preview_s"), [("skyhook", 10.0, 0.0), ("lqr", 3.0, 0.0),
-                                                          ("lqr", 3.0, 0.3)])
+                                                          ("lqr", 3.0, 0.3), ("mpc", 3.0, 0.3)])
 def test_lockstep_closed_loop_matches_one_process_run(law, duration, preview_s, bus_spec, tmp_path):  # noqa: F811
     # The daemons with their defaults: in lockstep their watchdogs and E2E checks run on
     # the plant's clock, so the run is the reference to the last bit. The lqr law's
@@ -31,7 +31,8 @@ def test_lockstep_closed_loop_matches_one_process_run(law, duration, preview_s, 
     # the same frames in the same order, or the runs drift apart.
     # The single-CPU socketcan tier drives 2 s at most: each lockstep period there is a
     # round trip through one slow core, and the long run's equality is the host tier's.
-    # With a road preview the rig sends its RoadPreview frames and the law reads them.
+    # With a road preview the rig sends its RoadPreview frames and the law reads them; the
+    # mpc law also carries its plan from one period to the next.
     if fk.single_cpu_tier(bus_spec.kind):
         if preview_s:
             pytest.skip("the road preview's frames take the same path on every bus: the host tier's run covers it")

@@ -254,6 +254,12 @@ def test_the_closed_loop_preview_variant_runs_on_a_rig_that_gives_the_preview(mo
         tuning.evaluate("lqr_preview", dict(tuning.PREVIEW_GAINS), E40, 1, duration_s=3.0)
     assert seen["law"] == "lqr" and seen["preview_s"] == tuning.PREVIEW_S
     assert seen["flags"]["laws.lqr.preview_s"] == tuning.PREVIEW_S and seen["flags"]["laws.lqr.q_load"] == 1.78564
+    # A law whose own default takes a preview gets it from the rig too, as do its gains'.
+    for gains, preview in (({}, 0.3), ({"preview_s": 0.2}, 0.2)):
+        seen.clear()
+        with pytest.raises(RuntimeError, match="stop here"):
+            tuning.evaluate("mpc", gains, E40, 1, duration_s=3.0)
+        assert seen["law"] == "mpc" and seen["preview_s"] == preview
     # Its tuned gains are the lqr law's; the preview is left to the rig (commented).
     tuned = tuning.Tuned("lqr_preview", {"q_load": 2.0}, {}, tuning.Score(0.8, True, {}), 1)
     assert tuning.toml_snippet(tuned, "CMD").splitlines() == [
