@@ -129,16 +129,22 @@ def _forward(u, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, 
         for j in range(n):
             v += vrow[j] * x[j]
         f, _, _ = _force(u[k // block], v, c0, dead_v, f_cap)
+        # Out of contact (share 0) the blend is the free regime's alone: the stop's is skipped.
         if k >= first:
             _affine(oc, of, orr, oco, 1, x, f, vr[k], y_free)
-            _affine(oc, of, orr, oco, slot, x, f, vr[k], y_stop)
+            if share > 0.0:
+                _affine(oc, of, orr, oco, slot, x, f, vr[k], y_stop)
+                for i in range(m):
+                    y_free[i] = (1.0 - share) * y_free[i] + share * y_stop[i]
             for i in range(m):
-                y = (1.0 - share) * y_free[i] + share * y_stop[i]
-                sums[i] += y * y
+                sums[i] += y_free[i] * y_free[i]
         _affine(ad, bf, br, bc, 1, x, f, vr[k], free)
-        _affine(ad, bf, br, bc, slot, x, f, vr[k], stop)
-        for a in range(n):
-            x[a] = (1.0 - share) * free[a] + share * stop[a]
+        if share > 0.0:
+            _affine(ad, bf, br, bc, slot, x, f, vr[k], stop)
+            for a in range(n):
+                x[a] = (1.0 - share) * free[a] + share * stop[a]
+        else:
+            x[:] = free
     x_end[:] = x
 
 
@@ -174,7 +180,10 @@ def _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, w
             new[j] = s
         if k >= first:
             _affine(oc, of, orr, oco, 1, x, f, vr[k], y_free)
-            _affine(oc, of, orr, oco, slot, x, f, vr[k], y_stop)
+            if share > 0.0 or dshare != 0.0:
+                _affine(oc, of, orr, oco, slot, x, f, vr[k], y_stop)
+            else:
+                y_stop[:] = y_free  # weighed by share and dshare, both 0
             for i in range(m):
                 e = 2.0 * weights[i] * ((1.0 - share) * y_free[i] + share * y_stop[i])
                 dldf += e * ((1.0 - share) * of[1, i] + share * of[slot, i])
@@ -239,12 +248,61 @@ def design_model(plant: PlantModel, dt_s: float, block: int, *, sbds: bool, c0: 
         c0=c0, dead_v=dead_v, f_cap=f_cap, u_max=u_max)
 
 
+@njit(cache=True, error_model="numpy")
+def _spg(x, step, iterations, weights, u_max, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr,
+         first, block, c0, dead_v, f_cap, xs, sums, grad, x0, x_end):  # pragma: no cover
+    # plan()'s solver on the shares x (in place); returns the last spectral step.
+    n_u = x.shape[0]
+    u, g, xn, d = np.empty(n_u), np.empty(n_u), np.empty(n_u), np.empty(n_u)
+    recent = np.empty(NONMONOTONE)
+    u[:] = x * u_max
+    _forward(u, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0, dead_v,
+             f_cap, xs, sums, x0, x_end)
+    recent[0] = np.dot(weights, sums)
+    _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
+              dead_v, f_cap, xs, grad)
+    g[:] = grad * u_max
+    kept = 1
+    for _ in range(iterations):
+        d[:] = np.minimum(np.maximum(x - step * g, 0.0), 1.0) - x
+        slope = np.dot(g, d)
+        if not slope < 0.0:
+            break  # stationary within the box (or a NaN: judged by the caller)
+        worst = recent[:min(kept, NONMONOTONE)].max()
+        a = 1.0
+        while True:
+            xn[:] = x + a * d
+            u[:] = xn * u_max
+            _forward(u, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
+                     dead_v, f_cap, xs, sums, x0, x_end)
+            fn = np.dot(weights, sums)
+            if fn <= worst + ARMIJO * a * slope or a < MIN_LINE_STEP:
+                break
+            a *= 0.5
+        _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
+                  dead_v, f_cap, xs, grad)
+        sy = 0.0
+        ss = 0.0
+        for i in range(n_u):
+            s_i = xn[i] - x[i]
+            gn = grad[i] * u_max
+            ss += s_i * s_i
+            sy += s_i * (gn - g[i])
+            g[i] = gn
+        step = min(MAX_STEP, max(MIN_STEP, ss / sy)) if sy > 0.0 else MAX_STEP
+        x[:] = xn
+        recent[kept % NONMONOTONE] = fn
+        kept += 1
+    return step
+
+
 def plan(problem: Problem, weights: np.ndarray, share: np.ndarray, iterations: int,
          step: float = 1.0) -> tuple[np.ndarray, float]:
     """Lower ``weights @ problem.sums(share * u_max)`` over the damping shares ``share``
     (each within [0, 1]) by ``iterations`` steps of the spectral projected gradient, from
     ``share`` (a warm start), with a non-monotone Armijo line search (over the last
-    :data:`NONMONOTONE` costs).
+    :data:`NONMONOTONE` costs); compiled, one forward pass a trial point and one backward
+    pass a step.
 
     Returns
     -------
@@ -253,31 +311,7 @@ def plan(problem: Problem, weights: np.ndarray, share: np.ndarray, iterations: i
     step : float
         The last spectral step, to start the next plan with.
     """
-    u_max = problem.d.u_max
-
-    def cost(s: np.ndarray) -> tuple[float, np.ndarray]:
-        u = s * u_max
-        return float(weights @ problem.sums(u)), problem.gradient(u, weights) * u_max
-
-    x = np.clip(share, 0.0, 1.0)
-    f, g = cost(x)
-    recent = [f]
-    for _ in range(iterations):
-        d = np.clip(x - step * g, 0.0, 1.0) - x
-        slope = float(g @ d)
-        if slope >= 0.0:
-            break  # stationary within the box
-        worst = max(recent[-NONMONOTONE:])
-        a = 1.0
-        while True:
-            xn = x + a * d
-            fn, gn = cost(xn)
-            if fn <= worst + ARMIJO * a * slope or a < MIN_LINE_STEP:
-                break
-            a *= 0.5
-        s, y = xn - x, gn - g
-        sy = float(s @ y)
-        step = min(MAX_STEP, max(MIN_STEP, float(s @ s) / sy)) if sy > 0.0 else MAX_STEP
-        x, f, g = xn, fn, gn
-        recent.append(f)
+    x = np.clip(np.asarray(share, dtype=float), 0.0, 1.0)
+    step = _spg(x, float(step), int(iterations), np.asarray(weights, dtype=float), float(problem.d.u_max),
+                *problem._model, problem._xs, problem._sums, problem._grad, problem.x0, problem.final_state)
     return x, step
