@@ -75,7 +75,7 @@ from typing import Any, ClassVar
 from bench.procedures import PROCEDURE_NAMES, procedure_class, procedure_classes
 from bench.procedures.base import DAQ_RATE_HZ, Drive, Procedure
 from controller.config import CLOCKS
-from controller.laws import LAW_NAMES, LAWS, MAX_LAW_PREVIEW_S, parse_law
+from controller.laws import LAW_NAMES, MAX_LAW_PREVIEW_S, PREVIEW_LAWS, parse_law
 from firmware_sim.physics.parameters import PUBLIC_KEYS, SuspensionParameters, load_parameters
 from protocols.errors import ConfigError
 from runtime.cli import ArgumentParser, add_debug_argument, run_main
@@ -86,10 +86,6 @@ TEST_KEYS: tuple[str, ...] = ("protocol", "name", "configurations", "control_law
                               "harvest_weight", "preview_s", "gains", "matrix")
 #: Keys of a ``[test.matrix]`` besides procedure and suspension parameters.
 MATRIX_RUN_KEYS: tuple[str, ...] = ("control_law", "damping_n_s_per_m", "regen", "harvest_weight", "preview_s")
-
-#: The laws that take a road preview (``preview_s``).
-PREVIEW_LAWS: tuple[str, ...] = tuple(name for name, law in LAWS.items()
-                                      if "preview_s" in {f.name for f in dataclasses.fields(law)})
 
 #: Law parameters a test sets with a key of its own, not through ``gains`` (``c`` for the
 #: fixed law): the runner and the HIL's session key follow those keys.

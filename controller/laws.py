@@ -643,6 +643,9 @@ LAWS: Mapping[str, type[Law]] = {cls.name: cls for cls in (
     FixedDamping, SkyhookOnOff, Skyhook, Groundhook, Hybrid, AccelerationDriven, ClippedLqr, RecedingHorizon)}
 #: The allowed config names, in documentation order.
 LAW_NAMES: tuple[str, ...] = tuple(LAWS)
+#: The laws that take a road preview (a ``preview_s`` parameter).
+PREVIEW_LAWS: tuple[str, ...] = tuple(name for name, law in LAWS.items()
+                                      if "preview_s" in {f.name for f in dataclasses.fields(law)})
 
 
 def parse_law(name: str, params: Mapping[str, Any] | None = None, *, file: str | None = None,

@@ -9,8 +9,9 @@ Per law: the best batch (the hot step, as on a quiet machine) and the median bat
     python scripts/bench_control_step.py [--laws skyhook,lqr] [--rate-hz 1000] [--steps 20000] [--batch 50]
         [--preview-s 0.3]
 
-With ``--preview-s`` the lqr law also runs with that road preview, its samples bringing
-the road height that far ahead (the RoadPreview of a rig that sends one).
+A law that takes a road preview (lqr, mpc) runs without one; with ``--preview-s`` it also
+runs with that preview, its samples bringing the road height that far ahead (the
+RoadPreview of a rig that sends one).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from controller.config import load_config  # noqa: E402
 from controller.core import ControlCore, StepInputs  # noqa: E402
 from controller.estimator import SensorSample  # noqa: E402
-from controller.laws import LAW_NAMES, MAX_LAW_PREVIEW_S  # noqa: E402
+from controller.laws import LAW_NAMES, MAX_LAW_PREVIEW_S, PREVIEW_LAWS  # noqa: E402
 from controller.modes import ActuatorStatus  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
 from runtime.cli import ArgumentParser, add_debug_argument, run_main  # noqa: E402
@@ -40,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate (default 1000)")
     p.add_argument("--steps", type=int, default=20_000, help="steps per law (default 20000)")
     p.add_argument("--batch", type=int, default=50, help="steps per timed batch (default 50)")
-    p.add_argument("--preview-s", type=float, default=0.0, help="also the lqr law with this road preview [s]")
+    p.add_argument("--preview-s", type=float, default=0.0,
+                   help="also the laws that take a preview with this much of the road ahead [s]")
     add_debug_argument(p)
     return p
 
@@ -70,15 +72,16 @@ def _body(args: argparse.Namespace) -> int:
         raise ConfigError("--steps must be 10..1e7 and --batch 1..steps")
     if not 0.0 <= args.preview_s <= MAX_LAW_PREVIEW_S:
         raise ConfigError(f"--preview-s {args.preview_s:g}; allowed: 0 (none) .. {MAX_LAW_PREVIEW_S:g} s (a law's)")
-    if args.preview_s and "lqr" not in laws:
-        raise ConfigError(f"--preview-s {args.preview_s:g} with --laws {args.laws}; allowed: laws that include lqr "
-                          "(the law that takes a preview)")
+    if args.preview_s and not set(laws) & set(PREVIEW_LAWS):
+        raise ConfigError(f"--preview-s {args.preview_s:g} with --laws {args.laws}; allowed: laws that include one "
+                          f"that takes a preview ({', '.join(PREVIEW_LAWS)})")
     print(f"control step, {args.rate_hz:g} Hz, {args.steps} steps in batches of {args.batch} [us per step]")
     runs = [(law, law, 0.0) for law in laws]
-    if args.preview_s and "lqr" in laws:
-        runs.append((f"lqr+preview{args.preview_s:g}s", "lqr", args.preview_s))
+    if args.preview_s:
+        runs += [(f"{law}+preview{args.preview_s:g}s", law, args.preview_s) for law in laws if law in PREVIEW_LAWS]
     for label, law, preview_s in runs:
-        flags = {"law": law, "rate_hz": args.rate_hz, **({"laws.lqr.preview_s": preview_s} if preview_s else {})}
+        flags = {"law": law, "rate_hz": args.rate_hz,
+                 **({f"laws.{law}.preview_s": preview_s} if law in PREVIEW_LAWS else {})}
         core = ControlCore.from_config(load_config(None, environ={}, flags=flags))
         inputs = frames(args.steps, core.period_s, preview_s)
         batches = []
@@ -87,7 +90,7 @@ def _body(args: argparse.Namespace) -> int:
             for k in range(b, b + args.batch):
                 core.step(inputs[k], k * core.period_s)
             batches.append((time.perf_counter() - t0) / args.batch)
-        print(f"  {label:14s} best {min(batches) * 1e6:7.1f}   median {statistics.median(batches) * 1e6:7.1f}",
+        print(f"  {label:18s} best {min(batches) * 1e6:7.1f}   median {statistics.median(batches) * 1e6:7.1f}",
               flush=True)
     return 0
 

@@ -55,7 +55,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.launch import BusChoice, Hil  # noqa: E402
-from controller.laws import MAX_LAW_PREVIEW_S  # noqa: E402
+from controller.laws import LAW_NAMES, MAX_LAW_PREVIEW_S, PREVIEW_LAWS  # noqa: E402
 from protocols.can_codec import Codec  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
 from runtime.bus import BRIDGE_SERVERS, RemoteBridge  # noqa: E402
@@ -119,8 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pin", action="store_true",
                    help="pin the firmware to the first CPU and the controller and bridge to the last (so the "
                         "controller's and bridge's higher priorities never preempt the firmware)")
+    p.add_argument("--law", choices=LAW_NAMES, help="the controller's law (default: its config's; lqr with "
+                                                    "--preview-s)")
     p.add_argument("--preview-s", type=float, default=0.0, metavar="S",
-                   help="the rig sends a road preview this far ahead and the controller's lqr law takes it "
+                   help="the rig sends a road preview this far ahead and the controller's law takes it "
                         "(default 0: none)")
     p.add_argument("--json", metavar="FILE", help="also write the figures here")
     p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
@@ -205,9 +207,12 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
     rate = f"{rate_hz:g}"
     fw_args = ["--clock", "realtime", "--rate-hz", rate, "--latency-npz", str(latency_path)]
     ct_args = ["--clock", "realtime", "--rate-hz", rate, "--timing-npz", str(trace_path)]
+    law = args.law or ("lqr" if args.preview_s else None)
+    if law:
+        ct_args += ["--law", law]
     if args.preview_s:
         fw_args += ["--preview-s", f"{args.preview_s!r}"]
-        ct_args += ["--law", "lqr", "--set", f"laws.lqr.preview_s={args.preview_s!r}"]
+        ct_args += ["--set", f"laws.{law}.preview_s={args.preview_s!r}"]
     print(f"{bus} {rate} Hz{' with sbds-monitor' if live_monitor else ''}: {args.duration_s:g} s ...", flush=True)
     frames: list[tuple[float, int, bytes]] = []
     with Hil(workdir, bus=choice, firmware_args=fw_args, controller_args=ct_args,
@@ -460,6 +465,9 @@ def _body(args: argparse.Namespace) -> int:
         raise ConfigError(f"--duration-s {args.duration_s}; allowed: 1..3600 s")
     if not 0.0 <= args.preview_s <= MAX_LAW_PREVIEW_S:
         raise ConfigError(f"--preview-s {args.preview_s}; allowed: 0 (none) .. {MAX_LAW_PREVIEW_S:g} s (a law's)")
+    if args.preview_s and args.law and args.law not in PREVIEW_LAWS:
+        raise ConfigError(f"--preview-s with --law {args.law}; allowed: a law that takes a preview "
+                          f"({', '.join(PREVIEW_LAWS)})", key="--law")
     if not 1 <= args.pairs <= 20 or args.pairs > 1 and not args.live_monitor:
         raise ConfigError(f"--pairs {args.pairs}; allowed: 1..20, more than 1 only with --live-monitor")
     if args.pin and len(os.sched_getaffinity(0)) < 2:
