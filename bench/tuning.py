@@ -164,8 +164,10 @@ def _road_profile(road: Road, seed: int, duration_s: float) -> np.ndarray:
 
 
 def law_flags(law: str, gains: Mapping[str, float], *, configuration: str, regen: bool) -> dict[str, Any]:
-    """The controller config keys of one run (``sbds-controller --set`` style)."""
-    return {**{f"laws.{law}.{k}": float(v) for k, v in gains.items()}, "sbds": configuration == "sbds",
+    """The controller config keys of one run (``sbds-controller --set`` style): each gain
+    a float (numpy's too), but for an integer one (the mpc law's ``iterations``)."""
+    return {**{f"laws.{law}.{k}": v if isinstance(v, int) else float(v) for k, v in gains.items()},
+            "sbds": configuration == "sbds",
             "modes.allow_regen": regen}
 
 

@@ -335,3 +335,12 @@ def test_check_judges_every_law_against_the_fixed_damper_and_the_active_bound(tm
                                                              clairvoyant=True))}
     assert asked["clairvoyant"] == {"c": 17_000.0}
     assert rows["clairvoyant"][2] == pytest.approx(-40.0) and rows["lqr"][7] == pytest.approx(37.5)
+
+
+def test_law_flags_keep_an_integer_gain_an_integer() -> None:
+    # The controller's config refuses 3.0 for an integer parameter (the mpc law's iterations).
+    from controller.config import load_config
+
+    flags = tuning.law_flags("mpc", {"iterations": 3, "w_load": np.float64(2.0)}, configuration="sbds", regen=False)
+    assert flags["laws.mpc.iterations"] == 3 and type(flags["laws.mpc.w_load"]) is float
+    assert load_config(None, environ={}, flags={"law": "mpc", **flags}).laws.mpc.iterations == 3
