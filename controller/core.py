@@ -366,7 +366,6 @@ class ControlCore:
                 self.estimator.reset()
                 if self.observer is not None:
                     self.observer.reset()
-                self.law.reset()
                 self._warm_samples = 0
                 self._restart_estimator = False
                 gap_s = self.period_s
@@ -452,7 +451,9 @@ class ControlCore:
     def _decide(self, faults: ControllerFaultBits, status: ActuatorStatus | None, plant_step: int | None) -> CommandOut:
         warming = self._estimate is None or self._warm_samples <= self.config.warmup_periods
         if self._stopping or faults or warming or self._estimate is None:
-            # A NaN target makes the manager answer PASSIVE with duty 0.
+            # A NaN target makes the manager answer PASSIVE with duty 0. The law is not
+            # asked: what it carries between periods (mpc's plan) would go stale.
+            self.law.reset()
             decision = self.modes.decide(math.nan, fault_active=bool(faults) or self._stopping, status=status)
             if self._stopping:
                 state = ControllerState.STOPPING

@@ -33,11 +33,17 @@ if TYPE_CHECKING:
 #: line search; the replay on the firmware's plant has the hard stops).
 CONTACT_WIDTH_M = 0.002
 #: The judged outputs, in the design's order: the objective's first, then the constrained
-#: ones (and the SBDS deformation with the SBDS).
+#: ones (and the SBDS deformation with the SBDS: :func:`judged`).
 JUDGED = ("sprung_acc", "dynamic_load", "deflection")
+
+
+def judged(sbds: bool) -> tuple[str, ...]:
+    """The design's judged outputs, in its order (:data:`JUDGED`, and the SBDS deformation
+    with the SBDS)."""
+    return (*JUDGED, *(("sbds_deformation",) if sbds else ()))
 #: The solver's line search: costs it may stay above (the last few: non-monotone), the
-#: sufficient decrease, the shortest trial step; the spectral step's bounds (Birgin,
-#: Martinez and Raydan's usual values).
+#: sufficient decrease, the shortest trial step (halving from 1); the spectral step's
+#: bounds. This project's choices (assumed), narrower than Birgin, Martinez and Raydan's.
 NONMONOTONE = 5
 ARMIJO = 1e-4
 MIN_LINE_STEP = 1e-3
@@ -229,11 +235,11 @@ def design_model(plant: PlantModel, dt_s: float, block: int, *, sbds: bool, c0: 
     """The design model of ``plant`` at the step ``dt_s``, ``block`` steps a control period,
     with the absorber ``c0``, ``dead_v``, ``f_cap``, ``u_max`` (:class:`Design`), over
     ``road_v`` (one road velocity a step; none yet when None) counted from step ``first``."""
-    judged = (*JUDGED, *(("sbds_deformation",) if sbds else ()))
+    outputs = judged(sbds)
     mats: dict[str, list[np.ndarray]] = {k: [] for k in ("ad", "bf", "br", "bc", "oc", "of", "or", "oco")}
     for regime in ((-1, 0, 1) if sbds else (0, 0, 0)):
         lin = plant.linear(sbds=sbds, regime=regime)
-        rows = [lin.row(name) for name in judged]
+        rows = [lin.row(name) for name in outputs]
         for key, value in (*zip(("ad", "bf", "br", "bc"), lin.zoh(dt_s)),
                            ("oc", np.array([r.state for r in rows])), ("of", np.array([r.force for r in rows])),
                            ("or", np.array([r.road for r in rows])), ("oco", np.array([r.const for r in rows]))):
@@ -251,14 +257,17 @@ def design_model(plant: PlantModel, dt_s: float, block: int, *, sbds: bool, c0: 
 @njit(cache=True, error_model="numpy")
 def _spg(x, step, iterations, weights, u_max, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr,
          first, block, c0, dead_v, f_cap, xs, sums, grad, x0, x_end):  # pragma: no cover
-    # plan()'s solver on the shares x (in place); returns the last spectral step.
+    # plan()'s solver on the shares x (in place); returns the last spectral step and the cost at x.
     n_u = x.shape[0]
     u, g, xn, d = np.empty(n_u), np.empty(n_u), np.empty(n_u), np.empty(n_u)
     recent = np.empty(NONMONOTONE)
     u[:] = x * u_max
     _forward(u, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0, dead_v,
              f_cap, xs, sums, x0, x_end)
-    recent[0] = np.dot(weights, sums)
+    cost = np.dot(weights, sums)
+    if not np.isfinite(cost):
+        return step, cost  # a state the model cannot follow: the caller decides
+    recent[0] = cost
     _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
               dead_v, f_cap, xs, grad)
     g[:] = grad * u_max
@@ -270,15 +279,19 @@ def _spg(x, step, iterations, weights, u_max, ad, bf, br, bc, vrow, oc, of, orr,
             break  # stationary within the box (or a NaN: judged by the caller)
         worst = recent[:min(kept, NONMONOTONE)].max()
         a = 1.0
-        while True:
+        accepted = False
+        while a >= MIN_LINE_STEP:
             xn[:] = x + a * d
             u[:] = xn * u_max
             _forward(u, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
                      dead_v, f_cap, xs, sums, x0, x_end)
             fn = np.dot(weights, sums)
-            if fn <= worst + ARMIJO * a * slope or a < MIN_LINE_STEP:
+            if fn <= worst + ARMIJO * a * slope:  # False for a NaN cost
+                accepted = True
                 break
             a *= 0.5
+        if not accepted:
+            break  # no sufficient decrease along this direction: keep x
         _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
                   dead_v, f_cap, xs, grad)
         sy = 0.0
@@ -291,27 +304,30 @@ def _spg(x, step, iterations, weights, u_max, ad, bf, br, bc, vrow, oc, of, orr,
             g[i] = gn
         step = min(MAX_STEP, max(MIN_STEP, ss / sy)) if sy > 0.0 else MAX_STEP
         x[:] = xn
+        cost = fn
         recent[kept % NONMONOTONE] = fn
         kept += 1
-    return step
+    return step, cost
+
+
+class Plan(NamedTuple):
+    """What :func:`plan` found."""
+
+    share: np.ndarray  # the damping shares, each within [0, 1]
+    step: float        # the last spectral step, to start the next plan with
+    cost: float        # the cost at ``share`` (not finite: a state the model cannot follow)
 
 
 def plan(problem: Problem, weights: np.ndarray, share: np.ndarray, iterations: int,
-         step: float = 1.0) -> tuple[np.ndarray, float]:
+         step: float = 1.0) -> Plan:
     """Lower ``weights @ problem.sums(share * u_max)`` over the damping shares ``share``
-    (each within [0, 1]) by ``iterations`` steps of the spectral projected gradient, from
-    ``share`` (a warm start), with a non-monotone Armijo line search (over the last
-    :data:`NONMONOTONE` costs); compiled, one forward pass a trial point and one backward
-    pass a step.
-
-    Returns
-    -------
-    share : ndarray
-        The shares found.
-    step : float
-        The last spectral step, to start the next plan with.
+    (each within [0, 1]) by at most ``iterations`` steps of the spectral projected
+    gradient, from ``share`` (a warm start), with a non-monotone Armijo line search (over
+    the last :data:`NONMONOTONE` costs; it stops where no trial step down to
+    :data:`MIN_LINE_STEP` decreases enough); compiled, one forward pass a trial point and
+    one backward pass a step. A start whose cost is not finite is returned as it is.
     """
     x = np.clip(np.asarray(share, dtype=float), 0.0, 1.0)
-    step = _spg(x, float(step), int(iterations), np.asarray(weights, dtype=float), float(problem.d.u_max),
-                *problem._model, problem._xs, problem._sums, problem._grad, problem.x0, problem.final_state)
-    return x, step
+    step, cost = _spg(x, float(step), int(iterations), np.asarray(weights, dtype=float), float(problem.d.u_max),
+                      *problem._model, problem._xs, problem._sums, problem._grad, problem.x0, problem.final_state)
+    return Plan(x, step, float(cost))

@@ -1,4 +1,5 @@
-"""Control laws: pure steps from an :class:`~controller.estimator.Estimate` to a damping.
+"""Control laws: pure steps from an :class:`~controller.estimator.Estimate` to a damping
+(but for ``mpc``, which carries its last plan as its solver's warm start: :meth:`Law.reset`).
 
 Each law is a small frozen dataclass holding its parameters; ``target_damping(est)``
 returns the damping coefficient it asks for [N*s/m], always finite and within
@@ -509,19 +510,26 @@ class RecedingHorizon(BoundedLaw):
     (inertial mass, SBDS and its end stops blended), at a step of about
     :data:`HORIZON_STEP_S` (a whole number of steps a control period), with the absorber
     as the damping it is asked for: ``F = c v_abs``, ``c`` in ``[c_min, c_max]`` each
-    period (the duty mapping delivers what is commanded). The damper can only take
-    energy out, so the plan is in the damping, not the force, and is exact about the
-    semi-active limits. The cost is the sum over the window of ``a_s^2 + w_load L^2 +
+    period (the duty mapping delivers what is commanded; the rectifier's dead band and
+    the current limit are the mapping's, not the plan's). The damper can only take
+    energy out, so the plan is in the damping, not the force: the box ``[c_min, c_max]``
+    is exact. The cost is the sum over the window of ``a_s^2 + w_load L^2 +
     w_deflection (zs - zu)^2 + w_sbds (zh - zu)^2``, each term over its mean square on
     the plant damped by ``c_reference`` under a white road velocity (derived: a discrete
-    Lyapunov equation), so the weights are shares of each output's usual size.
+    Lyapunov equation). Under a white road velocity the load's mean square is far larger
+    against the others' than on the bench roads, so these weights are this law's own
+    scale, not a share of each output on a road.
 
     Each step (:meth:`target_damping`): :func:`controller.horizon.plan`, ``iterations``
     steps of a projected gradient from the last plan shifted by one period. The road
     velocity is ``Estimate.road_preview`` for the periods it covers and zero (its mean)
     after. That warm start is the one thing the law carries between periods; the core
-    clears it with the observer (:meth:`reset`), and a run of the same estimates gives
-    the same dampings. Without a state, or unbound, the law asks for ``c_reference``.
+    clears it with the observer and whenever the law was not asked (:meth:`reset`), and
+    a run of the same estimates gives the same dampings. Without a state, unbound, or
+    from a state whose plan cost is not finite, the law asks for ``c_reference``.
+
+    The bound law owns its plan: bind it last (:meth:`with_plant`), one owner per law (a
+    copy made from it with ``dataclasses.replace`` is unbound).
 
     Attributes
     ----------
@@ -546,19 +554,19 @@ class RecedingHorizon(BoundedLaw):
                                doc="window planned (assumed: the preview's length)")
     preview_s: float = bounded(0.3, lo=0.0, hi=MAX_LAW_PREVIEW_S, unit="s",
                                doc="road preview taken (assumed: a rig with a RoadPreview of 0.3 s)")
-    w_load: float = bounded(5.0, lo=0.0, hi=1e6, doc="weight of the dynamic load's share (tuned by hand: "
+    w_load: float = bounded(5.0, lo=0.0, hi=1e6, doc="weight of the dynamic load's term (tuned by hand: "
                                                     "see default.toml)")
-    w_deflection: float = bounded(0.5, lo=0.0, hi=1e6, doc="weight of the deflection's share (assumed: "
-                                                          "scripts/bench_preview_mpc.py's)")
-    w_sbds: float = bounded(1.0, lo=0.0, hi=1e6, doc="weight of the SBDS deformation's share (assumed: "
-                                                    "scripts/bench_preview_mpc.py's)")
+    w_deflection: float = bounded(0.5, lo=0.0, hi=1e6, doc="weight of the deflection's term (assumed: the "
+                                                          "first tried)")
+    w_sbds: float = bounded(1.0, lo=0.0, hi=1e6, doc="weight of the SBDS deformation's term (assumed: the "
+                                                    "first tried)")
     c_reference: float = _damping_field(16_798.0, "damping the cost is normalised on (tuned: the best fixed "
                                                   "damper of sbds-theory tune --check)")
     iterations: int = bounded(5, lo=1, hi=100, doc="solver steps a period (tuned: E40 20 s seed 1 gives "
                                                    "-19.9 % at 5, -20.9 % at 15 on the true state)")
     #: Set by :meth:`with_plant`: control periods of road preview, design steps a period,
     #: and the plan carried between periods.
-    periods: int = dataclasses.field(default=0, init=False, compare=False, repr=False)
+    preview_count: int = dataclasses.field(default=0, init=False, compare=False, repr=False)
     block: int = dataclasses.field(default=1, init=False, compare=False, repr=False)
     work: Any = dataclasses.field(default=None, init=False, compare=False, repr=False)
 
@@ -585,7 +593,7 @@ class RecedingHorizon(BoundedLaw):
         if rate_hz is None:
             raise ConfigError("the mpc law needs the control rate; allowed: a rate_hz", key="rate_hz")
         lo, hi = self.bounds()
-        block = max(1, round(1.0 / (rate_hz * HORIZON_STEP_S)))
+        block = max(1, math.ceil(1.0 / (rate_hz * HORIZON_STEP_S) - 1e-9))
         dt_s = 1.0 / (rate_hz * block)
         periods = max(1, round(self.horizon_s * rate_hz))
         design = horizon.design_model(plant, dt_s, block, sbds=sbds, c0=lo, dead_v=0.0, f_cap=math.inf,
@@ -595,12 +603,14 @@ class RecedingHorizon(BoundedLaw):
         lin = plant.linear(sbds=sbds, c_base_n_s_per_m=self.c_reference)
         ad, _, br, _ = lin.zoh(dt_s)
         cov = scipy.linalg.solve_discrete_lyapunov(ad, np.outer(br, br))
-        judged = (*horizon.JUDGED, *(("sbds_deformation",) if sbds else ()))
-        size = np.array([lin.row(n).state @ cov @ lin.row(n).state + lin.row(n).road ** 2 for n in judged])
-        weights = np.array([1.0, self.w_load, self.w_deflection, self.w_sbds][:len(judged)]) / size
+        weight = {"sprung_acc": 1.0, "dynamic_load": self.w_load, "deflection": self.w_deflection,
+                  "sbds_deformation": self.w_sbds}
+        rows = [lin.row(name) for name in horizon.judged(sbds)]
+        size = np.array([r.state @ cov @ r.state + r.road ** 2 for r in rows])
+        weights = np.array([weight[name] for name in horizon.judged(sbds)]) / size
         start = np.full(periods, min(max((self.c_reference - lo) / (hi - lo), 0.0), 1.0) if hi > lo else 0.0)
         bound = dataclasses.replace(self)
-        object.__setattr__(bound, "periods", max(1, round(self.preview_s * rate_hz)) if self.preview_s else 0)
+        object.__setattr__(bound, "preview_count", max(1, round(self.preview_s * rate_hz)) if self.preview_s else 0)
         object.__setattr__(bound, "block", block)
         object.__setattr__(bound, "work", _Plan(horizon.Problem(design), weights, start))
         horizon.plan(bound.work.problem, weights, start, 1)  # compile (or load) the passes now
@@ -608,15 +618,13 @@ class RecedingHorizon(BoundedLaw):
 
     @property
     def preview_periods(self) -> int:
-        return self.periods
+        return self.preview_count
 
     def reset(self) -> None:
         if self.work is not None:
             self.work.reset()
 
     def _damping(self, est: Estimate, lo: float, hi: float) -> float:
-        import numpy as np
-
         from controller import horizon
 
         work = self.work
@@ -627,14 +635,14 @@ class RecedingHorizon(BoundedLaw):
         road = problem.d.road_v
         road[:] = 0.0
         if est.road_preview is not None:
-            ahead = est.road_preview[:min(len(est.road_preview), self.periods, len(road) // self.block)]
+            ahead = est.road_preview[:min(len(est.road_preview), self.preview_count, len(road) // self.block)]
             road[:len(ahead) * self.block] = ahead.repeat(self.block)
-        with np.errstate(all="ignore"):  # a state far outside the model's range: judged below
-            share, step = horizon.plan(problem, work.weights, work.share, self.iterations, work.step)
-        if not math.isfinite(share[0]):
+        found = horizon.plan(problem, work.weights, work.share, self.iterations, work.step)
+        if not math.isfinite(found.cost):  # a state far outside what the model can follow
             work.reset()
             return self.c_reference
-        work.share[:-1], work.share[-1], work.step = share[1:], share[-1], step
+        share = found.share
+        work.share[:-1], work.share[-1], work.step = share[1:], share[-1], found.step
         return lo + float(share[0]) * (hi - lo)
 
 

@@ -212,6 +212,7 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         ct_args += ["--law", law]
     if args.preview_s:
         fw_args += ["--preview-s", f"{args.preview_s!r}"]
+    if law in PREVIEW_LAWS:  # the law takes what the rig sends: that preview, or none
         ct_args += ["--set", f"laws.{law}.preview_s={args.preview_s!r}"]
     print(f"{bus} {rate} Hz{' with sbds-monitor' if live_monitor else ''}: {args.duration_s:g} s ...", flush=True)
     frames: list[tuple[float, int, bytes]] = []

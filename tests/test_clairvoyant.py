@@ -57,9 +57,10 @@ def test_a_run_split_in_two_windows_is_the_run_in_one() -> None:
 
 def test_the_solver_reaches_the_optimum_of_a_window_and_stays_in_the_box() -> None:
     # The receding-horizon law's solver, on a window of E 40 with the outputs weighted over
-    # the fixed damper's mean squares (as the law weights them): each step lowers the
-    # cost, and many steps reach what scipy's L-BFGS-B finds from the same start (a local
-    # optimum of a non-convex cost). The law takes a few steps a period, warm-started.
+    # the fixed damper's mean squares: more steps end lower (the search is non-monotone,
+    # so not each step), and many steps reach what scipy's L-BFGS-B finds from the same
+    # start (a local optimum of a non-convex cost). The law takes a few steps a period,
+    # warm-started.
     import scipy.optimize
 
     d = cv.design(road(1.5), 1e-3)._replace(first=0)
@@ -74,8 +75,10 @@ def test_the_solver_reaches_the_optimum_of_a_window_and_stays_in_the_box() -> No
                                    jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * prob.periods).fun
     costs = [cost(start)]
     for iterations in (5, 30, 300):
-        share, step = horizon.plan(prob, weights, start, iterations)
-        assert 0.0 <= share.min() and share.max() <= 1.0 and horizon.MIN_STEP <= step <= horizon.MAX_STEP
+        found = horizon.plan(prob, weights, start, iterations)
+        share = found.share
+        assert 0.0 <= share.min() and share.max() <= 1.0 and horizon.MIN_STEP <= found.step <= horizon.MAX_STEP
+        assert found.cost == pytest.approx(cost(share), rel=1e-12)
         costs.append(cost(share))
     assert costs == sorted(costs, reverse=True) and costs[1] < costs[0] - 0.3 * (costs[0] - best)
     assert costs[-1] == pytest.approx(best, rel=0.02)

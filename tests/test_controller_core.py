@@ -306,32 +306,56 @@ def mpc_law(plant, **params: float) -> laws.RecedingHorizon:
 
 
 def test_mpc_plans_from_the_state_and_the_road_ahead_and_forgets_its_plan_on_reset(plant) -> None:
+    from controller import horizon
+
     law = mpc_law(plant)
     assert law.preview_periods == 150 and law.block == 2  # 0.3 s at 500 Hz; 1 ms design steps
     moving = np.zeros(6)
     moving[3:] = 0.05, 0.1, 0.12  # vs, vu, vh (after zs-zu, zu-zr, zh-zu): the absorber compressing
-    e = est_state(plant, moving, 0.05 - 0.12)
+    ahead = 0.005 * np.sin(np.linspace(0.0, 6.0, law.preview_periods))  # [m/s]
+    e = est_state(plant, moving, 0.05 - 0.12)._replace(road_preview=ahead)
+    # The contract: the damping of the first period of horizon.plan's answer, from this
+    # state over this road (each period's velocity held over its design steps), started
+    # from the fixed start; the rest of the plan, shifted a period, is the next start.
+    problem, work = law.work.problem, law.work
+    start = work.start.copy()
+    problem.x0[:] = moving
+    problem.d.road_v[:] = np.repeat(ahead, law.block)
+    expected = horizon.plan(problem, work.weights, start, law.iterations)
     first = law.target_damping(e)
     assert C_MIN < first < C_MAX
-    warm = law.target_damping(e)  # from the first plan, shifted: a different start
+    assert first == C_MIN + float(expected.share[0]) * (C_MAX - C_MIN)
+    assert np.array_equal(work.share, np.append(expected.share[1:], expected.share[-1]))
+    warm = law.target_damping(e)  # from that start: another answer
     law.reset()
-    assert law.target_damping(e) == first != warm
+    assert np.array_equal(work.share, start) and law.target_damping(e) == first != warm
     assert mpc_law(plant).target_damping(e) == first  # a fresh law plans as a reset one
+    # The road ahead enters the plan. The plant is linear and the force c v_abs odd, so
+    # the whole motion mirrored (state and road) asks for the same damping; the state
+    # alone mirrored does not.
     law.reset()
-    bump = law.target_damping(e._replace(road_preview=np.full(law.preview_periods, 0.5)))
-    assert bump != first  # the road ahead enters the plan
-    # No state: the reference damping; a bad preview: c_max, as every law.
+    assert law.target_damping(e._replace(road_preview=None)) != first
+    law.reset()
+    assert law.target_damping(e._replace(state=-moving, v_rel=0.07, v_abs=0.07, road_preview=-ahead)) == first
+    law.reset()
+    assert law.target_damping(e._replace(state=-moving, v_rel=0.07, v_abs=0.07)) != first
+    # No state: the reference damping; a bad preview: c_max, as every law; a state the
+    # model cannot follow (its plan's cost not finite): the reference damping.
     assert law.target_damping(est(0.1, 0.1)) == law.c_reference
     assert law.target_damping(e._replace(road_preview=np.array([math.nan]))) == C_MAX
+    huge = est_state(plant, np.full(6, 1e200), 0.1)
+    assert law.target_damping(huge) == law.c_reference and np.array_equal(work.share, start)
 
 
 @settings(max_examples=50, deadline=None)
-@given(state=st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6), v=st.floats(),
-       ahead=st.one_of(st.none(), st.lists(st.floats(), min_size=0, max_size=200)))
+@given(state=st.lists(st.one_of(st.floats(-1.0, 1.0), st.floats(-1e300, 1e300)), min_size=6, max_size=6),
+       v=st.floats(-10.0, 10.0),
+       ahead=st.one_of(st.none(), st.lists(st.floats(-1e3, 1e3), min_size=0, max_size=200)))
 def test_mpc_is_always_finite_and_within_bounds(plant, state: list[float], v: float, ahead) -> None:
+    # On the law's own rule (under target_damping's clip and its non-finite guard).
     law = mpc_law(plant)
     road = None if ahead is None else np.array(ahead, dtype=float)
-    c = law.target_damping(Estimate(0.0, v, 0.0, 0.0, 0.0, v, state=np.array(state), road_preview=road))
+    c = law._damping(Estimate(0.0, v, 0.0, 0.0, 0.0, v, state=np.array(state), road_preview=road), C_MIN, C_MAX)
     assert math.isfinite(c) and C_MIN <= c <= C_MAX
 
 
@@ -797,15 +821,22 @@ def test_core_with_the_lqr_law_observes_and_acts(model: ActuatorModel, plant) ->
     assert run_offline(core, [absorber_sample(k) for k in range(300)]) == out  # deterministic
 
 
-def test_core_with_the_mpc_law_plans_and_a_reset_forgets_the_plan(model: ActuatorModel, plant) -> None:
+def test_core_with_the_mpc_law_plans_and_forgets_the_plan_when_it_stops_asking(model: ActuatorModel,
+                                                                              plant) -> None:
     core = ControlCore(ControllerConfig(law="mpc", warmup_periods=5), model, plant)
     out = run_offline(core, [absorber_sample(k) for k in range(150)])
     lo, hi = core.law.bounds()
+    work = core.law.work
     assert all(o.state is ControllerState.RUN for o in out[6:])
     assert all(lo * (1 - 1e-9) <= o.target_damping <= hi * (1 + 1e-9) for o in out)
     assert len({round(o.target_damping) for o in out[6:]}) >= 10
+    assert not np.array_equal(work.share, work.start)
     core.reset()  # the warm start goes with the observer: the same run again
+    assert np.array_equal(work.share, work.start)
     assert run_offline(core, [absorber_sample(k) for k in range(150)]) == out
+    # A period the law is not asked (a sensor fault: PASSIVE) clears its plan too.
+    cmd = core.step(StepInputs(absorber_sample(150)._replace(sensor_fault=True)), 150 * core.period_s)
+    assert cmd.state is not ControllerState.RUN and np.array_equal(work.share, work.start)
 
 
 def test_a_model_based_law_without_a_plant_model_is_a_config_error(model: ActuatorModel) -> None:
