@@ -10,7 +10,7 @@ receding-horizon law plans with.
 - :class:`Problem` runs it forward from a state ``x0`` over a road (its velocity per step),
   and its adjoint backward (:meth:`Problem.gradient`).
 - :func:`plan` minimises a weighted sum of those sums over ``u`` per period, each within
-  ``[0, u_max]``, by a spectral projected gradient (Birgin, Martinez and Raydan 2000):
+  ``[0, u_max]`` (as shares of ``u_max``), by a spectral projected gradient (Birgin, Martinez and Raydan 2000):
   a few iterations from a warm start cost a few forward and backward passes.
 
 Users: the receding-horizon law (:class:`controller.laws.RecedingHorizon`) and the
@@ -36,11 +36,6 @@ CONTACT_WIDTH_M = 0.002
 #: ones (and the SBDS deformation with the SBDS: :func:`judged`).
 JUDGED = ("sprung_acc", "dynamic_load", "deflection")
 
-
-def judged(sbds: bool) -> tuple[str, ...]:
-    """The design's judged outputs, in its order (:data:`JUDGED`, and the SBDS deformation
-    with the SBDS)."""
-    return (*JUDGED, *(("sbds_deformation",) if sbds else ()))
 #: The solver's line search: costs it may stay above (the last few: non-monotone), the
 #: sufficient decrease, the shortest trial step (halving from 1); the spectral step's
 #: bounds. This project's choices (assumed), narrower than Birgin, Martinez and Raydan's.
@@ -48,6 +43,12 @@ NONMONOTONE = 5
 ARMIJO = 1e-4
 MIN_LINE_STEP = 1e-3
 MIN_STEP, MAX_STEP = 1e-6, 1e3
+
+
+def judged(sbds: bool) -> tuple[str, ...]:
+    """The design's judged outputs, in its order (:data:`JUDGED`, and the SBDS deformation
+    with the SBDS)."""
+    return (*JUDGED, *(("sbds_deformation",) if sbds else ()))
 
 
 class Design(NamedTuple):
