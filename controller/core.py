@@ -366,6 +366,7 @@ class ControlCore:
                 self.estimator.reset()
                 if self.observer is not None:
                     self.observer.reset()
+                self.law.reset()  # its plan went with the state (asked at once without warm-up)
                 self._warm_samples = 0
                 self._restart_estimator = False
                 gap_s = self.period_s

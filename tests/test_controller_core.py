@@ -837,6 +837,15 @@ def test_core_with_the_mpc_law_plans_and_forgets_the_plan_when_it_stops_asking(m
     # A period the law is not asked (a sensor fault: PASSIVE) clears its plan too.
     cmd = core.step(StepInputs(absorber_sample(150)._replace(sensor_fault=True)), 150 * core.period_s)
     assert cmd.state is not ControllerState.RUN and np.array_equal(work.share, work.start)
+    # So does an estimator restart (a gap past the sensor timeout), also where the law is
+    # asked at once after it (no warm-up).
+    core = ControlCore(ControllerConfig(law="mpc", warmup_periods=0), model, plant)
+    run_offline(core, [absorber_sample(k) for k in range(20)])
+    cleared = []
+    reset = core.law.reset
+    object.__setattr__(core.law, "reset", lambda: (cleared.append(True), reset()))
+    cmd = core.step(StepInputs(absorber_sample(120)), 120 * core.period_s)  # 100 periods of silence
+    assert cmd.state is ControllerState.RUN and cleared
 
 
 def test_a_model_based_law_without_a_plant_model_is_a_config_error(model: ActuatorModel) -> None:
