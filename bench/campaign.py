@@ -173,7 +173,8 @@ class CampaignTargets:
                                                   doc="largest deflection RMS change, SBDS against original")
     key_frequency_error_pct: float | None = bounded(None, lo=0.0, hi=1000.0, unit="%",
                                                     doc="largest key frequency error against theory")
-    law: str = bounded("", choices=("", *LAW_NAMES), doc="the law the control targets judge ('': the default)")
+    law: str = bounded("", choices=("", *LAW_NAMES), doc="the law the control targets judge, each of its settings "
+                                                         "(preview, gains) on its own ('': the default)")
     law_sprung_acc_change_pct: float | None = bounded(None, lo=-100.0, hi=1000.0, unit="%",
                                                       doc="largest sprung acceleration RMS change, law against fixed")
     law_dynamic_load_change_pct: float | None = bounded(None, lo=-100.0, hi=1000.0, unit="%",

@@ -79,19 +79,21 @@ def _groups(analyses: Sequence[TestAnalysis]) -> dict[tuple[str, str, bool, floa
     return out
 
 
-def law_changes(analyses: Sequence[TestAnalysis], law: str) -> list[tuple[str, str, float]]:
-    """``(road, output, change [%])`` of ``law`` against the fixed damper, means over the
-    seeds, on every road run with the SBDS and without regeneration (the acceptance groups)."""
+def law_changes(analyses: Sequence[TestAnalysis], law: str) -> list[tuple[str, str, str, float]]:
+    """``(road, label, output, change [%])`` of ``law`` against the fixed damper, means over
+    the seeds, on every road run with the SBDS and without regeneration (the acceptance
+    groups); one group per setting of the law (``label``: :func:`law_label`, its road
+    preview and own gains)."""
     groups = _groups([a for a in analyses if a.rms])
     out = []
-    for (road, conf, regen, harvest, name), tests in sorted(groups.items()):
+    for (road, conf, regen, harvest, label), tests in sorted(groups.items()):
         fixed = groups.get((road, conf, regen, harvest, "fixed"))
-        if name != law or conf != "sbds" or regen or harvest or not fixed:
+        if tests[0].meta.get("control_law") != law or conf != "sbds" or regen or harvest or not fixed:
             continue
         for output in tuning.METRICS:
             mine = float(np.mean([a.rms[output] for a in tests]))
             ref = float(np.mean([a.rms[output] for a in fixed]))
-            out.append((road, output, 100.0 * (mine / ref - 1.0)))
+            out.append((road, label, output, 100.0 * (mine / ref - 1.0)))
     return out
 
 

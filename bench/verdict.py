@@ -184,9 +184,9 @@ def _control_figures(analyses: Sequence[TestAnalysis], targets: CampaignTargets,
     if varies_control(analyses):
         law = targets.law or _default_law()
         fields = dict(CONTROL_OUTPUTS)
-        for road, output, value in law_changes(analyses, law):
+        for road, label, output, value in law_changes(analyses, law):
             shown, holds = _check(value, getattr(targets, fields[output]))
-            figures.append(Figure(f"{output} RMS change, {law} against fixed", f"{road} sbds", value, shown, holds))
+            figures.append(Figure(f"{output} RMS change, {label} against fixed", f"{road} sbds", value, shown, holds))
             used |= {fields[output]} if holds is not None else set()
     for a in analyses:
         energy = getattr(a, "energy", None)

@@ -434,6 +434,10 @@ def test_the_preview_campaign_runs_its_preview_tests_on_a_rig_with_the_preview(p
     assert len(c.tests) == 36 and len(preview) == 18 and {t.preview_s for t in preview} == {0.3}
     assert {(t.control_law, t.preview_s) for t in c.tests} == {("fixed", 0.0), ("lqr", 0.0), ("lqr", 0.3),
                                                               ("mpc", 0.3)}
+    # Its verdict judges the mpc law against issue 13's targets.
+    targets = c.header.targets
+    assert (targets.law, targets.law_sprung_acc_change_pct, targets.law_dynamic_load_change_pct,
+            targets.law_deflection_change_pct) == ("mpc", -15.0, 5.0, 5.0)
     t = c.test("random_road_E40_seed2_preview0.3s_sbds")
     # Its gains on top of the shipped lqr law's are PREVIEW_GAINS, every one of them.
     from controller.config import ControllerConfig

@@ -147,3 +147,19 @@ def test_the_verdict_judges_the_law_against_the_fixed_damper_and_every_ledger() 
     # A control target in a run with no law to judge is not checked, and fails the verdict.
     alone = judge(analyses[:2], CampaignTargets(law="lqr", law_sprung_acc_change_pct=-15.0))
     assert alone.result == FAIL and alone.unchecked == ["law_sprung_acc_change_pct = -15"]
+
+
+def test_the_verdict_judges_each_setting_of_the_law_a_road_preview_included() -> None:
+    # The preview campaign judges mpc, whose tests run with a road preview: its group is
+    # "mpc+preview0.3s", judged and named as such.
+    from bench.campaign import CampaignTargets
+    from bench.verdict import PASS, judge
+
+    pairs = [_road_test(f"fixed{s}", "fixed", seed=s, a_s=10.0) for s in (1, 2)]
+    pairs += [_road_test(f"mpc{s}", "mpc", seed=s, a_s=7.5) for s in (1, 2)]
+    for a, _ in pairs[2:]:
+        a.meta.update(preview_s=0.3)
+    verdict = judge([a for a, _ in pairs], CampaignTargets(law="mpc", law_sprung_acc_change_pct=-15.0))
+    acc = next(f for f in verdict.figures if f.what.startswith("sprung_acc RMS change"))
+    assert acc.what == "sprung_acc RMS change, mpc+preview0.3s against fixed" and acc.value_pct == pytest.approx(-25.0)
+    assert verdict.result == PASS and acc.holds, verdict.summary()
