@@ -324,6 +324,11 @@ def _weight_field(default: float, doc: str, unit: str) -> Any:
     return bounded(default, lo=0.0, hi=1e12, unit=unit, doc=doc)
 
 
+def _periods(seconds: float, rate_hz: float) -> int:
+    """Control periods a preview or a window of ``seconds`` covers at ``rate_hz`` (one at least)."""
+    return max(1, round(seconds * rate_hz))
+
+
 @dataclasses.dataclass(frozen=True)
 class ClippedLqr(BoundedLaw):
     """Clipped-optimal control on the full state, aware of the SBDS end stops.
@@ -424,7 +429,7 @@ class ClippedLqr(BoundedLaw):
             if rate_hz is None:
                 raise ConfigError(f"preview_s {self.preview_s:g} s needs the control rate; allowed: 0 "
                                   "without one", key="preview_s")
-            preview = max(1, round(self.preview_s * rate_hz))
+            preview = _periods(self.preview_s, rate_hz)
             period = 1.0 / rate_hz
             ad, bf, br, _ = lin.zoh(period)
             # z = [x, road velocity of this period and the next preview - 1]: a shift register.
@@ -487,7 +492,7 @@ class ClippedLqr(BoundedLaw):
         return _per_velocity(abs(force), v, self.v_guard_m_s) if _same_sign(force, v) else lo
 
 
-class _Plan:
+class _Workspace:
     """What :class:`RecedingHorizon` carries from one period to the next: the design
     problem (its state and road buffers filled each period), the cost's weights, and the
     solver's warm start (the last plan shifted by a period, and its last spectral step)."""
@@ -594,7 +599,7 @@ class RecedingHorizon(BoundedLaw):
         lo, hi = self.bounds()
         block = max(1, math.ceil(1.0 / (rate_hz * HORIZON_STEP_S) - 1e-9))
         dt_s = 1.0 / (rate_hz * block)
-        periods = max(1, round(self.horizon_s * rate_hz))
+        periods = _periods(self.horizon_s, rate_hz)
         design = horizon.design_model(plant, dt_s, block, sbds=sbds, c0=lo, dead_v=0.0, f_cap=math.inf,
                                       u_max=max(hi - lo, 1e-9), road_v=np.zeros(periods * block))
         # Each term's mean square on the plant damped by c_reference, per unit road velocity
@@ -604,14 +609,15 @@ class RecedingHorizon(BoundedLaw):
         cov = scipy.linalg.solve_discrete_lyapunov(ad, np.outer(br, br))
         weight = {"sprung_acc": 1.0, "dynamic_load": self.w_load, "deflection": self.w_deflection,
                   "sbds_deformation": self.w_sbds}
-        rows = [lin.row(name) for name in horizon.judged(sbds)]
+        names = horizon.judged(sbds)
+        rows = [lin.row(name) for name in names]
         size = np.array([r.state @ cov @ r.state + r.road ** 2 for r in rows])
-        weights = np.array([weight[name] for name in horizon.judged(sbds)]) / size
+        weights = np.array([weight[name] for name in names]) / size
         start = np.full(periods, min(max((self.c_reference - lo) / (hi - lo), 0.0), 1.0) if hi > lo else 0.0)
         bound = dataclasses.replace(self)
-        object.__setattr__(bound, "preview_count", max(1, round(self.preview_s * rate_hz)) if self.preview_s else 0)
+        object.__setattr__(bound, "preview_count", _periods(self.preview_s, rate_hz) if self.preview_s else 0)
         object.__setattr__(bound, "block", block)
-        object.__setattr__(bound, "work", _Plan(horizon.Problem(design), weights, start))
+        object.__setattr__(bound, "work", _Workspace(horizon.Problem(design), weights, start))
         horizon.plan(bound.work.problem, weights, start, 1)  # compile (or load) the passes now
         return bound
 
