@@ -79,7 +79,9 @@ class Design(NamedTuple):
     u_max: float            # top of the electromagnetic damping span [N*s/m]
 
 
-@njit(cache=True, error_model="numpy")
+# The passes' helpers are inlined into them in numba's own IR (inline="always"): they run
+# every step, and LLVM does not inline across the cached functions.
+@njit(cache=True, error_model="numpy", inline="always")
 def _force(u: float, v: float, c0: float, dead_v: float, f_cap: float) -> tuple[float, float, float]:
     """``(F, dF/dv, dF/du)`` of the absorber at velocity ``v`` and damping ``u``."""
     if v > dead_v:
@@ -96,7 +98,7 @@ def _force(u: float, v: float, c0: float, dead_v: float, f_cap: float) -> tuple[
     return c0 * v + em, c0 + (u if g != 0.0 else 0.0), g
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _contact(x: np.ndarray, deformation: int, stroke_m: float, width_m: float) -> tuple[int, float, float]:
     """``(slot, share, d share / d deformation)``: the stop the SBDS is nearest (regime + 1)
     and how far in contact it is, a smoothstep over ``width_m`` centred on the stroke."""
@@ -110,7 +112,7 @@ def _contact(x: np.ndarray, deformation: int, stroke_m: float, width_m: float) -
     return slot, t * t * (3.0 - 2.0 * t), 6.0 * t * (1.0 - t) / width_m * (1.0 if d > 0.0 else -1.0)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _affine(a, b, c, e, r, x, f, vr, out):  # pragma: no cover
     """``out = a[r] x + b[r] f + c[r] vr + e[r]`` (a state update or the judged outputs)."""
     for i in range(out.shape[0]):
@@ -164,6 +166,8 @@ def _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, w
     lam, new = np.zeros(n), np.zeros(n)
     free, stop = np.zeros(n), np.zeros(n)
     y_free, y_stop = np.zeros(m), np.zeros(m)
+    # The step's model blended between free and in contact (the free one's own out of contact).
+    a_mix, bf_mix, oc_mix, of_mix = np.empty((n, n)), np.empty(n), np.empty((m, n)), np.empty(m)
     grad[:] = 0.0
     for k in range(vr.shape[0] - 1, -1, -1):
         x = xs[k]
@@ -172,31 +176,43 @@ def _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, w
         for j in range(n):
             v += vrow[j] * x[j]
         f, dfdv, dfdu = _force(u[k // block], v, c0, dead_v, f_cap)
-        dldf, dlds = 0.0, 0.0  # d(cost)/d(force), d(cost)/d(contact share)
-        if share > 0.0 or dshare != 0.0:
+        touching = share > 0.0 or dshare != 0.0
+        if touching:
             _affine(ad, bf, br, bc, 1, x, f, vr[k], free)
             _affine(ad, bf, br, bc, slot, x, f, vr[k], stop)
+            for a in range(n):
+                bf_mix[a] = (1.0 - share) * bf[1, a] + share * bf[slot, a]
+                for j in range(n):
+                    a_mix[a, j] = (1.0 - share) * ad[1, a, j] + share * ad[slot, a, j]
+            for i in range(m):
+                of_mix[i] = (1.0 - share) * of[1, i] + share * of[slot, i]
+                for j in range(n):
+                    oc_mix[i, j] = (1.0 - share) * oc[1, i, j] + share * oc[slot, i, j]
+            a_k, bf_k, oc_k, of_k = a_mix, bf_mix, oc_mix, of_mix
+        else:
+            a_k, bf_k, oc_k, of_k = ad[1], bf[1], oc[1], of[1]
+        dldf, dlds = 0.0, 0.0  # d(cost)/d(force), d(cost)/d(contact share)
         for a in range(n):
-            dldf += lam[a] * ((1.0 - share) * bf[1, a] + share * bf[slot, a])
+            dldf += lam[a] * bf_k[a]
             if dshare != 0.0:
                 dlds += lam[a] * (stop[a] - free[a])
         for j in range(n):
             s = 0.0
             for a in range(n):
-                s += ((1.0 - share) * ad[1, a, j] + share * ad[slot, a, j]) * lam[a]
+                s += a_k[a, j] * lam[a]
             new[j] = s
         if k >= first:
             _affine(oc, of, orr, oco, 1, x, f, vr[k], y_free)
-            if share > 0.0 or dshare != 0.0:
+            if touching:
                 _affine(oc, of, orr, oco, slot, x, f, vr[k], y_stop)
             else:
                 y_stop[:] = y_free  # weighed by share and dshare, both 0
             for i in range(m):
                 e = 2.0 * weights[i] * ((1.0 - share) * y_free[i] + share * y_stop[i])
-                dldf += e * ((1.0 - share) * of[1, i] + share * of[slot, i])
+                dldf += e * of_k[i]
                 dlds += e * (y_stop[i] - y_free[i])
                 for j in range(n):
-                    new[j] += e * ((1.0 - share) * oc[1, i, j] + share * oc[slot, i, j])
+                    new[j] += e * oc_k[i, j]
         new[dfm] += dlds * dshare
         grad[k // block] += dldf * dfdu
         for j in range(n):
