@@ -37,11 +37,13 @@ CONTACT_WIDTH_M = 0.002
 JUDGED = ("sprung_acc", "dynamic_load", "deflection")
 
 #: The solver's line search: costs it may stay above (the last few: non-monotone), the
-#: sufficient decrease, the shortest trial step (halving from 1); the spectral step's
-#: bounds. This project's choices (assumed), narrower than Birgin, Martinez and Raydan's.
+#: sufficient decrease, the trial steps at most (1, 1/2, 1/4: a plan's cost is bounded, for
+#: the control period); the spectral step's bounds. This project's choices, narrower than
+#: Birgin, Martinez and Raydan's (assumed; the trials tuned by hand with the mpc law's
+#: solver steps: controller/default.toml).
 NONMONOTONE = 5
 ARMIJO = 1e-4
-MIN_LINE_STEP = 1e-3
+LINE_TRIALS = 3
 MIN_STEP, MAX_STEP = 1e-6, 1e3
 
 
@@ -297,7 +299,7 @@ def _spg(x, step, iterations, weights, u_max, ad, bf, br, bc, vrow, oc, of, orr,
         worst = recent[:min(kept, NONMONOTONE)].max()
         a = 1.0
         accepted = False
-        while a >= MIN_LINE_STEP:
+        for _ in range(LINE_TRIALS):
             xn[:] = x + a * d
             u[:] = xn * u_max
             _forward(u, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
@@ -308,7 +310,10 @@ def _spg(x, step, iterations, weights, u_max, ad, bf, br, bc, vrow, oc, of, orr,
                 break
             a *= 0.5
         if not accepted:
-            break  # no sufficient decrease along this direction: keep x
+            # No sufficient decrease along this direction: keep x, and take the next step
+            # as short as the shortest trial (x - step g projected is another direction).
+            step = max(MIN_STEP, step * 0.5 ** LINE_TRIALS)
+            continue
         _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
                   dead_v, f_cap, xs, grad)
         sy = 0.0
@@ -340,9 +345,11 @@ def plan(problem: Problem, weights: np.ndarray, share: np.ndarray, iterations: i
     """Lower ``weights @ problem.sums(share * u_max)`` over the damping shares ``share``
     (each within [0, 1]) by at most ``iterations`` steps of the spectral projected
     gradient, from ``share`` (a warm start), with a non-monotone Armijo line search (over
-    the last :data:`NONMONOTONE` costs; it stops where no trial step down to
-    :data:`MIN_LINE_STEP` decreases enough); compiled, one forward pass a trial point and
-    one backward pass a step. A start whose cost is not finite is returned as it is.
+    the last :data:`NONMONOTONE` costs, at most :data:`LINE_TRIALS` trial steps halving from
+    1; where none decreases enough, the next step starts that much shorter); compiled, one
+    forward pass a trial point and one backward pass a step taken: at most ``1 + iterations
+    * LINE_TRIALS`` forward and ``1 + iterations`` backward passes. A start whose cost is not
+    finite is returned as it is.
     """
     x = np.clip(np.asarray(share, dtype=float), 0.0, 1.0)
     step, cost = _spg(x, float(step), int(iterations), np.asarray(weights, dtype=float), float(problem.d.u_max),

@@ -567,7 +567,7 @@ class RecedingHorizon(BoundedLaw):
                                                     "first tried)")
     c_reference: float = _damping_field(16_798.0, "damping the cost is normalised on (tuned: the best fixed "
                                                   "damper of sbds-theory tune --check)")
-    iterations: int = bounded(5, lo=1, hi=100, doc="solver steps a period (tuned by hand: see default.toml)")
+    iterations: int = bounded(1, lo=1, hi=100, doc="solver steps a period (tuned by hand: see default.toml)")
     #: Set by :meth:`with_plant`: control periods of road preview, design steps a period,
     #: and the plan carried between periods.
     preview_count: int = dataclasses.field(default=0, init=False, compare=False, repr=False)

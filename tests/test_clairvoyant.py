@@ -84,6 +84,21 @@ def test_the_solver_reaches_the_optimum_of_a_window_and_stays_in_the_box() -> No
     assert costs[-1] == pytest.approx(best, rel=0.02)
 
 
+def test_a_failed_line_search_shortens_the_next_step_within_the_budget() -> None:
+    # From the optimum with the longest spectral step, every trial (1, 1/2, 1/4) goes
+    # uphill: one solver step keeps the start and hands back a step 2**LINE_TRIALS shorter,
+    # and a second step goes on from there (a search that gave up would keep the start).
+    d = cv.design(road(1.5), 1e-3)._replace(first=0)
+    prob = horizon.Problem(d)
+    weights = np.array([1.0, 0.0, 0.5, 1.0]) / cv.fixed_damper_sums(d, C_FIXED)
+    best = horizon.plan(prob, weights, np.full(prob.periods, 0.3), 300).share
+    at_best = float(weights @ prob.sums(best * d.u_max))
+    kept = horizon.plan(prob, weights, best, 1, step=horizon.MAX_STEP)
+    assert np.array_equal(kept.share, best) and kept.cost == at_best
+    assert kept.step == horizon.MAX_STEP * 0.5 ** horizon.LINE_TRIALS
+    assert horizon.plan(prob, weights, best, 2, step=horizon.MAX_STEP).cost < at_best
+
+
 def test_the_design_model_at_a_fixed_damping_is_the_firmware_plants_passive_damper() -> None:
     # The design model (the controller's linear plant, contact blended) against the
     # firmware's plant with its own damper at the same c, simulated independently.
