@@ -310,8 +310,8 @@ def _spg(x, step, iterations, weights, u_max, ad, bf, br, bc, vrow, oc, of, orr,
                 break
             a *= 0.5
         if not accepted:
-            # No sufficient decrease along this direction: keep x, and take the next step
-            # as short as the shortest trial (x - step g projected is another direction).
+            # No sufficient decrease along this direction: keep x, and start the next step
+            # 2**LINE_TRIALS times shorter (x - step g projected is another direction).
             step = max(MIN_STEP, step * 0.5 ** LINE_TRIALS)
             continue
         _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
