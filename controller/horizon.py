@@ -276,7 +276,8 @@ def design_model(plant: PlantModel, dt_s: float, block: int, *, sbds: bool, c0: 
 @njit(cache=True, error_model="numpy")
 def _spg(x, step, iterations, weights, u_max, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr,
          first, block, c0, dead_v, f_cap, xs, sums, grad, x0, x_end):  # pragma: no cover
-    # plan()'s solver on the shares x (in place); returns the last spectral step and the cost at x.
+    # plan()'s solver on the shares x (in place); returns the next step (the last spectral
+    # one, or that shortened by a failed search) and the cost at x.
     n_u = x.shape[0]
     u, g, xn, d = np.empty(n_u), np.empty(n_u), np.empty(n_u), np.empty(n_u)
     recent = np.empty(NONMONOTONE)
@@ -336,7 +337,7 @@ class Plan(NamedTuple):
     """What :func:`plan` found."""
 
     share: np.ndarray  # the damping shares, each within [0, 1]
-    step: float        # the last spectral step, to start the next plan with
+    step: float        # the next step (the last spectral one, or shortened by a failed search)
     cost: float        # the cost at ``share`` (not finite: a state the model cannot follow)
 
 
@@ -346,10 +347,12 @@ def plan(problem: Problem, weights: np.ndarray, share: np.ndarray, iterations: i
     (each within [0, 1]) by at most ``iterations`` steps of the spectral projected
     gradient, from ``share`` (a warm start), with a non-monotone Armijo line search (over
     the last :data:`NONMONOTONE` costs, at most :data:`LINE_TRIALS` trial steps halving from
-    1; where none decreases enough, the next step starts that much shorter); compiled, one
-    forward pass a trial point and one backward pass a step taken: at most ``1 + iterations
-    * LINE_TRIALS`` forward and ``1 + iterations`` backward passes. A start whose cost is not
-    finite is returned as it is.
+    1; where none decreases enough, the next step starts ``2**LINE_TRIALS`` times
+    shorter); compiled, one forward pass a trial point and one backward pass a step taken:
+    at most ``1 + iterations * LINE_TRIALS`` forward and ``1 + iterations`` backward passes.
+    A start whose cost is not finite is returned as it is. ``problem``'s buffers (its
+    :attr:`Problem.final_state`) are as the last forward pass left them: after a failed
+    search, a rejected trial's, not ``share``'s.
     """
     x = np.clip(np.asarray(share, dtype=float), 0.0, 1.0)
     step, cost = _spg(x, float(step), int(iterations), np.asarray(weights, dtype=float), float(problem.d.u_max),

@@ -495,7 +495,7 @@ class ClippedLqr(BoundedLaw):
 class _Workspace:
     """What :class:`RecedingHorizon` carries from one period to the next: the design
     problem (its state and road buffers filled each period), the cost's weights, and the
-    solver's warm start (the last plan shifted by a period, and its last spectral step)."""
+    solver's warm start (the last plan shifted by a period, and its next step)."""
 
     def __init__(self, problem: Any, weights: Any, start: Any) -> None:
         self.problem, self.weights, self.start = problem, weights, start

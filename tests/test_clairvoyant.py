@@ -84,7 +84,7 @@ def test_the_solver_reaches_the_optimum_of_a_window_and_stays_in_the_box() -> No
     assert costs[-1] == pytest.approx(best, rel=0.02)
 
 
-def test_a_failed_line_search_shortens_the_next_step_within_the_budget() -> None:
+def test_a_failed_line_search_shortens_the_next_step_and_goes_on() -> None:
     # From the optimum with the longest spectral step, every trial (1, 1/2, 1/4) goes
     # uphill: one solver step keeps the start and hands back a step 2**LINE_TRIALS shorter,
     # and a second step goes on from there (a search that gave up would keep the start).
