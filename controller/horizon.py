@@ -274,22 +274,20 @@ def design_model(plant: PlantModel, dt_s: float, block: int, *, sbds: bool, c0: 
 
 
 @njit(cache=True, error_model="numpy")
-def _spg(x, step, iterations, weights, u_max, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr,
-         first, block, c0, dead_v, f_cap, xs, sums, grad, x0, x_end):  # pragma: no cover
-    # plan()'s solver on the shares x (in place); returns the next step (the last spectral
-    # one, or that shortened by a failed search) and the cost at x.
+def _spg(x, step, iterations, weights, u_max, model, xs, sums, grad, x0, x_end):  # pragma: no cover
+    # plan()'s solver on the shares x (in place), the passes' model arguments in the tuple
+    # model (Problem's); returns the next step (the last spectral one, or that shortened by
+    # a failed search) and the cost at x.
     n_u = x.shape[0]
     u, g, xn, d = np.empty(n_u), np.empty(n_u), np.empty(n_u), np.empty(n_u)
     recent = np.empty(NONMONOTONE)
     u[:] = x * u_max
-    _forward(u, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0, dead_v,
-             f_cap, xs, sums, x0, x_end)
+    _forward(u, *model, xs, sums, x0, x_end)
     cost = np.dot(weights, sums)
     if not np.isfinite(cost):
         return step, cost  # a state the model cannot follow: the caller decides
     recent[0] = cost
-    _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
-              dead_v, f_cap, xs, grad)
+    _backward(u, weights, *model, xs, grad)
     g[:] = grad * u_max
     kept = 1
     for _ in range(iterations):
@@ -303,8 +301,7 @@ def _spg(x, step, iterations, weights, u_max, ad, bf, br, bc, vrow, oc, of, orr,
         for _ in range(LINE_TRIALS):
             xn[:] = x + a * d
             u[:] = xn * u_max
-            _forward(u, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
-                     dead_v, f_cap, xs, sums, x0, x_end)
+            _forward(u, *model, xs, sums, x0, x_end)
             fn = np.dot(weights, sums)
             if fn <= worst + ARMIJO * a * slope:  # False for a NaN cost
                 accepted = True
@@ -315,8 +312,7 @@ def _spg(x, step, iterations, weights, u_max, ad, bf, br, bc, vrow, oc, of, orr,
             # 2**LINE_TRIALS times shorter (x - step g projected is another direction).
             step = max(MIN_STEP, step * 0.5 ** LINE_TRIALS)
             continue
-        _backward(u, weights, ad, bf, br, bc, vrow, oc, of, orr, oco, dfm, stroke, width, vr, first, block, c0,
-                  dead_v, f_cap, xs, grad)
+        _backward(u, weights, *model, xs, grad)
         sy = 0.0
         ss = 0.0
         for i in range(n_u):
@@ -356,5 +352,5 @@ def plan(problem: Problem, weights: np.ndarray, share: np.ndarray, iterations: i
     """
     x = np.clip(np.asarray(share, dtype=float), 0.0, 1.0)
     step, cost = _spg(x, float(step), int(iterations), np.asarray(weights, dtype=float), float(problem.d.u_max),
-                      *problem._model, problem._xs, problem._sums, problem._grad, problem.x0, problem.final_state)
+                      problem._model, problem._xs, problem._sums, problem._grad, problem.x0, problem.final_state)
     return Plan(x, step, float(cost))
