@@ -331,8 +331,11 @@ server.server_close()
 #: protocol (runtime/relay.py, default: a fraction of the CPU per frame) or
 #: python-can-remote's own server with a ``virtual`` bus.
 BRIDGE_SERVERS = ("relay", "can-remote")
+# The relay keeps asammdf out of its process, as the daemons do (controller/daemon.py says
+# why): python-can would import it with pandas, 0.4 s of every bridge start.
 _RELAY_CHILD = f"""
 import sys
+sys.modules.setdefault("asammdf", None)
 sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
 from runtime.relay import main
 sys.exit(main())
