@@ -100,8 +100,10 @@ class UnpackLimits:
 
     Attributes
     ----------
-    max_buffer_size, max_str_len, max_bin_len, max_array_len, max_map_len, max_ext_len : int
-        Passed to :class:`msgpack.Unpacker`.
+    max_buffer_size : int
+        Longest payload decoded at all [bytes].
+    max_str_len, max_bin_len, max_array_len, max_map_len, max_ext_len : int
+        Passed to :func:`msgpack.unpackb`.
     max_depth : int
         Deepest container nesting accepted.
     strict_map_key : bool
@@ -117,23 +119,12 @@ class UnpackLimits:
     max_depth: int = MAX_NESTING_DEPTH
     strict_map_key: bool = True
 
-    def unpacker(self, size_bytes: int | None = None, **kwargs: Any) -> msgpack.Unpacker:
-        """A :class:`msgpack.Unpacker` with these limits (capped at ``size_bytes`` if given).
-
-        Parameters
-        ----------
-        size_bytes : int, optional
-            Size of the whole input when known.
-        **kwargs
-            Further Unpacker arguments (``ext_hook``...).
-        """
-        def cap(limit: int) -> int:
-            return limit if size_bytes is None else max(0, min(limit, size_bytes))
-        return msgpack.Unpacker(
-            max_buffer_size=max(1, cap(self.max_buffer_size)), max_str_len=cap(self.max_str_len),
-            max_bin_len=cap(self.max_bin_len), max_array_len=cap(self.max_array_len),
-            max_map_len=cap(self.max_map_len), max_ext_len=cap(self.max_ext_len),
-            strict_map_key=self.strict_map_key, raw=False, **kwargs)
+    def unpackb_limits(self, size_bytes: int) -> dict[str, int]:
+        """The length limits for :func:`msgpack.unpackb`, each capped at ``size_bytes``, the
+        size of the whole input."""
+        return {"max_str_len": min(self.max_str_len, size_bytes), "max_bin_len": min(self.max_bin_len, size_bytes),
+                "max_array_len": min(self.max_array_len, size_bytes),
+                "max_map_len": min(self.max_map_len, size_bytes), "max_ext_len": min(self.max_ext_len, size_bytes)}
 
 
 #: Limits used for record files.
@@ -218,16 +209,17 @@ def unpack_payload(payload: bytes, limits: UnpackLimits = RECORD_LIMITS) -> Any:
         The payload is not one well-formed msgpack object within the limits (incomplete,
         trailing bytes, too large, too deep, unknown ext type, bad ndarray).
     """
-    unpacker = limits.unpacker(len(payload), ext_hook=_ext_hook)
+    if len(payload) > limits.max_buffer_size:
+        raise ValueError(f"msgpack payload of {len(payload)} bytes exceeds the cap of {limits.max_buffer_size}")
+    # msgpack.unpackb, not an Unpacker a payload: the same limits in a third of the time
+    # (scripts/bench_records.py).
     try:
-        unpacker.feed(payload)
-        obj = unpacker.unpack()
-    except msgpack.OutOfData as exc:
-        raise ValueError("msgpack payload is incomplete") from exc
-    except (msgpack.UnpackException, TypeError) as exc:  # BufferFull, StackError, bad keys
+        obj = msgpack.unpackb(payload, ext_hook=_ext_hook, raw=False, strict_map_key=limits.strict_map_key,
+                              **limits.unpackb_limits(len(payload)))
+    except msgpack.ExtraData as exc:
+        raise ValueError(f"{len(exc.extra)} bytes after the msgpack object") from exc
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:  # incomplete, over a limit, bad ext or key
         raise ValueError(f"msgpack payload rejected: {type(exc).__name__} {exc}".strip()) from exc
-    if unpacker.tell() != len(payload):
-        raise ValueError(f"{len(payload) - unpacker.tell()} bytes after the msgpack object")
     if isinstance(obj, (list, dict)):
         _check_depth(obj, limits.max_depth)
     return obj

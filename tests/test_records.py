@@ -348,6 +348,13 @@ def test_limits_are_capped_by_payload_size() -> None:
         unpack_payload(msgpack.packb(list(range(11))), limits)
 
 
+def test_a_payload_over_the_buffer_cap_is_refused_undecoded() -> None:
+    payload = msgpack.packb(b"x" * 14)  # 16 bytes
+    assert unpack_payload(payload, UnpackLimits(max_buffer_size=16)) == b"x" * 14
+    with pytest.raises(ValueError, match="17 bytes exceeds the cap of 16"):
+        unpack_payload(msgpack.packb(b"x" * 15), UnpackLimits(max_buffer_size=16))
+
+
 # --- recorder killed at random points (RELIABILITY test 7) -------------------------------
 
 def _load_kill_bench(monkeypatch: pytest.MonkeyPatch) -> Any:
