@@ -20,15 +20,21 @@ import numpy as np
 from bench import plots
 from bench.executor import add_executor_arguments, cluster_from_args, map_tasks
 from bench.theory_report import write_theory_report
-from bench.theory_results import (SUSPENSIONS, SWEEP_PARAMS, UNITS, freq_payload, simulate_payload, sweep_point,
-                                  write_csv, write_freq_figures)
+from bench.theory_results import (
+    SUSPENSIONS,
+    SWEEP_PARAMS,
+    UNITS,
+    freq_payload,
+    simulate_payload,
+    sweep_point,
+    write_csv,
+    write_freq_figures,
+)
 from firmware_sim.physics import calibration as cal
 from firmware_sim.physics import frequency as fr
 from firmware_sim.physics.parameters import PUBLIC_KEYS, SuspensionParameters, load_parameters
 from protocols.errors import ConfigError
-from runtime.cli import ArgumentParser, add_debug_argument, run_main
-
-
+from runtime.cli import ArgumentParser, add_debug_argument, list_of, run_main
 
 # -- helpers ---------------------------------------------------------------------------------
 
@@ -270,20 +276,6 @@ def cmd_duty_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def _list_of(name: str, kind: Callable[[str], Any], allowed: str,
-             ok: Callable[[Any], bool]) -> Callable[[str], tuple[Any, ...]]:
-    """An argparse type: a comma-separated list of ``kind``, none empty, each passing ``ok``."""
-    def conv(text: str) -> tuple[Any, ...]:
-        try:
-            values = tuple(kind(x) for x in text.split(",") if x.strip())
-        except ValueError:
-            values = ()
-        if not values or not all(ok(v) for v in values):
-            raise argparse.ArgumentTypeError(f"{name} must be comma-separated {allowed}, got {text!r}")
-        return values
-    return conv
-
-
 def cmd_tune(args: argparse.Namespace) -> int:
     from bench import tuning
 
@@ -409,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--check", action="store_true", help="every law at its shipped gains against the baselines")
     sp.add_argument("--laws", help="with --check: comma-separated laws (default all)")
     sp.add_argument("--roads", default="D60,E40,F20", help="CLASS+km/h, comma-separated (default D60,E40,F20)")
-    sp.add_argument("--seeds", type=_list_of("--seeds", int, "integers >= 0", lambda v: v >= 0),
+    sp.add_argument("--seeds", type=list_of("--seeds", int, "integers >= 0", lambda v: v >= 0),
                     default=(1, 2, 3), help="road and noise seeds (default 1,2,3)")
     sp.add_argument("--duration-s", type=_positive("--duration-s"), default=20.0, help="road length [s]")
     sp.add_argument("--configuration", default="sbds", help="sbds or original")
@@ -422,7 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --check: also the damping optimised with the road known in advance (about 2 min a run)")
     sp.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     sp.add_argument("--pareto", action="store_true", help="with --law: sweep its harvest weight, regeneration on")
-    sp.add_argument("--weights", type=_list_of("--weights", float, "numbers in [0, 1]", lambda v: 0.0 <= v <= 1.0),
+    sp.add_argument("--weights", type=list_of("--weights", float, "numbers in [0, 1]", lambda v: 0.0 <= v <= 1.0),
                     default=(0.0, 0.25, 0.5, 0.75, 1.0),
                     help="with --pareto: harvest weights (default 0,0.25,0.5,0.75,1)")
     sp.set_defaults(func=cmd_tune)

@@ -24,6 +24,20 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
+def list_of(name: str, kind: Callable[[str], Any], allowed: str,
+             ok: Callable[[Any], bool]) -> Callable[[str], tuple[Any, ...]]:
+    """An argparse type: a comma-separated list of ``kind``, none empty, each passing ``ok``."""
+    def conv(text: str) -> tuple[Any, ...]:
+        try:
+            values = tuple(kind(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            values = ()
+        if not values or not all(ok(v) for v in values):
+            raise argparse.ArgumentTypeError(f"{name} must be comma-separated {allowed}, got {text!r}")
+        return values
+    return conv
+
+
 def add_debug_argument(parser: argparse.ArgumentParser) -> None:
     """Add ``--debug`` (show tracebacks instead of one-line errors)."""
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
