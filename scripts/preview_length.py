@@ -13,10 +13,11 @@ engagements) marked where they fail. The figure (``--out``) plots each road's ch
 against the preview, open markers where a constraint is missed.
 
 Neither law is tuned again at the shorter previews: each point is the shipped design,
-given less of the road.
+given less of the road (``--mpc-set`` changes the mpc law's parameters for every point).
 
     python scripts/preview_length.py [--previews 0,0.02,0.05,0.1,0.2,0.3] [--laws mpc,lqr]
-        [--seeds 1,2,3] [--duration-s 20] [--fixed-c 16798] [--jobs 2] [--out DIR]
+        [--mpc-set w_deflection=1.0] [--seeds 1,2,3] [--duration-s 20] [--fixed-c 16798] [--jobs 2]
+        [--out DIR]
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench import tuning  # noqa: E402
+from controller.daemon import parse_set_flags  # noqa: E402
+from controller.laws import parse_law  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
 from runtime.cli import ArgumentParser, add_debug_argument, list_of, run_main  # noqa: E402
 
@@ -62,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=float, default=20.0, help="road length [s] (default 20)")
     p.add_argument("--fixed-c", type=float, default=FIXED_C, help=f"the fixed damper judged against [N*s/m] "
                                                                    f"(default {FIXED_C:g}, tuned)")
+    p.add_argument("--mpc-set", action="append", default=[], metavar="NAME=VALUE",
+                   help="one of the mpc law's parameters for every run (repeatable; e.g. w_deflection=1.0)")
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel (processes; default 2)")
     p.add_argument("--out", type=Path, default=None, help="where the figure goes (default: none)")
     add_debug_argument(p)
@@ -73,6 +78,10 @@ def _main(args: argparse.Namespace) -> int:
     laws = tuple(name.strip() for name in args.laws.split(",") if name.strip())
     if not laws or any(name not in LAW_GAINS for name in laws):
         raise ConfigError(f"--laws {args.laws!r}; allowed: {', '.join(LAW_GAINS)}", key="--laws")
+    gains = {**LAW_GAINS, "mpc": parse_set_flags(args.mpc_set)}
+    for law in laws:  # a bad parameter is told before any run
+        for preview in previews:
+            parse_law(law, {**gains[law], "preview_s": preview})
     settings = tuning.Settings(tuning.parse_roads(args.roads), seeds=args.seeds, duration_s=args.duration_s,
                                jobs=args.jobs)
     labels = [road.label for road in settings.roads]
@@ -82,7 +91,7 @@ def _main(args: argparse.Namespace) -> int:
         reference = evaluator.figures("fixed", {"c": args.fixed_c})
         for law in laws:
             for preview in previews:
-                figures = evaluator.figures(law, {**LAW_GAINS[law], "preview_s": preview})
+                figures = evaluator.figures(law, {**gains[law], "preview_s": preview})
                 rows[law][preview] = tuning.score(figures, reference).change_pct
                 done = sum(len(r) for r in rows.values())
                 elapsed = time.monotonic() - t0
