@@ -242,7 +242,7 @@ def _leaf_type(dotted: str) -> Any:
     parts = dotted.split(".")
     for i, part in enumerate(parts):
         hints = typing.get_type_hints(cls)
-        names = [f.name for f in dataclasses.fields(cls)]
+        names = [f.name for f in dataclasses.fields(cls) if f.init]  # not a law's bound plan (init=False)
         if part not in names:
             where = ".".join(parts[:i]) or "the top level"
             raise KeyError(f"{part!r} is not a key of {where}; allowed: {', '.join(names)}")

@@ -947,6 +947,9 @@ def test_env_and_flag_errors_name_their_source() -> None:
         load_config(None, environ={}, flags={"laws.skyhook.c_sky": -1.0})
     with pytest.raises(ConfigError, match="command line: modes.speed: unknown key"):
         load_config(None, environ={}, flags={"modes.speed": 1})
+    # A law's bound plan (fields not set by the config) is neither settable nor offered.
+    with pytest.raises(ConfigError, match=r"laws\.mpc\.work: unknown key.*allowed: [^;]*iterations$"):
+        load_config(None, environ={}, flags={"laws.mpc.work": 1})
 
 
 def test_relative_actuator_model_is_next_to_the_config(tmp_path: Path) -> None:
