@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controller.config import load_config  # noqa: E402
 from controller.core import ControlCore, StepInputs  # noqa: E402
+from controller.daemon import parse_set_flags  # noqa: E402
 from controller.estimator import SensorSample  # noqa: E402
 from controller.laws import LAW_NAMES, MAX_LAW_PREVIEW_S, PREVIEW_LAWS  # noqa: E402
 from controller.modes import ActuatorStatus  # noqa: E402
@@ -43,6 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=50, help="steps per timed batch (default 50)")
     p.add_argument("--preview-s", type=float, default=0.0,
                    help="also the laws that take a preview with this much of the road ahead [s]")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a controller config value for every law (repeatable; e.g. laws.mpc.horizon_s=0.2)")
     add_debug_argument(p)
     return p
 
@@ -80,7 +83,7 @@ def _body(args: argparse.Namespace) -> int:
     if args.preview_s:
         runs += [(f"{law}+preview{args.preview_s:g}s", law, args.preview_s) for law in laws if law in PREVIEW_LAWS]
     for label, law, preview_s in runs:
-        flags = {"law": law, "rate_hz": args.rate_hz,
+        flags = {"law": law, "rate_hz": args.rate_hz, **parse_set_flags(args.set),
                  **({f"laws.{law}.preview_s": preview_s} if law in PREVIEW_LAWS else {})}
         core = ControlCore.from_config(load_config(None, environ={}, flags=flags))
         inputs = frames(args.steps, core.period_s, preview_s)

@@ -99,6 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="daemons without SCHED_FIFO/mlockall/gc.freeze (the launcher's default is with them)")
     p.add_argument("--bridge-server", choices=BRIDGE_SERVERS, default=BRIDGE_SERVERS[0],
                    help="server of the loopback bridge (default relay; can-remote: python-can-remote's own)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a controller config value, handed to sbds-controller --set (repeatable)")
     p.add_argument("--monitor", action="store_true",
                    help="also record every frame in a monitor client (latency from its bus stamps, frames/s seen)")
     p.add_argument("--live-monitor", action="store_true",
@@ -214,6 +216,8 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         fw_args += ["--preview-s", f"{args.preview_s!r}"]
     if law in PREVIEW_LAWS:  # the law takes what the rig sends: that preview, or none
         ct_args += ["--set", f"laws.{law}.preview_s={args.preview_s!r}"]
+    for item in args.set:
+        ct_args += ["--set", item]
     print(f"{bus} {rate} Hz{' with sbds-monitor' if live_monitor else ''}: {args.duration_s:g} s ...", flush=True)
     frames: list[tuple[float, int, bytes]] = []
     with Hil(workdir, bus=choice, firmware_args=fw_args, controller_args=ct_args,
