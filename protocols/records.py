@@ -169,10 +169,17 @@ def _decode_ndarray(data: bytes) -> np.ndarray:
     return np.frombuffer(raw, dtype=dtype).reshape(tuple(shape)).copy()
 
 
+class _ExtError(ValueError):
+    """A bad ext inside a payload (its message says what): passed on as it is."""
+
+
 def _ext_hook(code: int, data: bytes) -> Any:
     if code != EXT_NDARRAY:
-        raise ValueError(f"unknown msgpack ext type {code} (allowed: {EXT_NDARRAY} = ndarray)")
-    return _decode_ndarray(data)
+        raise _ExtError(f"unknown msgpack ext type {code} (allowed: {EXT_NDARRAY} = ndarray)")
+    try:
+        return _decode_ndarray(data)
+    except ValueError as exc:
+        raise _ExtError(str(exc)) from exc
 
 
 def _default(obj: Any) -> Any:
@@ -211,13 +218,15 @@ def unpack_payload(payload: bytes, limits: UnpackLimits = RECORD_LIMITS) -> Any:
     """
     if len(payload) > limits.max_buffer_size:
         raise ValueError(f"msgpack payload of {len(payload)} bytes exceeds the cap of {limits.max_buffer_size}")
-    # msgpack.unpackb, not an Unpacker a payload: the same limits in a third of the time
-    # (scripts/bench_records.py).
+    # One msgpack.unpackb call, rather than an Unpacker built for each payload: the same
+    # limits, a CAN log's frame decoded in 6.0-6.2 us against 8.4-14.4 (scripts/bench_records.py).
     try:
         obj = msgpack.unpackb(payload, ext_hook=_ext_hook, raw=False, strict_map_key=limits.strict_map_key,
                               **limits.unpackb_limits(len(payload)))
     except msgpack.ExtraData as exc:
         raise ValueError(f"{len(exc.extra)} bytes after the msgpack object") from exc
+    except _ExtError as exc:
+        raise ValueError(str(exc)) from exc
     except (ValueError, TypeError, msgpack.UnpackException) as exc:  # incomplete, over a limit, bad ext or key
         raise ValueError(f"msgpack payload rejected: {type(exc).__name__} {exc}".strip()) from exc
     if isinstance(obj, (list, dict)):
