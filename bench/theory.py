@@ -20,21 +20,15 @@ import numpy as np
 from bench import plots
 from bench.executor import add_executor_arguments, cluster_from_args, map_tasks
 from bench.theory_report import write_theory_report
-from bench.theory_results import (
-    SUSPENSIONS,
-    SWEEP_PARAMS,
-    UNITS,
-    freq_payload,
-    simulate_payload,
-    sweep_point,
-    write_csv,
-    write_freq_figures,
-)
+from bench.theory_results import (SUSPENSIONS, SWEEP_PARAMS, UNITS, freq_payload, simulate_payload, sweep_point,
+                                  write_csv, write_freq_figures)
 from firmware_sim.physics import calibration as cal
 from firmware_sim.physics import frequency as fr
 from firmware_sim.physics.parameters import PUBLIC_KEYS, SuspensionParameters, load_parameters
 from protocols.errors import ConfigError
 from runtime.cli import ArgumentParser, add_debug_argument, list_of, run_main
+
+
 
 # -- helpers ---------------------------------------------------------------------------------
 

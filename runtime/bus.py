@@ -332,7 +332,8 @@ server.server_close()
 #: python-can-remote's own server with a ``virtual`` bus.
 BRIDGE_SERVERS = ("relay", "can-remote")
 # The relay keeps asammdf out of its process, as the daemons do (controller/daemon.py says
-# why): python-can would import it with pandas, 0.4 s of every bridge start.
+# why): python-can would import it with pandas, about 0.5 s of every bridge start
+# (scripts/bench_startup.py).
 _RELAY_CHILD = f"""
 import sys
 sys.modules.setdefault("asammdf", None)

@@ -25,7 +25,7 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def list_of(name: str, kind: Callable[[str], Any], allowed: str,
-             ok: Callable[[Any], bool]) -> Callable[[str], tuple[Any, ...]]:
+            ok: Callable[[Any], bool]) -> Callable[[str], tuple[Any, ...]]:
     """An argparse type: a comma-separated list of ``kind``, none empty, each passing ``ok``."""
     def conv(text: str) -> tuple[Any, ...]:
         try:

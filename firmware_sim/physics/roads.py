@@ -421,8 +421,8 @@ def generate_road(spec: RoadSpec) -> RoadProfile:
         e = rng.standard_normal(n + 1)
         e[0] *= math.sqrt(var_m2)  # start stationary: no run-in transient to discard
         e[1:] *= math.sqrt(var_m2 * (1.0 - a * a))
-        # Imported here: scipy.signal costs every firmware start 0.8 s, and a rig's drives
-        # come uploaded (scripts/bench_startup.py).
+        # Imported here: scipy.signal costs every firmware start 0.8 s or more, and a rig's
+        # drives come uploaded (scripts/bench_startup.py).
         from scipy.signal import lfilter
 
         z = lfilter([1.0], [1.0, -a], e)  # one extra sample so every vr[k] is a forward difference
