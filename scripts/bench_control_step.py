@@ -78,12 +78,18 @@ def _body(args: argparse.Namespace) -> int:
     if args.preview_s and not set(laws) & set(PREVIEW_LAWS):
         raise ConfigError(f"--preview-s {args.preview_s:g} with --laws {args.laws}; allowed: laws that include one "
                           f"that takes a preview ({', '.join(PREVIEW_LAWS)})")
+    extra = parse_set_flags(args.set)
+    own = [key for key in extra if key in ("law", "rate_hz") or key.endswith(".preview_s")]
+    if own:
+        raise ConfigError(f"{own[0]} is this benchmark's own; allowed: --laws, --rate-hz, --preview-s for it",
+                          key="--set")
+    load_config(None, environ={}, flags=extra)  # a bad key or value is told before any law runs
     print(f"control step, {args.rate_hz:g} Hz, {args.steps} steps in batches of {args.batch} [us per step]")
     runs = [(law, law, 0.0) for law in laws]
     if args.preview_s:
         runs += [(f"{law}+preview{args.preview_s:g}s", law, args.preview_s) for law in laws if law in PREVIEW_LAWS]
     for label, law, preview_s in runs:
-        flags = {"law": law, "rate_hz": args.rate_hz, **parse_set_flags(args.set),
+        flags = {"law": law, "rate_hz": args.rate_hz, **extra,
                  **({f"laws.{law}.preview_s": preview_s} if law in PREVIEW_LAWS else {})}
         core = ControlCore.from_config(load_config(None, environ={}, flags=flags))
         inputs = frames(args.steps, core.period_s, preview_s)

@@ -55,6 +55,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.launch import BusChoice, Hil  # noqa: E402
+from controller.config import load_config  # noqa: E402
+from controller.daemon import parse_set_flags  # noqa: E402
 from controller.laws import LAW_NAMES, MAX_LAW_PREVIEW_S, PREVIEW_LAWS  # noqa: E402
 from protocols.can_codec import Codec  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
@@ -477,6 +479,12 @@ def _body(args: argparse.Namespace) -> int:
         raise ConfigError(f"--pairs {args.pairs}; allowed: 1..20, more than 1 only with --live-monitor")
     if args.pin and len(os.sched_getaffinity(0)) < 2:
         raise ConfigError(f"--pin with {len(os.sched_getaffinity(0))} CPU; allowed: two CPUs or more", key="--pin")
+    extra = parse_set_flags(args.set)
+    own = [key for key in extra if key in ("law", "rate_hz", "clock") or key.endswith(".preview_s")]
+    if own:
+        raise ConfigError(f"{own[0]} is this benchmark's own; allowed: --law, --rates, --preview-s for it",
+                          key="--set")
+    load_config(None, environ={}, flags=extra)  # a bad key or value is told before any HIL starts
     logging.basicConfig(level=logging.ERROR)
     os.environ["SBDS_BRIDGE_SERVER"] = args.bridge_server
     print(f"bench_loop: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start; "

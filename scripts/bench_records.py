@@ -4,8 +4,8 @@
 The bench records every frame of a test crash-safe (:class:`bench.recorder.CanLogger`, one
 record a frame) and converts the log to BLF after the test (:func:`bench.recorder.can_log_to_blf`),
 on the campaign's critical path; the paper campaign logs about 500 000 frames. This times,
-per frame, on a synthetic log of ``--frames`` frames shaped like a lockstep test's (ids,
-8-byte payloads, 2 ms periods):
+per frame, on a synthetic log of ``--frames`` frames shaped like a lockstep test's (its
+frame ids in turn, 8-byte payloads, five frames a 2 ms period):
 
 - **decode**: :func:`protocols.records.unpack_payload` of one frame's record;
 - **append**: one frame into a :class:`protocols.records.RecordWriter` (what the receive
@@ -59,7 +59,8 @@ def best_us(fn: Callable[[], object], count: int, rounds: int) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--frames", type=int, default=33_000, help="frames in the log (default 33 000: a 10 s lockstep test)")
+    p.add_argument("--frames", type=int, default=33_000,
+                   help="frames in the log (default 33 000, about what a 10 s random-road test logs)")
     p.add_argument("--rounds", type=int, default=5, help="rounds per figure, the best kept (default 5)")
     add_debug_argument(p)
     return p

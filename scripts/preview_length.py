@@ -26,6 +26,7 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
+from typing import Any
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -53,10 +54,9 @@ def _cell(change: dict[str, float]) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--previews", type=list_of("--previews", float, "numbers from 0 to 0.3 (s, the mpc law's window)",
-                                              lambda v: 0.0 <= v <= 0.3),
-                   default=(0.0, 0.02, 0.05, 0.1, 0.2, 0.3), help="road previews [s], comma-separated "
-                                                                   "(default 0,0.02,0.05,0.1,0.2,0.3)")
+    p.add_argument("--previews", type=list_of("--previews", float, "numbers >= 0 (s)", lambda v: v >= 0.0),
+                   default=(0.0, 0.02, 0.05, 0.1, 0.2, 0.3), help="road previews [s], comma-separated, each within "
+                                                                   "the laws' (default 0,0.02,0.05,0.1,0.2,0.3)")
     p.add_argument("--laws", default="mpc,lqr", help=f"laws, comma-separated ({', '.join(LAW_GAINS)})")
     p.add_argument("--roads", default=tuning.BENCH_ROADS_TEXT,
                    help=f"CLASS+km/h, comma-separated (default {tuning.BENCH_ROADS_TEXT})")
@@ -73,15 +73,41 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _mpc_settings(items: Sequence[str]) -> dict[str, Any]:
+    """``--mpc-set`` items as the mpc law's parameters (the preview is the study's own)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, _ = item.partition("=")
+        if not sep or not name.strip():
+            raise ConfigError(f"{item!r}; allowed: NAME=VALUE, e.g. w_deflection=1.0", key="--mpc-set")
+        if name.strip() == "preview_s":
+            raise ConfigError("preview_s is what the study varies; allowed: --previews", key="--mpc-set")
+        out.update(parse_set_flags([item]))
+    return out
+
+
+def _check(law: str, params: dict[str, Any], flag: str) -> None:
+    """Build ``law`` with ``params``, or one line naming ``flag`` and what is wrong."""
+    try:
+        parse_law(law, params)
+    except ConfigError as exc:
+        raise ConfigError(f"{law} law: {exc}", key=flag) from None
+
+
 def _main(args: argparse.Namespace) -> int:
-    previews = args.previews
+    previews = tuple(sorted(set(args.previews)))
     laws = tuple(name.strip() for name in args.laws.split(",") if name.strip())
     if not laws or any(name not in LAW_GAINS for name in laws):
         raise ConfigError(f"--laws {args.laws!r}; allowed: {', '.join(LAW_GAINS)}", key="--laws")
-    gains = {**LAW_GAINS, "mpc": parse_set_flags(args.mpc_set)}
-    for law in laws:  # a bad parameter is told before any run
+    if args.mpc_set and "mpc" not in laws:
+        raise ConfigError(f"--mpc-set with --laws {args.laws}; allowed: laws that include mpc", key="--mpc-set")
+    gains = {**LAW_GAINS, "mpc": _mpc_settings(args.mpc_set)}
+    # Every bad value is told before any run, naming its flag.
+    _check("fixed", {"c": args.fixed_c}, "--fixed-c")
+    for law in laws:
         for preview in previews:
-            parse_law(law, {**gains[law], "preview_s": preview})
+            _check(law, {**gains[law], "preview_s": preview}, "--mpc-set" if law == "mpc" and args.mpc_set
+                   else "--previews")
     settings = tuning.Settings(tuning.parse_roads(args.roads), seeds=args.seeds, duration_s=args.duration_s,
                                jobs=args.jobs)
     labels = [road.label for road in settings.roads]
@@ -100,7 +126,8 @@ def _main(args: argparse.Namespace) -> int:
                       + f" (elapsed {elapsed / 60:.1f} min, ETA {elapsed / done * (total - done) / 60:.1f} min)",
                       flush=True)
     print(f"\nRMS sprung acceleration against the fixed damper ({args.fixed_c:g} N*s/m), mean of seeds "
-          f"{','.join(map(str, args.seeds))}, {args.duration_s:g} s, with SBDS; in brackets a cell's constraints where it misses one")
+          f"{','.join(map(str, args.seeds))}, {args.duration_s:g} s, with SBDS; in brackets a cell's constraints "
+          "where it misses one")
     print(f"| law | preview [s] | {' | '.join(labels)} |")
     print("|---|---|" + "---|" * len(labels))
     for law in laws:
