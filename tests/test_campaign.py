@@ -431,9 +431,9 @@ def test_the_preview_campaign_runs_its_preview_tests_on_a_rig_with_the_preview(p
 
     c = cp.load_campaign(CAMPAIGNS / "preview.toml", params=params)
     preview = [t for t in c.tests if t.preview_s]
-    assert len(c.tests) == 36 and len(preview) == 18 and {t.preview_s for t in preview} == {0.3}
+    assert len(c.tests) == 45 and len(preview) == 27 and {t.preview_s for t in preview} == {0.1, 0.3}
     assert {(t.control_law, t.preview_s) for t in c.tests} == {("fixed", 0.0), ("lqr", 0.0), ("lqr", 0.3),
-                                                              ("mpc", 0.3)}
+                                                              ("mpc", 0.3), ("mpc", 0.1)}
     # Its verdict judges the mpc law against issue 13's targets.
     targets = c.header.targets
     assert (targets.law, targets.law_sprung_acc_change_pct, targets.law_dynamic_load_change_pct,
@@ -453,6 +453,10 @@ def test_the_preview_campaign_runs_its_preview_tests_on_a_rig_with_the_preview(p
     mpc = c.test("random_road_E40_seed2_mpc_preview0.3s_sbds")  # the same rig as lqr's preview tests
     assert CampaignRunner.session_key_of(params, mpc) == CampaignRunner.session_key_of(params, t)
     assert "laws.mpc.preview_s=0.3" in CampaignRunner._controller_args(runner, mpc, None)
+    short = c.test("random_road_E40_seed2_preview0.1s_sbds")  # a rig of its own: a shorter preview
+    assert CampaignRunner.session_key_of(params, short) != CampaignRunner.session_key_of(params, mpc)
+    assert {"laws.mpc.preview_s=0.1", "laws.mpc.w_deflection=1.0"} <= set(CampaignRunner._controller_args(runner,
+                                                                                                       short, None))
     assert t.meta()["preview_s"] == 0.3 and t.meta()["gains"]["q_load"] == 1.78564 and "gains" not in plain.meta()
 
 
