@@ -305,6 +305,17 @@ BOMBS = {
 }
 
 
+@pytest.mark.parametrize(("payload", "words"), [
+    (_ndarray_ext("|O", [1], b"\x00" * 8), "ndarray dtype '|O' not allowed"),
+    (_ndarray_ext("<f8", ["x" * 70], b""), "70 exceeds max_str_len(64)"),
+    (msgpack.packb(msgpack.ExtType(42, b"xyz")), "unknown msgpack ext type 42"),
+])
+def test_a_bad_ext_is_refused_in_one_line_that_says_what(payload: bytes, words: str) -> None:
+    with pytest.raises(ValueError) as info:
+        unpack_payload(payload)
+    assert words in str(info.value) and str(info.value).count("msgpack payload rejected") <= 1
+
+
 def read_with_peak_memory(data: bytes) -> tuple[RecordReadResult, int]:
     """Read records from ``data``; also return the peak bytes Python allocated meanwhile."""
     tracemalloc.start()
