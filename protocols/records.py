@@ -227,7 +227,7 @@ def unpack_payload(payload: bytes, limits: UnpackLimits = RECORD_LIMITS) -> Any:
         raise ValueError(f"{len(exc.extra)} bytes after the msgpack object") from exc
     except _ExtError as exc:
         raise ValueError(str(exc)) from exc
-    except (ValueError, TypeError, msgpack.UnpackException) as exc:  # incomplete, over a limit, bad ext or key
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:  # incomplete, over a limit, a bad byte or key
         raise ValueError(f"msgpack payload rejected: {type(exc).__name__} {exc}".strip()) from exc
     if isinstance(obj, (list, dict)):
         _check_depth(obj, limits.max_depth)
