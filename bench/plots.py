@@ -60,7 +60,8 @@ def curves(path: Path, freq_hz: np.ndarray, series: Mapping[str, np.ndarray], *,
 
 
 def xy(path: Path, series: Mapping[str, tuple[np.ndarray, np.ndarray]], *, title: str, xlabel: str,
-       ylabel: str, styles: Mapping[str, str] | None = None, logx: bool = False, logy: bool = False) -> Path:
+       ylabel: str, styles: Mapping[str, str] | None = None, colours: Mapping[str, str] | None = None,
+       logx: bool = False, logy: bool = False) -> Path:
     """Plain x-y figure (force-displacement loops, damping against duty, frequency points, time traces).
 
     Parameters
@@ -71,12 +72,16 @@ def xy(path: Path, series: Mapping[str, tuple[np.ndarray, np.ndarray]], *, title
         Label -> (x, y) (labels whose first word names a suspension get its colour).
     styles : mapping, optional
         Label -> matplotlib format (``"o"``, ``"--"``; default a line).
+    colours : mapping, optional
+        Label -> colour, over the suspension's (a label starting with ``_`` stays out of
+        the legend).
     logx, logy : bool
         Logarithmic axes.
     """
     fig, ax = plt.subplots(figsize=(7.0, 4.5))
     for label, (x, y) in series.items():
-        ax.plot(x, y, (styles or {}).get(label, "-"), label=label, color=COLOURS.get(label.split(" ")[0]), lw=1.3)
+        colour = (colours or {}).get(label, COLOURS.get(label.split(" ")[0]))
+        ax.plot(x, y, (styles or {}).get(label, "-"), label=label, color=colour, lw=1.3)
     return _finish(fig, ax, path, title=title, xlabel=xlabel, ylabel=ylabel, logx=logx, logy=logy)
 
 

@@ -10,7 +10,7 @@ flat) and ``lqr`` at the preview design's gains (``bench.tuning.PREVIEW_GAINS``)
 cell is the mean over the seeds of the change against the fixed damper, with the
 constraints of ``tune`` (load and deflection each at most 5 % higher, no more end-stop
 engagements) marked where they fail. The figure (``--out``) plots each road's change
-against the preview, open markers where a constraint is missed.
+against the preview, an X where a constraint is missed.
 
 Neither law is tuned again at the shorter previews: each point is the shipped design,
 given less of the road (``--mpc-set`` changes the mpc law's parameters for every point).
@@ -26,8 +26,8 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -141,32 +141,30 @@ def _main(args: argparse.Namespace) -> int:
 
 def write_figure(path: Path, rows: dict[str, dict[float, dict[str, dict[str, float]]]],
                  labels: Sequence[str]) -> Path:
-    """Each law's and road's RMS sprung acceleration change against the preview, with the -15 % target."""
-    import matplotlib
+    """Each law's and road's RMS sprung acceleration change against the preview (a colour
+    per road, mpc solid, lqr dashed), the cells that miss a constraint crossed, and the
+    -15 % target."""
+    from bench import plots
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7.0, 4.2))
-    for law, marker in zip(rows, "os^v"):
-        for label, colour in zip(labels, ("C0", "C1", "C2", "C3", "C4")):
-            previews = sorted(rows[law])
-            ax.plot([1e3 * p for p in previews], [rows[law][p][label]["sprung_acc"] for p in previews],
-                    marker=marker, color=colour, linestyle="-" if law == "mpc" else "--", label=f"{law} {label}")
+    series: dict[str, tuple[list[float], list[float]]] = {}
+    styles: dict[str, str] = {}
+    colours: dict[str, str] = {"target -15 %": "black"}
+    for law in rows:
+        previews = sorted(rows[law])
+        for label, colour in zip(labels, ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple")):
+            name = f"{law} {label}"
+            series[name] = ([1e3 * p for p in previews], [rows[law][p][label]["sprung_acc"] for p in previews])
+            styles[name], colours[name] = ("o-" if law == "mpc" else "s--"), colour
             missed = [p for p in previews if not tuning.meets_constraints(rows[law][p][label])]
-            ax.plot([1e3 * p for p in missed], [rows[law][p][label]["sprung_acc"] for p in missed], marker=marker,
-                    color=colour, markerfacecolor="white", linestyle="none")
-    ax.axhline(-15.0, color="k", linewidth=0.8, linestyle=":", label="target -15 %")
-    ax.set_xlabel("road preview [ms]")
-    ax.set_ylabel("RMS sprung acceleration against the fixed damper [%]")
-    ax.set_title("How much road preview the laws need (with SBDS; open: a constraint missed)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+            if missed:  # drawn over the line, out of the legend
+                series[f"_{name} missed"] = ([1e3 * p for p in missed],
+                                             [rows[law][p][label]["sprung_acc"] for p in missed])
+                styles[f"_{name} missed"], colours[f"_{name} missed"] = "X", "black"
+    top = 1e3 * max(max(r) for r in rows.values())
+    series["target -15 %"], styles["target -15 %"] = ([0.0, top], [-15.0, -15.0]), ":"
+    return plots.xy(path, series, title="How much road preview the laws need (with SBDS; X: a constraint missed)",
+                    xlabel="road preview [ms]", ylabel="RMS sprung acceleration against the fixed damper [%]",
+                    styles=styles, colours=colours)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
