@@ -13,13 +13,9 @@ SIGTERM/SIGINT: the core is told to stop, a PASSIVE command goes out, exit code 
 from __future__ import annotations
 
 if __name__ == "__main__":
-    import sys
+    from runtime.lean_start import keep_asammdf_out
 
-    # python-can imports asammdf (and with it pandas) at `import can` whenever it is
-    # installed, for its MF4 log format: 1.5-2 s of every daemon start on this machine,
-    # and a campaign restarts the controller for every law or damping. A daemon never
-    # reads or writes MDF4 (sbds-bench export does), so it keeps asammdf out.
-    sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]
+    keep_asammdf_out()  # before anything imports can
 
 import argparse
 import array

@@ -331,13 +331,12 @@ server.server_close()
 #: protocol (runtime/relay.py, default: a fraction of the CPU per frame) or
 #: python-can-remote's own server with a ``virtual`` bus.
 BRIDGE_SERVERS = ("relay", "can-remote")
-# The relay keeps asammdf out of its process, as the daemons do (controller/daemon.py says
-# why): python-can would import it with pandas, about 0.5 s of every bridge start
-# (scripts/bench_startup.py).
+# The relay keeps asammdf out of its process, as the daemons do (runtime/lean_start.py).
 _RELAY_CHILD = f"""
 import sys
-sys.modules.setdefault("asammdf", None)
 sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
+from runtime.lean_start import keep_asammdf_out
+keep_asammdf_out()
 from runtime.relay import main
 sys.exit(main())
 """

@@ -91,3 +91,15 @@ def test_a_daemon_that_dies_before_it_starts_is_reported_at_once(tmp_path):
             hil.wait_started()
     finally:
         _stop(hil)
+
+
+def test_the_hil_processes_start_without_python_cans_mdf4_support(tmp_path):
+    # runtime/lean_start.py: the bridge, the firmware and the controller keep asammdf (and
+    # pandas) out; either would show as a mapped pandas extension module in the process.
+    with Hil(tmp_path, firmware_args=["--clock", "lockstep", "--rig-port", "0", "--daq-port", "0"],
+             controller_args=["--clock", "lockstep"]) as hil:
+        assert hil.bridge is not None and hil.bridge.pid is not None
+        pids = {"bridge": hil.bridge.pid, **{name: child.proc.pid for name, child in hil.children.items()}}
+        assert set(pids) == {"bridge", "firmware", "controller"}
+        maps = {name: Path(f"/proc/{pid}/maps").read_text() for name, pid in pids.items()}
+    assert {name: "pandas" in text or "asammdf" in text for name, text in maps.items()} == dict.fromkeys(pids, False)
