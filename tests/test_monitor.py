@@ -19,8 +19,16 @@ import pytest
 from bokeh.document import Document
 
 from bench.monitor.cli import URL_LINE_PREFIX
-from bench.monitor.feed import MIN_DAMPING_SPEED_RAD_S, BusFeed, Severity, Table, delivered_damping, harvested_power
-from bench.monitor.page import MonitorSession, peak_decimate
+from bench.monitor.feed import (
+    MIN_DAMPING_SPEED_RAD_S,
+    BusFeed,
+    Event,
+    Severity,
+    Table,
+    delivered_damping,
+    harvested_power,
+)
+from bench.monitor.page import MonitorSession, add_events, events_html, peak_decimate
 from bench.monitor.server import MonitorServer, MonitorServerError
 from controller.damping import load_actuator_model
 from protocols.can_codec import Codec
@@ -181,13 +189,43 @@ def test_a_session_streams_what_the_feed_received(feed):
     session = MonitorSession(doc, feed, bus_label="virtual")
     data = session.sources["SensorFrame"].data
     assert max(data["SprungAcc"]) == pytest.approx(4.9)
-    assert 'id="actuator-mode"' in session.header.text and ">ENERGY<" in session.header.text
+    assert 'id="actuator-mode"' in session.live.header and ">ENERGY<" in session.live.header
+    first = session.header.text
+    assert first == session.live.header  # the page loads with the first one
     session.set_paused(True)
     feed.handle(tx.frame("SensorFrame", T0 + 0.06, PlantStep=60, SprungAcc=9.0))
     session.update()
+    # later ones go by LiveHtml: a Div's new text would lay the whole page out again
+    assert session.header.text == first and "PAUSED" in session.live.header
     assert max(session.sources["SensorFrame"].data["SprungAcc"]) == pytest.approx(4.9)
     session.set_paused(False)
     assert max(session.sources["SensorFrame"].data["SprungAcc"]) == pytest.approx(9.0)
+
+
+def test_a_mode_flipping_every_few_periods_is_one_row_and_a_fault_stays_in_view():
+    def flips(t0: float, n: int) -> list[Event]:
+        out = []
+        for k in range(n):
+            a, b = ("ENERGY", "REGEN") if k % 2 == 0 else ("REGEN", "ENERGY")
+            out.append(Event(t0 + k * 0.004, "ControllerCommand", f"requested mode {a} -> {b}", Severity.INFO))
+            out.append(Event(t0 + k * 0.004 + 0.001, "ActuatorStatus", f"mode {a} -> {b}", Severity.INFO))
+        return out
+
+    rows = add_events([], flips(T0, 300), keep=20)
+    assert [(r.event.source, r.count) for r in rows] == [("ActuatorStatus", 300), ("ControllerCommand", 300)]
+    assert rows[1].text.startswith("requested mode REGEN <-> ENERGY: 300 changes since ")
+    assert rows[1].text.endswith(", now ENERGY") and "300 changes" in events_html(rows)
+    fault = Event(T0 + 2.0, "ControllerHeartbeat", "fault OVERRUNS set", Severity.FAULT)
+    rows = add_events(rows, [fault, *flips(T0 + 2.1, 500)], keep=20)
+    assert [r.count for r in rows] == [500, 500, 1, 300, 300]  # the flips after the fault: rows of their own
+    assert rows[2].event is fault
+    other = Event(T0 + 5.0, "ActuatorStatus", "mode ENERGY -> PASSIVE", Severity.INFO)
+    rows = add_events(rows, [other, *flips(T0 + 6.0, 3)], keep=20)
+    # the actuator's flips after its other change: a new row; the controller's go on in theirs
+    assert [(r.event.source[0], r.count) for r in rows] == [("A", 3), ("C", 503), ("A", 1), ("A", 500), ("C", 1),
+                                                            ("A", 300), ("C", 300)]
+    assert rows[2].event is other
+    assert len(add_events(rows, [fault] * 30, keep=20)) == 20
 
 
 def test_a_browser_that_does_not_keep_up_gets_fewer_updates_and_loses_nothing(feed):
@@ -197,8 +235,8 @@ def test_a_browser_that_does_not_keep_up_gets_fewer_updates_and_loses_nothing(fe
     feed.handle(tx.frame("SensorFrame", T0, PlantStep=1, SprungAcc=1.5))
     session.update()
     assert session.skipped == 1 and not session.sources["SensorFrame"].data["SprungAcc"]
-    stamp = re.search(r'data-rendered="([0-9.]+)"', session.header.text).group(1)
-    session._acknowledged(f'<span id="page-lag" data-acked="{stamp}">page lag 3 ms</span>')
+    stamp = re.search(r'data-rendered="([0-9.]+)"', session.live.header).group(1)
+    session.live.acked = float(stamp)  # as the browser's PAGE_LAG_JS sets it
     feed.handle(tx.frame("SensorFrame", T0 + 1e-3, PlantStep=2, SprungAcc=2.5))
     session.update()
     assert session.skipped == 1 and list(session.sources["SensorFrame"].data["SprungAcc"]) == [1.5, 2.5]

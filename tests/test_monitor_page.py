@@ -60,10 +60,10 @@ return {n: n, t: Array.from(t.slice(Math.max(0, n - 50))), y: Array.from(y.slice
 #: PASSIVE: when the page showed it, apart from how late a script of the test gets to run
 #: on a busy page.
 PASSIVE_STAMP_JS = """
-const header = Bokeh.documents[0].get_model_by_name('header');
+const live = Bokeh.documents[0].get_model_by_name('live-html');
 window.sbdsPassiveShownS = null;
-header.connect(header.properties.text.change, () => {
-  if (window.sbdsPassiveShownS === null && header.text.includes('>PASSIVE<')) window.sbdsPassiveShownS = Date.now() / 1000;
+live.connect(live.properties.header.change, () => {
+  if (window.sbdsPassiveShownS === null && live.header.includes('>PASSIVE<')) window.sbdsPassiveShownS = Date.now() / 1000;
 });
 """
 CLICK_JS = """

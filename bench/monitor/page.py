@@ -3,14 +3,17 @@
 Every :data:`UPDATE_INTERVAL_MS` the session streams what the feed received since its last
 look into its plots (1 kHz streams peak-detected into :data:`BIN_S` bins, as a scope draws
 them, so a peak is never lost between points), moves the shared time axis to now, and
-rewrites the status header and the event log. Pause freezes the plots (pan and zoom stay
-free; the header and the log keep running: a fault must never be hidden); resume fills
-the gap from the feed's history. Snapshot saves every plot as one PNG through bokeh's
+sends new HTML for the status header and the event log (:class:`LiveHtml`, which the
+browser writes in place: a Div's new text would lay the whole page out again). A mode
+flipping between two modes is one row of the log (:class:`EventRow`). Pause freezes the
+plots (pan and zoom stay free; the header and the log keep running: a fault must never
+be hidden); resume fills the gap from the feed's history. Snapshot saves every plot as one PNG through bokeh's
 SaveTool, in the browser.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import html
 import math
 import re
@@ -19,8 +22,10 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from bokeh.core.properties import Float, String
 from bokeh.document import Document
 from bokeh.layouts import column, gridplot, row
+from bokeh.model import DataModel
 from bokeh.models import (
     Button,
     ColumnDataSource,
@@ -57,19 +62,30 @@ DECIMATED = frozenset({"SensorFrame", "AbsorberFrame", "ControllerCommand", "Lat
 LATENCY_SPAN_S = 1.0
 #: Monitor lag beyond which the header says the monitor is behind the bus [s] (assumed).
 LAG_WARNING_S = 0.5
-#: Run in the browser on every header update: it shows how long ago the server rendered
+#: Run in the browser when the server sends new HTML for a Div (``target``): written into
+#: the Div's element directly, not as the Div's text. A Div whose text changes makes bokeh
+#: lay out the whole page again, all eight plots with it: at 10 Hz that was most of the
+#: page's CPU (scripts/bench_loop.py --live-monitor measures it).
+LIVE_HTML_JS = """
+const view = Bokeh.index.find_one(target);
+if (view && view.markup_el) view.markup_el.innerHTML = cb_obj[key];
+"""
+#: Run in the browser after each new header: it shows how long ago the server rendered
 #: what the page shows now (same clock on one machine; NTP-close on another) and, by
-#: writing the header's stamp back (the change syncs to the server), acknowledges the
-#: update: :meth:`MonitorSession.update` keeps at most :data:`MAX_UNACKED_S` of updates in
-#: flight, so a starved browser gets fewer updates instead of a growing backlog.
+#: writing the header's stamp back to ``acked`` (the change syncs to the server),
+#: acknowledges the update: :meth:`MonitorSession.update` keeps at most
+#: :data:`MAX_UNACKED_S` of updates in flight, so a starved browser gets fewer updates
+#: instead of a growing backlog.
 PAGE_LAG_JS = """
-const m = /data-rendered="([0-9.]+)"/.exec(cb_obj.text);
-if (m) {
-  const lag = Date.now() / 1000 - parseFloat(m[1]);
-  const late = lag > warn_s;
-  target.text = '<span id="page-lag" data-acked="' + m[1] + '" style="font-size:13px;color:'
-    + (late ? '#b45309;font-weight:700' : '#555') + '">page lag ' + Math.max(0, Math.round(lag * 1000))
+const m = /data-rendered="([0-9.]+)"/.exec(cb_obj.header);
+const lag_view = Bokeh.index.find_one(lag);
+if (m && lag_view && lag_view.markup_el) {
+  const lag_s = Date.now() / 1000 - parseFloat(m[1]);
+  const late = lag_s > warn_s;
+  lag_view.markup_el.innerHTML = '<span id="page-lag" style="font-size:13px;color:'
+    + (late ? '#b45309;font-weight:700' : '#555') + '">page lag ' + Math.max(0, Math.round(lag_s * 1000))
     + ' ms' + (late ? ' (this browser is behind)' : '') + '</span>';
+  cb_obj.acked = parseFloat(m[1]);
 }
 """
 #: Updates sent but not yet shown by the browser, at most [s of updates] (assumed: two or
@@ -233,6 +249,88 @@ def header_html(status: FeedStatus, *, bus_label: str, latency_us: np.ndarray, h
 </div>"""
 
 
+class LiveHtml(DataModel):
+    """The page's live HTML, sent by the server each tick; the browser writes it into the
+    header's and the event log's elements (:data:`LIVE_HTML_JS`) and sets ``acked`` to the
+    stamp of the header it showed last (:data:`PAGE_LAG_JS`)."""
+
+    header = String(default="")
+    events = String(default="")
+    acked = Float(default=0.0)
+
+
+#: A mode change as the feed words it ("requested mode ENERGY -> REGEN").
+_MODE_CHANGE = re.compile(r"^(?P<what>.*mode) (?P<old>\w+) -> (?P<new>\w+)$")
+
+
+@dataclasses.dataclass
+class EventRow:
+    """One row of the page's event log: an event, or a mode flipping between two modes.
+
+    The regenerative law switches between ENERGY and REGEN every few periods; each switch
+    is an event, and a row per switch would push a fault out of the log's 200 rows within
+    two seconds. So an INFO mode change joins the open row of its stream's flips between
+    the same two modes, which counts them and moves to the top. Any other event of the
+    stream closes its row, and a warning or a fault closes every row, so what follows
+    shows above it.
+    """
+
+    event: Event
+    count: int = 1
+    first_t_s: float = math.nan
+    open: bool = False
+
+    @property
+    def flip(self) -> tuple[str, str, frozenset[str]] | None:
+        """(source, what, the two modes) of an INFO mode change, else None."""
+        m = _MODE_CHANGE.match(self.event.text)
+        if self.event.severity is not Severity.INFO or m is None:
+            return None
+        return self.event.source, m["what"], frozenset((m["old"], m["new"]))
+
+    @property
+    def text(self) -> str:
+        """The row's text: the event's, or for a flip the count and where it is now."""
+        if self.count == 1:
+            return self.event.text
+        m = _MODE_CHANGE.match(self.event.text)
+        assert m is not None  # only flips count
+        return (f"{m['what']} {m['old']} <-> {m['new']}: {self.count} changes since "
+                f"{_clock_ms(self.first_t_s)}, now {m['new']}")
+
+
+def add_events(rows: list[EventRow], fresh: Sequence[Event], keep: int = EVENT_ROWS) -> list[EventRow]:
+    """The log's rows, newest first, after ``fresh`` events (oldest first): see :class:`EventRow`.
+
+    Parameters
+    ----------
+    rows : list of EventRow
+        The rows so far, newest first (updated in place where a flip joins its row).
+    fresh : sequence of Event
+    keep : int
+        Rows kept at most.
+
+    Returns
+    -------
+    list of EventRow
+    """
+    rows = list(rows)
+    for event in fresh:
+        row_ = EventRow(event, first_t_s=event.t_s)
+        flip = row_.flip
+        joined = next((r for r in rows if r.open and r.flip == flip), None) if flip is not None else None
+        for r in rows:  # a warning or a fault closes every row; anything else from a stream, its own
+            if r is not joined and (event.severity is not Severity.INFO or r.event.source == event.source):
+                r.open = False
+        if joined is not None:
+            rows.remove(joined)
+            joined.event, joined.count = event, joined.count + 1
+            row_ = joined
+        row_.open = flip is not None
+        rows.insert(0, row_)
+    return rows[:keep]
+
+
 class MonitorSession:
     """One browser session's document: its sources, plots and the periodic update.
 
@@ -255,7 +353,7 @@ class MonitorSession:
         self.paused = False
         self.last_t = {name: -math.inf for name in TABLES}
         self.events_seen = 0
-        self.events: list[Any] = []
+        self.events: list[EventRow] = []
         self._frames_before: tuple[float, int] | None = None
         self.sent_s = -math.inf  # wall time of the last update sent, and of the last the browser showed
         self.acked_s = -math.inf
@@ -267,7 +365,9 @@ class MonitorSession:
         self.plots: dict[str, Any] = {}
         self._build()
         doc.add_periodic_callback(self.update, UPDATE_INTERVAL_MS)
+        self._served = False
         self.update()
+        self._served = True
         self.sent_s = -math.inf  # that one is in the document the browser loads: nothing to wait for
 
     # -- layout ----------------------------------------------------------------------------
@@ -366,17 +466,21 @@ class MonitorSession:
         """))
         self.header = Div(text="", name="header", width=2 * PLOT_WIDTH + 40)
         page_lag = Div(text="", name="page-lag", width=360)
-        self.header.js_on_change("text", CustomJS(args={"target": page_lag, "warn_s": LAG_WARNING_S},
-                                                  code=PAGE_LAG_JS))
-        page_lag.on_change("text", lambda attr, old, new: self._acknowledged(new))
         self.event_log = Div(text="", name="event-log", width=2 * PLOT_WIDTH, height=EVENT_LOG_HEIGHT,
                              styles={"overflow-y": "auto", "border": "1px solid #ddd"})
+        self.live = LiveHtml(name="live-html")
+        for key, div in (("header", self.header), ("events", self.event_log)):
+            self.live.js_on_change(key, CustomJS(args={"target": div, "key": key}, code=LIVE_HTML_JS))
+        self.live.js_on_change("header", CustomJS(args={"lag": page_lag, "warn_s": LAG_WARNING_S},
+                                                  code=PAGE_LAG_JS))
+        self.live.on_change("acked", lambda attr, old, new: self._acknowledged(new))
         note = Div(text=NOTE.format(speed=MIN_DAMPING_SPEED_RAD_S, bin_ms=BIN_S * 1e3), width=2 * PLOT_WIDTH,
                    styles={"font-size": "12px", "color": "#444"})
         events_title = Div(text="<b>Events</b> (newest first: mode and state changes, fault bits, E2E)",
                            styles={"font-size": "13px"})
         self.doc.add_root(column(self.header, row(pause, window, snapshot, page_lag), grid, events_title,
                                  self.event_log, note))
+        self.doc.add_root(self.live)
         self.doc.title = "SBDS live monitor"
 
     # -- controls --------------------------------------------------------------------------
@@ -420,10 +524,15 @@ class MonitorSession:
             self.doc.unhold()
         self.sent_s = now
 
-    def _acknowledged(self, text: str) -> None:
-        match = re.search(r'data-acked="([0-9.]+)"', text)
-        if match:
-            self.acked_s = max(self.acked_s, float(match.group(1)))
+    def _acknowledged(self, stamp_s: float) -> None:
+        self.acked_s = max(self.acked_s, float(stamp_s))
+
+    def _show(self, key: str, text: str) -> None:
+        """New HTML for the header or the event log (``key``), as :class:`LiveHtml` sends it;
+        until the document is served it is also the Div's text, which the page loads with."""
+        setattr(self.live, key, text)
+        if not self._served:
+            {"header": self.header, "events": self.event_log}[key].text = text
 
     def _update(self) -> None:
         now = time.time()
@@ -444,11 +553,11 @@ class MonitorSession:
             self._titles(t_end)
         _, lat = self.feed.since("Latency", status.last_stamp_s - LATENCY_SPAN_S)
         actuator = self.feed.last("ActuatorStatus")
-        self.header.text = header_html(
+        self._show("header", header_html(
             status, bus_label=self.bus_label, latency_us=lat["LatencyUs"],
             heartbeat=self.feed.last("ControllerHeartbeat"), soc=actuator.get("StorageSoc"),
             power_w=actuator.get("HarvestedPower"), frames_per_s=self.frames_per_s, paused=self.paused,
-            rendered_s=time.time())
+            rendered_s=time.time()))
         self._events()
 
     def _stream(self, name: str, t0: float) -> None:
@@ -478,23 +587,28 @@ class MonitorSession:
         fresh, self.events_seen = self.feed.events_since(self.events_seen)
         if not fresh:
             return
-        self.events = (list(reversed(fresh)) + self.events)[:EVENT_ROWS]
-        self.event_log.text = events_html(self.events)
+        self.events = add_events(self.events, fresh)
+        self._show("events", events_html(self.events))
 
 
-def events_html(events: Sequence[Event]) -> str:
+def _clock_ms(t_s: float) -> str:
+    """A bus stamp as local time of day to the millisecond."""
+    return time.strftime("%H:%M:%S", time.localtime(t_s)) + f".{int(t_s * 1000) % 1000:03d}"
+
+
+def events_html(rows: Sequence[EventRow]) -> str:
     """The event log, newest first: time, stream, severity, text (faults in red)."""
     colours = {Severity.INFO: "#222", Severity.WARNING: "#b45309", Severity.FAULT: "#dc2626"}
-    rows = []
-    for e in events:
-        stamp = time.strftime("%H:%M:%S", time.localtime(e.t_s)) + f".{int(e.t_s * 1000) % 1000:03d}"
+    out = []
+    for r in rows:
+        e = r.event
         mark = "" if e.severity is Severity.INFO else e.severity.name
-        rows.append(f'<tr style="color:{colours[e.severity]}"><td style="padding:1px 12px 1px 4px">{stamp}</td>'
-                    f'<td style="padding:1px 12px 1px 0">{html.escape(e.source)}</td>'
-                    f'<td style="padding:1px 12px 1px 0;font-weight:600">{mark}</td>'
-                    f'<td>{html.escape(e.text)}</td></tr>')
+        out.append(f'<tr style="color:{colours[e.severity]}"><td style="padding:1px 12px 1px 4px">'
+                   f'{_clock_ms(e.t_s)}</td><td style="padding:1px 12px 1px 0">{html.escape(e.source)}</td>'
+                   f'<td style="padding:1px 12px 1px 0;font-weight:600">{mark}</td>'
+                   f'<td>{html.escape(r.text)}</td></tr>')
     return ('<table class="events" style="font-family:monospace;font-size:12px;border-collapse:collapse">'
-            + "".join(rows) + "</table>")
+            + "".join(out) + "</table>")
 
 
 #: Columns computed for the plots from a table's columns (unit changes for the axes).
