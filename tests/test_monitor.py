@@ -3,6 +3,7 @@ tables, the page's peak detect, the server, the listen-only bus and the command 
 
 from __future__ import annotations
 
+import dataclasses
 import http.client
 import math
 import os
@@ -213,8 +214,11 @@ def test_a_mode_flipping_every_few_periods_is_one_row_and_a_fault_stays_in_view(
 
     rows = add_events([], flips(T0, 300), keep=20)
     assert [(r.event.source, r.count) for r in rows] == [("ActuatorStatus", 300), ("ControllerCommand", 300)]
-    assert rows[1].text.startswith("requested mode REGEN <-> ENERGY: 300 changes since ")
+    # named as the first change named them (a steady text), with where it is now
+    assert rows[1].text.startswith("requested mode ENERGY <-> REGEN: 300 changes since ")
     assert rows[1].text.endswith(", now ENERGY") and "300 changes" in events_html(rows)
+    copies = [dataclasses.replace(r) for r in rows]  # add_events changes the rows in place
+    assert add_events(copies, flips(T0 + 1.2, 1), keep=20)[1].text.endswith(", now REGEN")
     fault = Event(T0 + 2.0, "ControllerHeartbeat", "fault OVERRUNS set", Severity.FAULT)
     rows = add_events(rows, [fault, *flips(T0 + 2.1, 500)], keep=20)
     assert [r.count for r in rows] == [500, 500, 1, 300, 300]  # the flips after the fault: rows of their own
@@ -226,6 +230,9 @@ def test_a_mode_flipping_every_few_periods_is_one_row_and_a_fault_stays_in_view(
                                                             ("A", 300), ("C", 300)]
     assert rows[2].event is other
     assert len(add_events(rows, [fault] * 30, keep=20)) == 20
+    to_passive = [Event(T0 + 7.0 + k, "ControllerCommand", f"requested mode {a} -> {b}", Severity.INFO)
+                  for k, (a, b) in enumerate((("ENERGY", "PASSIVE"), ("PASSIVE", "ENERGY")) * 2)]
+    assert [r.count for r in add_events([], to_passive)] == [1, 1, 1, 1]  # the fail-safe's: a row each
 
 
 def test_a_browser_that_does_not_keep_up_gets_fewer_updates_and_loses_nothing(feed):
@@ -233,8 +240,11 @@ def test_a_browser_that_does_not_keep_up_gets_fewer_updates_and_loses_nothing(fe
     session = MonitorSession(Document(), feed, bus_label="virtual")
     session.update()  # sent; the browser has not shown it yet
     feed.handle(tx.frame("SensorFrame", T0, PlantStep=1, SprungAcc=1.5))
+    feed.handle(tx.frame("ActuatorStatus", T0, Mode=Mode.ENERGY))
     session.update()
     assert session.skipped == 1 and not session.sources["SensorFrame"].data["SprungAcc"]
+    # events are taken from the feed (which keeps only so many) even on a skipped tick
+    assert session.events and session.events[0].event.source == "ActuatorStatus"
     stamp = re.search(r'data-rendered="([0-9.]+)"', session.live.header).group(1)
     session.live.acked = float(stamp)  # as the browser's PAGE_LAG_JS sets it
     feed.handle(tx.frame("SensorFrame", T0 + 1e-3, PlantStep=2, SprungAcc=2.5))

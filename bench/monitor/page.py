@@ -7,8 +7,8 @@ sends new HTML for the status header and the event log (:class:`LiveHtml`, which
 browser writes in place: a Div's new text would lay the whole page out again). A mode
 flipping between two modes is one row of the log (:class:`EventRow`). Pause freezes the
 plots (pan and zoom stay free; the header and the log keep running: a fault must never
-be hidden); resume fills the gap from the feed's history. Snapshot saves every plot as one PNG through bokeh's
-SaveTool, in the browser.
+be hidden); resume fills the gap from the feed's history. Snapshot saves every plot as
+one PNG through bokeh's SaveTool, in the browser.
 """
 
 from __future__ import annotations
@@ -63,10 +63,12 @@ LATENCY_SPAN_S = 1.0
 #: Monitor lag beyond which the header says the monitor is behind the bus [s] (assumed).
 LAG_WARNING_S = 0.5
 #: Run in the browser when the server sends new HTML for a Div (``target``): written into
-#: the Div's element directly, not as the Div's text. A Div whose text changes makes bokeh
-#: lay out the whole page again, all eight plots with it: at 10 Hz that was most of the
-#: page's CPU (scripts/bench_loop.py --live-monitor measures it).
+#: the Div's element directly. A Div whose text changes makes bokeh lay out the whole page
+#: again, all eight plots with it (scripts/bench_monitor_page.py measures the page's CPU
+#: per update). The Div's text is set too, silently (no layout, nothing sent back), so a
+#: view drawn later, or drawn again, shows the newest HTML.
 LIVE_HTML_JS = """
+target.setv({text: cb_obj[key]}, {silent: true});
 const view = Bokeh.index.find_one(target);
 if (view && view.markup_el) view.markup_el.innerHTML = cb_obj[key];
 """
@@ -78,13 +80,15 @@ if (view && view.markup_el) view.markup_el.innerHTML = cb_obj[key];
 #: instead of a growing backlog.
 PAGE_LAG_JS = """
 const m = /data-rendered="([0-9.]+)"/.exec(cb_obj.header);
-const lag_view = Bokeh.index.find_one(lag);
-if (m && lag_view && lag_view.markup_el) {
+if (m) {
   const lag_s = Date.now() / 1000 - parseFloat(m[1]);
   const late = lag_s > warn_s;
-  lag_view.markup_el.innerHTML = '<span id="page-lag" style="font-size:13px;color:'
+  const text = '<span id="page-lag" style="font-size:13px;color:'
     + (late ? '#b45309;font-weight:700' : '#555') + '">page lag ' + Math.max(0, Math.round(lag_s * 1000))
     + ' ms' + (late ? ' (this browser is behind)' : '') + '</span>';
+  lag.setv({text: text}, {silent: true});
+  const lag_view = Bokeh.index.find_one(lag);
+  if (lag_view && lag_view.markup_el) lag_view.markup_el.innerHTML = text;
   cb_obj.acked = parseFloat(m[1]);
 }
 """
@@ -251,8 +255,15 @@ def header_html(status: FeedStatus, *, bus_label: str, latency_us: np.ndarray, h
 
 class LiveHtml(DataModel):
     """The page's live HTML, sent by the server each tick; the browser writes it into the
-    header's and the event log's elements (:data:`LIVE_HTML_JS`) and sets ``acked`` to the
-    stamp of the header it showed last (:data:`PAGE_LAG_JS`)."""
+    header's and the event log's elements (:data:`LIVE_HTML_JS`).
+
+    Attributes
+    ----------
+    header, events : str
+        The status header's and the event log's HTML (:func:`header_html`, :func:`events_html`).
+    acked : float
+        Set by the browser: the rendering stamp of the header it showed last (:data:`PAGE_LAG_JS`).
+    """
 
     header = String(default="")
     events = String(default="")
@@ -261,6 +272,8 @@ class LiveHtml(DataModel):
 
 #: A mode change as the feed words it ("requested mode ENERGY -> REGEN").
 _MODE_CHANGE = re.compile(r"^(?P<what>.*mode) (?P<old>\w+) -> (?P<new>\w+)$")
+#: Mode changes that always get a row of their own: the fail-safe state's.
+_NEVER_FLIPS = frozenset({Mode.PASSIVE.name})
 
 
 @dataclasses.dataclass
@@ -269,34 +282,50 @@ class EventRow:
 
     The regenerative law switches between ENERGY and REGEN every few periods; each switch
     is an event, and a row per switch would push a fault out of the log's 200 rows within
-    two seconds. So an INFO mode change joins the open row of its stream's flips between
-    the same two modes, which counts them and moves to the top. Any other event of the
-    stream closes its row, and a warning or a fault closes every row, so what follows
-    shows above it.
+    two seconds. So an INFO mode change (to or from PASSIVE excepted) joins the open row
+    of its stream's flips between the same two modes, which counts them and moves to the
+    top. Any other event of the stream closes its row, and a warning or a fault closes
+    every row, so what follows shows above it.
+
+    Attributes
+    ----------
+    event : Event
+        The newest event of the row.
+    first : Event
+        Its first event (``event`` itself unless given).
+    count : int
+        Events in the row.
+    open : bool
+        Whether the next flip of its kind joins it.
     """
 
     event: Event
+    first: Event | None = None
     count: int = 1
-    first_t_s: float = math.nan
     open: bool = False
+
+    def __post_init__(self) -> None:
+        if self.first is None:
+            self.first = self.event
 
     @property
     def flip(self) -> tuple[str, str, frozenset[str]] | None:
-        """(source, what, the two modes) of an INFO mode change, else None."""
+        """(source, what, the two modes) of an INFO mode change that may join a row, else None."""
         m = _MODE_CHANGE.match(self.event.text)
-        if self.event.severity is not Severity.INFO or m is None:
+        if self.event.severity is not Severity.INFO or m is None or {m["old"], m["new"]} & _NEVER_FLIPS:
             return None
         return self.event.source, m["what"], frozenset((m["old"], m["new"]))
 
     @property
     def text(self) -> str:
-        """The row's text: the event's, or for a flip the count and where it is now."""
+        """The row's text: the event's, or for a flip the two modes as the first change
+        named them, the count, since when and where it is now."""
         if self.count == 1:
             return self.event.text
-        m = _MODE_CHANGE.match(self.event.text)
-        assert m is not None  # only flips count
-        return (f"{m['what']} {m['old']} <-> {m['new']}: {self.count} changes since "
-                f"{_clock_ms(self.first_t_s)}, now {m['new']}")
+        first, now = _MODE_CHANGE.match(self.first.text), _MODE_CHANGE.match(self.event.text)
+        assert first is not None and now is not None  # only flips count
+        return (f"{first['what']} {first['old']} <-> {first['new']}: {self.count} changes since "
+                f"{_clock_ms(self.first.t_s)}, now {now['new']}")
 
 
 def add_events(rows: list[EventRow], fresh: Sequence[Event], keep: int = EVENT_ROWS) -> list[EventRow]:
@@ -305,22 +334,26 @@ def add_events(rows: list[EventRow], fresh: Sequence[Event], keep: int = EVENT_R
     Parameters
     ----------
     rows : list of EventRow
-        The rows so far, newest first (updated in place where a flip joins its row).
+        The rows so far, newest first. The rows themselves change in place: a joined row's
+        ``event`` and ``count``, a closed row's ``open``.
     fresh : sequence of Event
+        The events since, oldest first.
     keep : int
         Rows kept at most.
 
     Returns
     -------
     list of EventRow
+        The rows, newest first.
     """
     rows = list(rows)
     for event in fresh:
-        row_ = EventRow(event, first_t_s=event.t_s)
+        row_ = EventRow(event)
         flip = row_.flip
         joined = next((r for r in rows if r.open and r.flip == flip), None) if flip is not None else None
         for r in rows:  # a warning or a fault closes every row; anything else from a stream, its own
-            if r is not joined and (event.severity is not Severity.INFO or r.event.source == event.source):
+            if r.open and r is not joined and (event.severity is not Severity.INFO
+                                               or r.event.source == event.source):
                 r.open = False
         if joined is not None:
             rows.remove(joined)
@@ -354,6 +387,7 @@ class MonitorSession:
         self.last_t = {name: -math.inf for name in TABLES}
         self.events_seen = 0
         self.events: list[EventRow] = []
+        self._events_shown = True
         self._frames_before: tuple[float, int] | None = None
         self.sent_s = -math.inf  # wall time of the last update sent, and of the last the browser showed
         self.acked_s = -math.inf
@@ -515,7 +549,8 @@ class MonitorSession:
         now = time.time()
         in_flight = self.sent_s - self.acked_s
         if not force and in_flight > MAX_UNACKED_S and now - self.sent_s < ACK_TIMEOUT_S:
-            self.skipped += 1  # nothing is lost: the next update streams all since last_t
+            self.skipped += 1  # nothing is lost: the next update streams all since last_t,
+            self._take_events()  # and the events are taken now (the feed keeps only so many)
             return
         self.doc.hold("combine")
         try:
@@ -583,12 +618,17 @@ class MonitorSession:
         stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t_end))
         self.plots["duty"].title.text = f"Duty: commanded and applied ({stamp})"
 
-    def _events(self) -> None:
+    def _take_events(self) -> None:
         fresh, self.events_seen = self.feed.events_since(self.events_seen)
-        if not fresh:
-            return
-        self.events = add_events(self.events, fresh)
-        self._show("events", events_html(self.events))
+        if fresh:
+            self.events = add_events(self.events, fresh)
+            self._events_shown = False
+
+    def _events(self) -> None:
+        self._take_events()
+        if not self._events_shown:
+            self._show("events", events_html(self.events))
+            self._events_shown = True
 
 
 def _clock_ms(t_s: float) -> str:
@@ -597,7 +637,17 @@ def _clock_ms(t_s: float) -> str:
 
 
 def events_html(rows: Sequence[EventRow]) -> str:
-    """The event log, newest first: time, stream, severity, text (faults in red)."""
+    """The event log's HTML table, newest first: time, stream, severity, text (faults in red).
+
+    Parameters
+    ----------
+    rows : sequence of EventRow
+        Newest first (:func:`add_events`).
+
+    Returns
+    -------
+    str
+    """
     colours = {Severity.INFO: "#222", Severity.WARNING: "#b45309", Severity.FAULT: "#dc2626"}
     out = []
     for r in rows:
