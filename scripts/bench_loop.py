@@ -174,15 +174,16 @@ PAGE_LOAD_S = 10.0
 
 @contextlib.contextmanager
 def monitor_page(url: str | None):
-    """Headless Chromium showing ``url`` (yields its chromedriver's pid), or None where
-    chromium is not installed or no URL is given."""
+    """Headless Chromium showing ``url``, loaded (yields the selenium driver; its
+    chromedriver's pid is ``driver.service.process.pid``), or None where chromium is not
+    installed or no URL is given."""
     if url is None or chromium_problem():
         yield None
         return
     with headless_chromium() as driver:
         driver.get(url)
         time.sleep(PAGE_LOAD_S)  # a benchmark's settling time, not a test's wait
-        yield driver.service.process.pid
+        yield driver
 
 
 def tree_cpu_s(pid: int) -> float:
@@ -240,8 +241,8 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         cpu0 = {name: fk.cpu_s(pid) for name, pid in pids.items()}
         split0 = {name: fk.cpu_split(pids[name]) for name in SPLIT_CPU_OF}
         if page is not None:
-            pids["chromium (page)"] = page
-            cpu0["chromium (page)"] = tree_cpu_s(page)
+            pids["chromium (page)"] = page.service.process.pid
+            cpu0["chromium (page)"] = tree_cpu_s(pids["chromium (page)"])
         t0, t0_wall = time.monotonic(), time.time()
         next_progress = t0 + 10.0
         recv = hil.monitor.recv if args.monitor else (lambda timeout: time.sleep(timeout))

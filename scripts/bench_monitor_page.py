@@ -28,12 +28,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_loop import PAGE_LOAD_S, tree_cpu_s  # noqa: E402  (scripts/ is this script's path)
+from bench_loop import monitor_page, tree_cpu_s  # noqa: E402  (scripts/ is this script's path)
 
 from bench.launch import BusChoice, Hil  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
 from runtime.cli import ArgumentParser, add_debug_argument, run_main  # noqa: E402
-from tests.browser import chromium_problem, headless_chromium  # noqa: E402
+from tests.browser import chromium_problem  # noqa: E402
 
 #: Counts, in the page, the headers it applied (the live HTML model's changes).
 COUNT_JS = """
@@ -57,10 +57,8 @@ def one_run(duration_s: float) -> tuple[float, float]:
     """(browser CPU [% of a core], page updates per second) over one run's window."""
     with tempfile.TemporaryDirectory(prefix="sbds-page-") as workdir, \
             Hil(workdir, bus=BusChoice("remote"), startup_timeout_s=STARTUP_S, live_monitor=True) as hil, \
-            headless_chromium() as driver:
+            monitor_page(hil.live_monitor_url) as driver:
         hil.close_monitor()  # the HIL's own bus check is done; the live monitor stays
-        driver.get(hil.live_monitor_url)
-        time.sleep(PAGE_LOAD_S)  # a benchmark's settling time, not a test's wait
         driver.execute_script(COUNT_JS)
         pid = driver.service.process.pid
         cpu0, t0 = tree_cpu_s(pid), time.monotonic()
