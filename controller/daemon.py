@@ -325,7 +325,9 @@ class TimingTrace:
     statistics), ``missed`` (periods skipped), ``overrun`` (flag), ``compute_s`` (release
     to command sent), ``fresh`` (a new sample was used), ``phase_error_s`` (phase lock's
     error this tick, NaN without one), ``waited_s`` (time spent waiting for a late sample,
-    ``sample_wait_s``; 0 when it did not wait).
+    ``sample_wait_s``; 0 when it did not wait), ``release_s`` (the tick's release on the
+    scheduler's clock, ``time.monotonic``: one clock for the processes of a machine, so a
+    benchmark can keep the ticks of its own measured window).
     """
 
     def __init__(self) -> None:
@@ -336,6 +338,7 @@ class TimingTrace:
         self.fresh = array.array("b")
         self.phase = array.array("d")
         self.waited = array.array("d")
+        self.release = array.array("d")
 
     def add(self, tick: Tick, sent_s: float, period_s: float, *, fresh: bool = False,
             phase_error_s: float = math.nan, waited_s: float = 0.0) -> None:
@@ -346,6 +349,7 @@ class TimingTrace:
         self.fresh.append(fresh)
         self.phase.append(phase_error_s)
         self.waited.append(waited_s)
+        self.release.append(tick.now)
 
     def save(self, path: str | Path) -> None:
         np.savez(path, period_error_s=np.frombuffer(self.error, dtype=float),
@@ -354,7 +358,8 @@ class TimingTrace:
                  compute_s=np.frombuffer(self.compute, dtype=float),
                  fresh=np.frombuffer(self.fresh, dtype=np.int8).astype(bool),
                  phase_error_s=np.frombuffer(self.phase, dtype=float),
-                 waited_s=np.frombuffer(self.waited, dtype=float))
+                 waited_s=np.frombuffer(self.waited, dtype=float),
+                 release_s=np.frombuffer(self.release, dtype=float))
 
 
 def _usable_cpus() -> int:

@@ -268,21 +268,20 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
             split[name] = {k: v if k == "threads" else (v - split0[name][k]) / elapsed for k, v in now_split.items()}
         codes = hil.stop()
     trace = dict(np.load(trace_path))
-    err, over, missed = trace["period_error_s"], trace["overrun"], trace["missed"]
-    # Steady state only: from WARMUP_S after the first tick that had a sample (the trace
-    # starts with the controller, before the plant's stream is VALID).
-    first = int(np.argmax(trace["fresh"])) if trace["fresh"].any() else 0
-    skip = first + int(WARMUP_S * rate_hz)
-    err, over, missed = err[skip:], over[skip:], missed[skip:]
-    fresh, phase = trace["fresh"][skip:], trace["phase_error_s"][skip:]
+    # The measured window only, after its warm-up, as the latencies below: the trace runs
+    # from the controller's start (before the plant's stream is VALID, and before a page
+    # has loaded) to its stop. The release stamps are on this process's monotonic clock.
+    in_window = (trace["release_s"] >= t0 + WARMUP_S) & (trace["release_s"] <= t0 + elapsed)
+    err, over, missed = trace["period_error_s"][in_window], trace["overrun"][in_window], trace["missed"][in_window]
+    fresh, phase = trace["fresh"][in_window], trace["phase_error_s"][in_window]
     phase = phase[np.isfinite(phase)]
     ecu = dict(np.load(latency_path))
     window = ecu["stamp_s"] >= t0_wall + WARMUP_S  # the measured window, after its warm-up
     lat = ecu["latency_s"][window]
     run_s = float(ecu["run_wall_s"])
-    periods = trace["overrun"].size + int(trace["missed"].sum())
+    periods = over.size + int(missed.sum())
     sent = {"SensorFrame": int(ecu["sensors_sent"]) / run_s, "ActuatorStatus": int(ecu["status_sent"]) / run_s,
-            "ControllerCommand": trace["overrun"].size / (periods / rate_hz),
+            "ControllerCommand": over.size / (periods / rate_hz),
             **({"RoadPreview": int(ecu["previews_sent"]) / run_s} if int(ecu["previews_sent"]) else {})}
     seen: dict[str, float] = {}
     lat_monitor = np.asarray([])
@@ -303,7 +302,7 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
         "fresh_share": float(fresh.mean()) if fresh.size else float("nan"),
         "phase_error_us": {"n": int(phase.size), "p1": pct(phase, 1) * 1e6, "p50": pct(phase, 50) * 1e6,
                            "p99": pct(phase, 99) * 1e6},
-        "compute_us": {"p50": pct(trace["compute_s"][skip:], 50) * 1e6, "p99": pct(trace["compute_s"][skip:], 99) * 1e6},
+        "compute_us": {"p50": pct(trace["compute_s"][in_window], 50) * 1e6, "p99": pct(trace["compute_s"][in_window], 99) * 1e6},
         "latency_us": {"n": int(lat.size), "p50": pct(lat, 50) * 1e6, "p99": pct(lat, 99) * 1e6,
                        "max": float(lat.max()) * 1e6 if lat.size else float("nan")},
         "monitor_latency_us": {"n": int(lat_monitor.size), "p50": pct(lat_monitor, 50) * 1e6,
