@@ -222,6 +222,7 @@ def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s, cpus, mo
                                                   "sample_wait_s": wait_s})
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cpus)))
     clock = FakeClock(read_step_s=1e-6)  # a poll loop on the clock ends
+    started_s = clock.now_s
     stop = StopFlag()
     bus = _LateFrameBus(on_time=20, ticks=60, stop=stop)
     link = ControllerLink(bus, clock=clock)
@@ -231,6 +232,11 @@ def test_a_tick_waits_for_its_late_sensor_frame_only_when_asked(wait_s, cpus, mo
     run_realtime(ControlCore.from_config(config), link, config, stop, run_s=30.0, trace=trace, sleep=clock.sleep)
     fresh = list(trace.fresh)
     assert len(bus.answered) == 60 and all(fresh[5:20])  # VALID after the first few (E2E INIT)
+    # Each tick's release is stamped on the scheduler's clock (here the fake one), in order:
+    # what lets a benchmark keep its own window's ticks (scripts/bench_loop.py).
+    release = list(trace.release)
+    assert len(release) == len(fresh) and release == sorted(release)
+    assert started_s <= release[0] and release[-1] <= clock.now_s
     if wait_s and cpus > 1:
         # Every late frame was waited for and answered in its own tick: fresh, and the
         # command carries its PlantStep (not the one before).

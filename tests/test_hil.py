@@ -5,8 +5,6 @@ Runs on every bus of ``tests.buses`` (the loopback bridge on the host, vcan0 ins
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -96,7 +94,6 @@ def test_realtime_traces_record_latency_at_the_ecu_and_the_phase_lock(remote_bri
     # Function of the benchmark's instruments (the figures are scripts/bench_loop.py's).
     fw_args = ["--clock", "realtime", "--latency-npz", "lat.npz"]
     ct_args = ["--clock", "realtime", "--rate-hz", "500", "--timing-npz", "timing.npz"]
-    before = time.monotonic()
     with Hil(tmp_path, bus=BusChoice("remote", remote_bridge.url), firmware_args=fw_args,
              controller_args=ct_args) as hil:
         _until_commands(hil, 500)
@@ -112,10 +109,9 @@ def test_realtime_traces_record_latency_at_the_ecu_and_the_phase_lock(remote_bri
     trace = np.load(tmp_path / "timing.npz")
     fresh, phase = trace["fresh"], trace["phase_error_s"]
     assert fresh.size == trace["period_error_s"].size and fresh.any()
-    # Release stamps on the machine's monotonic clock: a benchmark keeps its own window's ticks.
+    # Release stamps, one a tick, in order (on which clock: test_daemons_cli's fake-clock run).
     release = trace["release_s"]
     assert release.size == fresh.size and np.all(np.diff(release) > 0)
-    assert before < release[0] and release[-1] < time.monotonic()
     # The phase lock ran on every tick with a fresh sample, and only on those.
     assert np.array_equal(np.isfinite(phase), fresh)
     assert np.all(np.abs(phase[fresh]) <= 0.5e-3 + 1e-9)  # wrapped into half a frame period
