@@ -83,15 +83,15 @@ def _body(args: argparse.Namespace) -> int:
     if own:
         raise ConfigError(f"{own[0]} is this benchmark's own; allowed: --laws, --rate-hz, --preview-s for it",
                           key="--set")
-    load_config(None, environ={}, flags=extra)  # a bad key or value is told before any law runs
-    print(f"control step, {args.rate_hz:g} Hz, {args.steps} steps in batches of {args.batch} [us per step]")
     runs = [(law, law, 0.0) for law in laws]
     if args.preview_s:
         runs += [(f"{law}+preview{args.preview_s:g}s", law, args.preview_s) for law in laws if law in PREVIEW_LAWS]
-    for label, law, preview_s in runs:
-        flags = {"law": law, "rate_hz": args.rate_hz, **extra,
-                 **({f"laws.{law}.preview_s": preview_s} if law in PREVIEW_LAWS else {})}
-        core = ControlCore.from_config(load_config(None, environ={}, flags=flags))
+    # Every run's config first: a bad key or value is told before any law runs.
+    configs = [load_config(None, environ={}, flags={"law": law, "rate_hz": args.rate_hz, **extra, **(
+        {f"laws.{law}.preview_s": preview_s} if law in PREVIEW_LAWS else {})}) for _, law, preview_s in runs]
+    print(f"control step, {args.rate_hz:g} Hz, {args.steps} steps in batches of {args.batch} [us per step]")
+    for (label, _, preview_s), config in zip(runs, configs, strict=True):
+        core = ControlCore.from_config(config)
         inputs = frames(args.steps, core.period_s, preview_s)
         batches = []
         for b in range(0, args.steps - args.batch + 1, args.batch):

@@ -204,6 +204,11 @@ def tree_cpu_s(pid: int) -> float:
     return total
 
 
+def run_law(args: argparse.Namespace) -> str | None:
+    """The law the runs' controller is told (``lqr`` for a preview without ``--law``; None: its default)."""
+    return args.law or ("lqr" if args.preview_s else None)
+
+
 def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: float, workdir: Path,
             args: argparse.Namespace, live_monitor: bool = False) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
@@ -212,7 +217,7 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
     rate = f"{rate_hz:g}"
     fw_args = ["--clock", "realtime", "--rate-hz", rate, "--latency-npz", str(latency_path)]
     ct_args = ["--clock", "realtime", "--rate-hz", rate, "--timing-npz", str(trace_path)]
-    law = args.law or ("lqr" if args.preview_s else None)
+    law = run_law(args)
     if law:
         ct_args += ["--law", law]
     if args.preview_s:
@@ -484,7 +489,10 @@ def _body(args: argparse.Namespace) -> int:
     if own:
         raise ConfigError(f"{own[0]} is this benchmark's own; allowed: --law, --rates, --preview-s for it",
                           key="--set")
-    load_config(None, environ={}, flags=extra)  # a bad key or value is told before any HIL starts
+    law = run_law(args)
+    # The flags as run_one hands them to the controller: a bad key or value is told before any HIL starts.
+    load_config(None, environ={}, flags={**({"law": law} if law else {}), **extra,
+                                         **({f"laws.{law}.preview_s": args.preview_s} if law in PREVIEW_LAWS else {})})
     logging.basicConfig(level=logging.ERROR)
     os.environ["SBDS_BRIDGE_SERVER"] = args.bridge_server
     print(f"bench_loop: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start; "
