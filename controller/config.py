@@ -122,7 +122,11 @@ class ControllerConfig:
     rate_hz: float = bounded(500.0, lo=50.0, hi=1000.0, unit="Hz", doc="control loop rate (1 kHz keeps the DBC frame set within half of 1 Mbit/s)")
     clock: str = bounded("realtime", choices=CLOCKS,
                          doc="realtime: own absolute deadlines; lockstep: the plant is time master")
-    law: str = bounded("lqr", choices=_laws.LAW_NAMES, doc="control law used")
+    law: str = bounded("mpc", choices=_laws.LAW_NAMES, doc="control law used (tuned: the best measured, "
+                                                          "sbds-theory tune --check)")
+    preview_fallback: str = bounded("lqr", choices=("", *_laws.LAW_NAMES),
+                                    doc="law acting, without a preview, while a preview law has no road ahead "
+                                        "(no RoadPreview frames); empty: that law itself, with a flat road ahead")
     laws: LawTables = dataclasses.field(default_factory=LawTables)
     estimator: EstimatorConfig = dataclasses.field(default_factory=EstimatorConfig)
     modes: ModeConfig = dataclasses.field(default_factory=ModeConfig)
@@ -173,6 +177,14 @@ class ControllerConfig:
     def law_params(self) -> _laws.Law:
         """The selected law's parameters (bounds possibly unset: see ``make_law``)."""
         return typing.cast(_laws.Law, getattr(self.laws, self.law))
+
+    def fallback_params(self) -> _laws.Law | None:
+        """The :attr:`preview_fallback` law's parameters, with no preview of its own (None:
+        no fallback, or the selected law takes no preview)."""
+        if not self.preview_fallback or not getattr(self.law_params(), "preview_s", 0.0):
+            return None
+        law = typing.cast(_laws.Law, getattr(self.laws, self.preview_fallback))
+        return dataclasses.replace(law, preview_s=0.0) if hasattr(law, "preview_s") else law
 
     def actuator_model_path(self) -> Path:
         """The actuator model file to load."""

@@ -200,13 +200,19 @@ class ControlCore:
         self.bus_error_hold_s = config.bus_error_hold_periods * self.period_s
         self.modes = ModeManager(config.modes, actuator_model)
         self.actuator_model = actuator_model
-        self.law = self._resolve_law(config, self.modes.semi_active_range(), plant_model,
-                                     actuator_model.damping_range(Mode.REGEN).max_n_s_per_m)
+        harvest = actuator_model.damping_range(Mode.REGEN).max_n_s_per_m
+        self.law = self._resolve_law(config.law, config.law_params(), config, self.modes.semi_active_range(),
+                                     plant_model, harvest)
+        fallback = config.fallback_params()
+        #: The law acting while the law's road preview is missing (None: the law acts with a flat road).
+        self.fallback = None if fallback is None else self._resolve_law(
+            config.preview_fallback, fallback, config, self.modes.semi_active_range(), plant_model, harvest)
         est = config.estimator
         self.estimator = Estimator(est.sprung_velocity_corner_hz, est.relative_velocity_bandwidth_hz,
                                    motion_ratio_rad_per_m=actuator_model.motion_ratio,
                                    k_theta_rad_per_m=actuator_model.k_theta)
-        self.observer = self._observer(config, plant_model) if self.law.needs_state else None
+        self.observer = (self._observer(config, plant_model)
+                         if self.law.needs_state or self.fallback is not None and self.fallback.needs_state else None)
         #: The road ahead, for a law that takes it (None: the law takes no preview). No
         #: preview for the sensor timeout, or for three RoadPreview cycles, means none.
         self.preview = (RoadPreview(self.law.preview_periods, self.period_s,
@@ -220,23 +226,23 @@ class ControlCore:
         self.reset()
 
     @staticmethod
-    def _resolve_law(config: ControllerConfig, c_range: tuple[float, float], plant: PlantModel | None,
-                     harvest_n_s_per_m: float) -> Law:
-        law = config.law_params()
+    def _resolve_law(name: str, law: Law, config: ControllerConfig, c_range: tuple[float, float],
+                     plant: PlantModel | None, harvest_n_s_per_m: float) -> Law:
+        """Law ``name``'s parameters ``law`` bound to the actuator's range and the plant."""
         try:
             law = law.with_range(*c_range, harvest_n_s_per_m)
             law.bounds()
         except ConfigError as exc:
             raise ConfigError(f"{exc.message} (actuator range [{c_range[0]:g}, {c_range[1]:g}] N*s/m)",
-                              key=f"laws.{config.law}.{exc.key or 'c_min'}") from exc
+                              key=f"laws.{name}.{exc.key or 'c_min'}") from exc
         if law.needs_state:
             if plant is None:
-                raise ConfigError(f"law {config.law!r} needs the controller's plant model; none was given",
+                raise ConfigError(f"law {name!r} needs the controller's plant model; none was given",
                                   key="plant_model")
             try:
                 law = law.with_plant(plant, sbds=config.sbds, rate_hz=config.rate_hz)
             except ConfigError as exc:
-                raise ConfigError(exc.message, key=f"laws.{config.law}.{exc.key or 'r_force'}") from exc
+                raise ConfigError(exc.message, key=f"laws.{name}.{exc.key or 'r_force'}") from exc
         return law
 
     def _observer(self, config: ControllerConfig, plant: PlantModel | None) -> StateObserver:
@@ -244,7 +250,7 @@ class ControlCore:
 
         assert plant is not None  # _resolve_law has checked
         est = config.estimator
-        c_base = float(getattr(self.law, "c_base", 0.0))
+        c_base = float(getattr(self.law, "c_base", 0.0))  # the law's; its fallback reads the same state
         regimes = (0, 1, -1) if config.sbds else (0,)
         plants = {r: plant.linear(sbds=config.sbds, c_base_n_s_per_m=c_base, regime=r) for r in regimes}
         noise = MeasurementNoise(est.travel_noise_m, est.stroke_noise_m, est.absorber_velocity_noise_m_s,
@@ -268,7 +274,8 @@ class ControlCore:
         from controller.damping import load_actuator_model  # lazy: another concern's module
 
         plant = None
-        if config.law_params().needs_state:
+        fallback = config.fallback_params()
+        if config.law_params().needs_state or fallback is not None and fallback.needs_state:
             from controller.plant_model import load_plant_model  # lazy: scipy
 
             plant = load_plant_model(config.plant_model_path())
@@ -279,7 +286,7 @@ class ControlCore:
         self.estimator.reset()
         if self.observer is not None:
             self.observer.reset()
-        self.law.reset()
+        self._reset_laws()
         self.forget_road_preview()
         self._v_abs_prev = 0.0
         self.modes.reset()
@@ -299,6 +306,13 @@ class ControlCore:
         self.state = ControllerState.INIT
         self.last_command = CommandOut(Mode.PASSIVE, 0.0, self.modes.passive_damping_n_s_per_m, _NO_FAULT,
                                        ControllerState.INIT)
+
+    def _reset_laws(self) -> None:
+        """Forget what the laws carry between periods (mpc's plan); the law acts next."""
+        self.law.reset()
+        if self.fallback is not None:
+            self.fallback.reset()
+        self._acting = self.law
 
     def forget_road_preview(self) -> None:
         """Forget the road ahead seen so far (a new plant run: its road is another)."""
@@ -366,7 +380,7 @@ class ControlCore:
                 self.estimator.reset()
                 if self.observer is not None:
                     self.observer.reset()
-                self.law.reset()  # its plan went with the state (asked at once without warm-up)
+                self._reset_laws()  # mpc's plan went with the state (asked at once without warm-up)
                 self._warm_samples = 0
                 self._restart_estimator = False
                 gap_s = self.period_s
@@ -415,9 +429,11 @@ class ControlCore:
         assert self.preview is not None
         road = self.preview.velocities(self._now_s)
         if road is None:
+            instead = (f"law {self.config.preview_fallback} acts until it comes" if self.fallback is not None
+                       else "the law acts with a flat road ahead")
             self._log("preview_missing", logging.WARNING, "law %s takes %.3f s of road preview; no RoadPreview "
-                      "came for %.0f ms (a rig without sbds-firmware --preview-s?): the law acts without it",
-                      self.config.law, self.preview.periods * self.period_s, 1e3 * self.preview.timeout_s)
+                      "came for %.0f ms (a rig without sbds-firmware --preview-s?): %s", self.config.law,
+                      self.preview.periods * self.period_s, 1e3 * self.preview.timeout_s, instead)
         return est._replace(road_preview=road)
 
     def _observe(self, sample: SensorSample, v_abs: float) -> npt.NDArray[np.float64] | None:
@@ -454,7 +470,7 @@ class ControlCore:
         if self._stopping or faults or warming or self._estimate is None:
             # A NaN target makes the manager answer PASSIVE with duty 0. The law is not
             # asked: what it carries between periods (mpc's plan) would go stale.
-            self.law.reset()
+            self._reset_laws()
             decision = self.modes.decide(math.nan, fault_active=bool(faults) or self._stopping, status=status)
             if self._stopping:
                 state = ControllerState.STOPPING
@@ -464,7 +480,11 @@ class ControlCore:
                 state = ControllerState.PASSIVE if self._ever_ran else ControllerState.INIT
         else:
             est = self._estimate if self.preview is None else self._with_road_ahead(self._estimate)
-            target = self.law.target_damping(est)
+            law = self.fallback if self.fallback is not None and est.road_preview is None else self.law
+            if law is not self._acting:  # what it carried from before it last acted is stale
+                law.reset()
+                self._acting = law
+            target = law.target_damping(est)
             decision = self.modes.decide(target, fault_active=False, status=status,
                                          velocity_m_s=self._estimate.v_abs)
             state = ControllerState.RUN

@@ -555,14 +555,15 @@ class RecedingHorizon(BoundedLaw):
     name: ClassVar[str] = "mpc"
     needs_state: ClassVar[bool] = True
 
-    horizon_s: float = bounded(0.3, lo=0.01, hi=MAX_LAW_PREVIEW_S, unit="s",
-                               doc="window planned (assumed: the preview's length)")
-    preview_s: float = bounded(0.3, lo=0.0, hi=MAX_LAW_PREVIEW_S, unit="s",
-                               doc="road preview taken (assumed: a rig with a RoadPreview of 0.3 s)")
+    horizon_s: float = bounded(0.2, lo=0.01, hi=MAX_LAW_PREVIEW_S, unit="s",
+                               doc="window planned (tuned by hand: scripts/preview_length.py; see default.toml)")
+    preview_s: float = bounded(0.1, lo=0.0, hi=MAX_LAW_PREVIEW_S, unit="s",
+                               doc="road preview taken (assumed: the shortest that reaches -15 %, "
+                                   "scripts/preview_length.py)")
     w_load: float = bounded(5.0, lo=0.0, hi=1e6, doc="weight of the dynamic load's term (tuned by hand: "
                                                     "see default.toml)")
-    w_deflection: float = bounded(0.5, lo=0.0, hi=1e6, doc="weight of the deflection's term (assumed: the "
-                                                          "first tried)")
+    w_deflection: float = bounded(1.0, lo=0.0, hi=1e6, doc="weight of the deflection's term (tuned by hand "
+                                                          "for 0.1 s of preview: see default.toml)")
     w_sbds: float = bounded(1.0, lo=0.0, hi=1e6, doc="weight of the SBDS deformation's term (assumed: the "
                                                     "first tried)")
     c_reference: float = _damping_field(16_798.0, "damping the cost is normalised on (tuned: the best fixed "

@@ -123,11 +123,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pin", action="store_true",
                    help="pin the firmware to the first CPU and the controller and bridge to the last (so the "
                         "controller's and bridge's higher priorities never preempt the firmware)")
-    p.add_argument("--law", choices=LAW_NAMES, help="the controller's law (default: its config's; lqr with "
-                                                    "--preview-s)")
+    p.add_argument("--law", choices=LAW_NAMES, help="the controller's law, taking the rig's preview (--preview-s) "
+                                                    "where it takes one (default: as shipped, with its own preview "
+                                                    "and fallback)")
     p.add_argument("--preview-s", type=float, default=0.0, metavar="S",
-                   help="the rig sends a road preview this far ahead and the controller's law takes it "
-                        "(default 0: none)")
+                   help="the rig sends a road preview this far ahead (default 0: none)")
     p.add_argument("--json", metavar="FILE", help="also write the figures here")
     p.add_argument("--workdir", help="where the daemons' logs go (default: a temporary directory)")
     add_debug_argument(p)
@@ -204,9 +204,11 @@ def tree_cpu_s(pid: int) -> float:
     return total
 
 
-def run_law(args: argparse.Namespace) -> str | None:
-    """The law the runs' controller is told (``lqr`` for a preview without ``--law``; None: its default)."""
-    return args.law or ("lqr" if args.preview_s else None)
+def law_flags(args: argparse.Namespace) -> dict[str, object]:
+    """The controller's law flags: ``--law``'s, which takes the rig's preview; none: as shipped."""
+    if not args.law:
+        return {}
+    return {"law": args.law, **({f"laws.{args.law}.preview_s": args.preview_s} if args.law in PREVIEW_LAWS else {})}
 
 
 def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: float, workdir: Path,
@@ -217,13 +219,10 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
     rate = f"{rate_hz:g}"
     fw_args = ["--clock", "realtime", "--rate-hz", rate, "--latency-npz", str(latency_path)]
     ct_args = ["--clock", "realtime", "--rate-hz", rate, "--timing-npz", str(trace_path)]
-    law = run_law(args)
-    if law:
-        ct_args += ["--law", law]
     if args.preview_s:
         fw_args += ["--preview-s", f"{args.preview_s!r}"]
-    if law in PREVIEW_LAWS:  # the law takes what the rig sends: that preview, or none
-        ct_args += ["--set", f"laws.{law}.preview_s={args.preview_s!r}"]
+    for key, value in law_flags(args).items():
+        ct_args += ["--law", str(value)] if key == "law" else ["--set", f"{key}={value!r}"]
     for item in args.set:
         ct_args += ["--set", item]
     print(f"{bus} {rate} Hz{' with sbds-monitor' if live_monitor else ''}: {args.duration_s:g} s ...", flush=True)
@@ -335,6 +334,7 @@ def reference_step_us(n: int = 2000, sleep_s: float = 0.0) -> float:
     each after sleeping ``sleep_s`` as a loop's tick does. A figure to read the loop's
     compute times against (a busy host shows up here too); the ratio of the two is what
     a wake-up from idle costs on this machine (on a VM it can double the work's time).
+    The law is ``lqr`` whatever the default, so the figure compares across versions.
     """
     import can
 
@@ -345,7 +345,7 @@ def reference_step_us(n: int = 2000, sleep_s: float = 0.0) -> float:
     tx = Codec()
     signals = {name: 0 for name in tx.signal_names("SensorFrame")}
     frames = [tx.encode("SensorFrame", {**signals, "PlantStep": k & 0xFFFF}, saturate=True) for k in range(n)]
-    core = ControlCore.from_config(load_config(None, environ={}, flags={"rate_hz": 1000.0}))
+    core = ControlCore.from_config(load_config(None, environ={}, flags={"rate_hz": 1000.0, "law": "lqr"}))
     times = []
     with can.Bus(interface="virtual", channel="bench-loop-reference") as bus:
         link = ControllerLink(bus)
@@ -489,10 +489,8 @@ def _body(args: argparse.Namespace) -> int:
     if own:
         raise ConfigError(f"{own[0]} is this benchmark's own; allowed: --law, --rates, --preview-s for it",
                           key="--set")
-    law = run_law(args)
     # The flags as run_one hands them to the controller: a bad key or value is told before any HIL starts.
-    load_config(None, environ={}, flags={**({"law": law} if law else {}), **extra,
-                                         **({f"laws.{law}.preview_s": args.preview_s} if law in PREVIEW_LAWS else {})})
+    load_config(None, environ={}, flags={**extra, **law_flags(args)})
     logging.basicConfig(level=logging.ERROR)
     os.environ["SBDS_BRIDGE_SERVER"] = args.bridge_server
     print(f"bench_loop: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f} at start; "

@@ -2,11 +2,12 @@
 """How much road preview the semi-active laws need: each law's figures against the preview's length.
 
 Issue 13's target, RMS sprung acceleration at least 15 % below the best fixed damper on
-every road, is reached by the ``mpc`` law with 0.3 s of road ahead, and by no law without
-one. This runs the one-process closed loop (the one ``sbds-theory tune --check`` uses:
-observer, sensors and circuit) with the laws' shipped weights and a shorter and shorter
-preview, down to none: ``mpc`` (its 0.3 s window, the road past the preview predicted
-flat) and ``lqr`` at the preview design's gains (``bench.tuning.PREVIEW_GAINS``). Each
+every road, is reached by the ``mpc`` law with 0.1 s of road ahead (as shipped: the default
+law), and by no law without one. This runs the one-process closed loop (the one
+``sbds-theory tune --check`` uses: observer, sensors and circuit) with the laws' shipped
+weights and a shorter and shorter preview, down to none: ``mpc`` (its shipped 0.2 s window,
+the road past the preview predicted flat; a longer preview takes ``--mpc-set
+horizon_s=0.3``) and ``lqr`` at the preview design's gains (``bench.tuning.PREVIEW_GAINS``). Each
 cell is the mean over the seeds of the change against the fixed damper, with the
 constraints of ``tune`` (load and deflection each at most 5 % higher, no more end-stop
 engagements) marked where they fail. The figure (``--out``) plots each road's change
@@ -15,7 +16,7 @@ against the preview, an X where a constraint is missed.
 Neither law is tuned again at the shorter previews: each point is the shipped design,
 given less of the road (``--mpc-set`` changes the mpc law's parameters for every point).
 
-    python scripts/preview_length.py [--previews 0,0.02,0.05,0.1,0.2,0.3] [--laws mpc,lqr]
+    python scripts/preview_length.py [--previews 0,0.02,0.05,0.1,0.2] [--laws mpc,lqr]
         [--mpc-set w_deflection=1.0] [--seeds 1,2,3] [--duration-s 20] [--fixed-c 16798] [--jobs 2]
         [--out DIR]
 """
@@ -55,8 +56,8 @@ def _cell(change: dict[str, float]) -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--previews", type=list_of("--previews", float, "numbers >= 0 (s)", lambda v: v >= 0.0),
-                   default=(0.0, 0.02, 0.05, 0.1, 0.2, 0.3), help="road previews [s], comma-separated, each within "
-                                                                   "the laws' (default 0,0.02,0.05,0.1,0.2,0.3)")
+                   default=(0.0, 0.02, 0.05, 0.1, 0.2), help="road previews [s], comma-separated, each within "
+                                                              "the laws' window (default 0,0.02,0.05,0.1,0.2)")
     p.add_argument("--laws", default="mpc,lqr", help=f"laws, comma-separated ({', '.join(LAW_GAINS)})")
     p.add_argument("--roads", default=tuning.BENCH_ROADS_TEXT,
                    help=f"CLASS+km/h, comma-separated (default {tuning.BENCH_ROADS_TEXT})")

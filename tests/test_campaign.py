@@ -390,6 +390,7 @@ def test_the_shipped_control_campaign_covers_laws_roads_configurations_and_regen
     assert {t.procedure.seed for t in c.tests} == {1, 2, 3}
     assert {t.harvest_weight for t in c.tests} == {0.0, 0.5, 1.0}
     assert all(t.regen and t.control_law == "lqr" for t in c.tests if t.harvest_weight)
+    assert c.header.targets.law == "lqr"  # the default law, mpc, takes a preview: preview.toml judges it
     # The runner hands the controller what each test asks for.
     t = next(t for t in c.tests if t.name == "random_road_E40_seed2_lqr_regen_original")
     args = CampaignRunner._controller_args(type("R", (), {"params": params})(), t, None)
@@ -452,11 +453,12 @@ def test_the_preview_campaign_runs_its_preview_tests_on_a_rig_with_the_preview(p
     assert CampaignRunner.session_key_of(params, t) != CampaignRunner.session_key_of(params, plain)
     mpc = c.test("random_road_E40_seed2_mpc_preview0.3s_sbds")  # the same rig as lqr's preview tests
     assert CampaignRunner.session_key_of(params, mpc) == CampaignRunner.session_key_of(params, t)
-    assert "laws.mpc.preview_s=0.3" in CampaignRunner._controller_args(runner, mpc, None)
+    assert {"laws.mpc.preview_s=0.3", "laws.mpc.horizon_s=0.3", "laws.mpc.w_deflection=0.5"} <= set(
+        CampaignRunner._controller_args(runner, mpc, None))
     short = c.test("random_road_E40_seed2_preview0.1s_sbds")  # a rig of its own: a shorter preview
     assert CampaignRunner.session_key_of(params, short) != CampaignRunner.session_key_of(params, mpc)
-    assert {"laws.mpc.preview_s=0.1", "laws.mpc.w_deflection=1.0"} <= set(CampaignRunner._controller_args(runner,
-                                                                                                       short, None))
+    short_args = CampaignRunner._controller_args(runner, short, None)  # the shipped mpc: the default law
+    assert [a for a in short_args if a.startswith("laws.mpc.")] == ["laws.mpc.preview_s=0.1"]
     assert t.meta()["preview_s"] == 0.3 and t.meta()["gains"]["q_load"] == 1.78564 and "gains" not in plain.meta()
 
 

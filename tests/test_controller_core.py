@@ -309,7 +309,7 @@ def test_mpc_plans_from_the_state_and_the_road_ahead_and_forgets_its_plan_on_res
     from controller import horizon
 
     law = mpc_law(plant)
-    assert law.preview_periods == 150 and law.block == 2  # 0.3 s at 500 Hz; 1 ms design steps
+    assert law.preview_periods == 50 and law.block == 2  # 0.1 s at 500 Hz; 1 ms design steps
     moving = np.zeros(6)
     moving[3:] = 0.05, 0.1, 0.12  # vs, vu, vh (after zs-zu, zu-zr, zh-zu): the absorber compressing
     ahead = 0.005 * np.sin(np.linspace(0.0, 6.0, law.preview_periods))  # [m/s]
@@ -320,7 +320,8 @@ def test_mpc_plans_from_the_state_and_the_road_ahead_and_forgets_its_plan_on_res
     problem, work = law.work.problem, law.work
     start = work.start.copy()
     problem.x0[:] = moving
-    problem.d.road_v[:] = np.repeat(ahead, law.block)
+    problem.d.road_v[:] = 0.0  # beyond the preview: the road velocity's mean
+    problem.d.road_v[:ahead.size * law.block] = np.repeat(ahead, law.block)
     expected = horizon.plan(problem, work.weights, start, law.iterations)
     first = law.target_damping(e)
     assert C_MIN < first < C_MAX
@@ -360,7 +361,7 @@ def test_mpc_is_always_finite_and_within_bounds(plant, state: list[float], v: fl
 
 
 def test_mpc_refuses_a_preview_past_its_window_and_a_plan_without_a_rate(plant) -> None:
-    with pytest.raises(ConfigError, match="preview_s 0.5 s exceeds horizon_s 0.3 s; allowed"):
+    with pytest.raises(ConfigError, match="preview_s 0.5 s exceeds horizon_s 0.2 s; allowed"):
         laws.make_law("mpc", {"preview_s": 0.5}, c_range=(C_MIN, C_MAX))
     with pytest.raises(ConfigError, match="needs the control rate"):
         laws.make_law("mpc", c_range=(C_MIN, C_MAX)).with_plant(plant, sbds=True)
@@ -823,7 +824,8 @@ def test_core_with_the_lqr_law_observes_and_acts(model: ActuatorModel, plant) ->
 
 def test_core_with_the_mpc_law_plans_and_forgets_the_plan_when_it_stops_asking(model: ActuatorModel,
                                                                               plant) -> None:
-    core = ControlCore(ControllerConfig(law="mpc", warmup_periods=5), model, plant)
+    # (No RoadPreview comes: the law itself acts, with a flat road ahead.)
+    core = ControlCore(ControllerConfig(law="mpc", preview_fallback="", warmup_periods=5), model, plant)
     out = run_offline(core, [absorber_sample(k) for k in range(150)])
     lo, hi = core.law.bounds()
     work = core.law.work
@@ -839,13 +841,44 @@ def test_core_with_the_mpc_law_plans_and_forgets_the_plan_when_it_stops_asking(m
     assert cmd.state is not ControllerState.RUN and np.array_equal(work.share, work.start)
     # So does an estimator restart (a gap past the sensor timeout), also where the law is
     # asked at once after it (no warm-up).
-    core = ControlCore(ControllerConfig(law="mpc", warmup_periods=0), model, plant)
+    core = ControlCore(ControllerConfig(law="mpc", preview_fallback="", warmup_periods=0), model, plant)
     run_offline(core, [absorber_sample(k) for k in range(20)])
     cleared = []
     reset = core.law.reset
     object.__setattr__(core.law, "reset", lambda: (cleared.append(True), reset()))
     cmd = core.step(StepInputs(absorber_sample(120)), 120 * core.period_s)  # 100 periods of silence
     assert cmd.state is ControllerState.RUN and cleared
+
+
+def test_without_its_road_preview_the_preview_law_hands_over_to_the_fallback(model: ActuatorModel, plant,
+                                                                             caplog) -> None:
+    # The shipped config: mpc with 0.1 s of preview, lqr acting while no RoadPreview comes.
+    def core(**flags: object) -> ControlCore:
+        return ControlCore.from_config(load_config(None, environ={}, flags={"warmup_periods": 5, **flags}))
+
+    shipped = core()
+    assert shipped.config.law == "mpc" and isinstance(shipped.fallback, laws.ClippedLqr)
+    assert shipped.fallback.preview_periods == 0 and shipped.law.preview_periods == 50
+    plain = [absorber_sample(k) for k in range(100)]
+    out = run_offline(shipped, plain)
+    assert all(o.state is ControllerState.RUN for o in out[6:])
+    assert shipped._acting is shipped.fallback and "law lqr acts until it comes" in caplog.text
+    # Not the mpc law's damping with a flat road ahead, which acts with no fallback.
+    flat = run_offline(core(preview_fallback=""), plain)
+    assert [o.target_damping for o in out[6:]] != [o.target_damping for o in flat[6:]]
+    # The road ahead comes (a flat one): mpc acts again, from a fresh plan.
+    cleared = []
+    reset = shipped.law.reset
+    object.__setattr__(shipped.law, "reset", lambda: (cleared.append(True), reset()))
+    ahead = [absorber_sample(k)._replace(road_height_ahead_m=0.0, road_ahead_s=0.1) for k in range(100, 130)]
+    tail = run_offline(shipped, ahead, start_s=100 * shipped.period_s)
+    assert shipped._acting is shipped.law and all(o.state is ControllerState.RUN for o in tail)
+    assert cleared == [True]  # once, when it took over
+    # A law that takes no preview has no fallback; nor has a preview law with preview_fallback = "".
+    assert core(law="lqr").fallback is None and core(preview_fallback="").fallback is None
+    # The fallback takes no preview of its own, even where its table gives one.
+    fallback = core(law="lqr", preview_fallback="lqr", **{"laws.lqr.preview_s": 0.3}).fallback
+    assert fallback is not None and fallback.preview_periods == 0
 
 
 def test_a_model_based_law_without_a_plant_model_is_a_config_error(model: ActuatorModel) -> None:

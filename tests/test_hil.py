@@ -23,7 +23,7 @@ def road_args(duration_s: float) -> list[str]:
 
 
 @pytest.mark.parametrize(("law", "duration", "preview_s"), [("skyhook", 10.0, 0.0), ("lqr", 3.0, 0.0),
-                                                          ("lqr", 3.0, 0.3), ("mpc", 3.0, 0.3)])
+                                                          ("lqr", 3.0, 0.3), ("mpc", 3.0, 0.1)])
 def test_lockstep_closed_loop_matches_one_process_run(law, duration, preview_s, bus_spec, tmp_path):  # noqa: F811
     # The daemons with their defaults: in lockstep their watchdogs and E2E checks run on
     # the plant's clock, so the run is the reference to the last bit. The lqr law's

@@ -255,7 +255,7 @@ def test_the_closed_loop_preview_variant_runs_on_a_rig_that_gives_the_preview(mo
     assert seen["law"] == "lqr" and seen["preview_s"] == tuning.PREVIEW_S
     assert seen["flags"]["laws.lqr.preview_s"] == tuning.PREVIEW_S and seen["flags"]["laws.lqr.q_load"] == 1.78564
     # A law whose own default takes a preview gets it from the rig too, as do its gains'.
-    for gains, preview in (({}, 0.3), ({"preview_s": 0.2}, 0.2)):
+    for gains, preview in (({}, 0.1), ({"preview_s": 0.2}, 0.2)):
         seen.clear()
         with pytest.raises(RuntimeError, match="stop here"):
             tuning.evaluate("mpc", gains, E40, 1, duration_s=3.0)
