@@ -183,7 +183,8 @@ def _check_range(value: Any, meta: Mapping[str, Any], err: Any) -> None:
         return
     choices = meta.get("choices")
     if choices is not None and value not in choices:
-        raise err(f"{value!r} is not allowed; allowed: {', '.join(map(str, choices))}")
+        shown = ('""' if choice == "" else str(choice) for choice in choices)  # "" is a choice too: say so
+        raise err(f"{value!r} is not allowed; allowed: {', '.join(shown)}")
     lo, hi, lo_open = meta.get("lo"), meta.get("hi"), meta.get("lo_open")
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         unit = f" {meta.get('unit')}" if meta.get("unit") else ""

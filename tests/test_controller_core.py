@@ -983,6 +983,9 @@ def test_env_and_flag_errors_name_their_source() -> None:
     # A law's bound plan (fields not set by the config) is neither settable nor offered.
     with pytest.raises(ConfigError, match=r"laws\.mpc\.work: unknown key.*allowed: [^;]*iterations$"):
         load_config(None, environ={}, flags={"laws.mpc.work": 1})
+    # The empty choice (no fallback) is named as one.
+    with pytest.raises(ConfigError, match=r"^environment: preview_fallback: 'x' is not allowed; allowed: \"\", fixed, "):
+        load_config(None, environ={"SBDS_CONTROLLER_PREVIEW_FALLBACK": "x"})
 
 
 def test_relative_actuator_model_is_next_to_the_config(tmp_path: Path) -> None:
