@@ -16,12 +16,13 @@ A campaign is one TOML file::
     # damping_n_s_per_m = 7300.0        # fixed law's damping; left out: the suspension's cs
     # regen = false                     # the controller may regenerate (default: the study's load box)
     # harvest_weight = 0.0              # the law's harvest weight (bounded laws; 0: as designed)
-    # preview_s = 0.0                   # the rig's road preview and the law's (lqr) [s]; 0: none
+    # preview_s = 0.0                   # the rig's road preview and the law's (lqr, mpc) [s]; 0: none
 
     [campaign.targets]                  # what the run must show: the report's verdict (optional)
     sprung_acc_change_pct = -5.0        # RMS, SBDS against original, every test run both ways [%]
     key_frequency_error_pct = 10.0      # every key frequency a road finds, against theory [%]
-    # law = "lqr"                       # the law the control targets judge ('': the default)
+    # law = "lqr"                       # the law the control targets judge ('': the default, mpc: a
+                                        # campaign without mpc tests names its law here)
     # law_sprung_acc_change_pct = -15.0 # RMS, law against the fixed damper, every road with SBDS [%]
     # ledger_residual_pct = 0.5         # |energy ledger residual| of every test [%]
 

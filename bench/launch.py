@@ -20,7 +20,7 @@ from typing import IO, Any
 
 from protocols.can_codec import Codec
 from protocols.e2e import E2EState
-from protocols.errors import SbdsError
+from protocols.errors import ConfigError, SbdsError
 from runtime.bus import DEFAULT_CHANNEL, RemoteBridge, open_bus, socketcan_available
 from runtime.cli import ArgumentParser, add_debug_argument, run_main, stop_on_signals
 from runtime.idle_poll import IdlePoll
@@ -425,7 +425,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="auto (vcan0 if it exists, else a loopback bridge), remote, or a python-can interface")
     p.add_argument("--channel", help="bus channel (socketcan: vcan0)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
-    p.add_argument("--law", help="control law (default: the controller config's, lqr)")
+    p.add_argument("--law", help="control law (default: the controller config's, mpc; lqr acts for it while the "
+                                 "rig sends no road preview)")
+    p.add_argument("--preview-s", type=float, default=0.0, metavar="S",
+                   help="the rig sends its road this far ahead (sbds-firmware --preview-s; the shipped law takes "
+                        "0.1 s; default 0: none)")
     p.add_argument("--run-s", type=float, default=float("inf"), help="stop after this many seconds")
     p.add_argument("--workdir", default="out/hil", help="where the process logs go")
     p.add_argument("--realtime-setup", action="store_true",
@@ -440,8 +444,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _body(args: argparse.Namespace) -> int:
+    from controller.laws import MAX_LAW_PREVIEW_S
+
+    if not 0.0 <= args.preview_s <= MAX_LAW_PREVIEW_S:
+        raise ConfigError(f"{args.preview_s:g} s; allowed: 0 (none) .. {MAX_LAW_PREVIEW_S:g} s (what a law takes)",
+                          key="--preview-s")
     hil = Hil(args.workdir, bus=BusChoice(args.interface, args.channel),
-              firmware_args=["--clock", args.clock], controller_args=["--clock", args.clock, *(["--law", args.law] if args.law else [])],
+              firmware_args=["--clock", args.clock, *(["--preview-s", repr(args.preview_s)] if args.preview_s else [])],
+              controller_args=["--clock", args.clock, *(["--law", args.law] if args.law else [])],
               realtime_setup=args.realtime_setup, idle_poll=args.idle_poll, live_monitor=args.monitor)
     start = time.monotonic()
     # SIGTERM sets the flag; Ctrl-C stays a KeyboardInterrupt (the Hil tears down either way).

@@ -122,7 +122,8 @@ class ControllerConfig:
     rate_hz: float = bounded(500.0, lo=50.0, hi=1000.0, unit="Hz", doc="control loop rate (1 kHz keeps the DBC frame set within half of 1 Mbit/s)")
     clock: str = bounded("realtime", choices=CLOCKS,
                          doc="realtime: own absolute deadlines; lockstep: the plant is time master")
-    law: str = bounded("mpc", choices=_laws.LAW_NAMES, doc="control law used (tuned: the best measured, "
+    law: str = bounded("mpc", choices=_laws.LAW_NAMES, doc="control law used (tuned: the shortest preview of "
+                                                          "the best law measured that reaches -15 %, "
                                                           "sbds-theory tune --check)")
     preview_fallback: str = bounded("lqr", choices=("", *_laws.LAW_NAMES),
                                     doc="law acting, without a preview, while a preview law has no road ahead "
@@ -185,6 +186,11 @@ class ControllerConfig:
             return None
         law = typing.cast(_laws.Law, getattr(self.laws, self.preview_fallback))
         return dataclasses.replace(law, preview_s=0.0) if hasattr(law, "preview_s") else law
+
+    def needs_plant(self) -> bool:
+        """Whether the law or its fallback acts on the observer's state (the plant model's)."""
+        fallback = self.fallback_params()
+        return self.law_params().needs_state or (fallback is not None and fallback.needs_state)
 
     def actuator_model_path(self) -> Path:
         """The actuator model file to load."""

@@ -200,19 +200,19 @@ class ControlCore:
         self.bus_error_hold_s = config.bus_error_hold_periods * self.period_s
         self.modes = ModeManager(config.modes, actuator_model)
         self.actuator_model = actuator_model
+        c_range = self.modes.semi_active_range()
         harvest = actuator_model.damping_range(Mode.REGEN).max_n_s_per_m
-        self.law = self._resolve_law(config.law, config.law_params(), config, self.modes.semi_active_range(),
-                                     plant_model, harvest)
+        self.law = self._resolve_law(config.law, config.law_params(), config, c_range, plant_model, harvest)
         fallback = config.fallback_params()
-        #: The law acting while the law's road preview is missing (None: the law acts with a flat road).
+        #: The law acting while the law's road preview does not cover its window (None: the
+        #: law acts, the stretch not seen counting as flat road).
         self.fallback = None if fallback is None else self._resolve_law(
-            config.preview_fallback, fallback, config, self.modes.semi_active_range(), plant_model, harvest)
+            config.preview_fallback, fallback, config, c_range, plant_model, harvest)
         est = config.estimator
         self.estimator = Estimator(est.sprung_velocity_corner_hz, est.relative_velocity_bandwidth_hz,
                                    motion_ratio_rad_per_m=actuator_model.motion_ratio,
                                    k_theta_rad_per_m=actuator_model.k_theta)
-        self.observer = (self._observer(config, plant_model)
-                         if self.law.needs_state or self.fallback is not None and self.fallback.needs_state else None)
+        self.observer = self._observer(config, plant_model) if config.needs_plant() else None
         #: The road ahead, for a law that takes it (None: the law takes no preview). No
         #: preview for the sensor timeout, or for three RoadPreview cycles, means none.
         self.preview = (RoadPreview(self.law.preview_periods, self.period_s,
@@ -223,6 +223,9 @@ class ControlCore:
         #: Departures from RUN since construction, by reason (``reset`` keeps them): a fault
         #: combination's name (``SENSOR_TIMEOUT|OVERRUNS``), ``estimator_restart`` or ``stop``.
         self.departures: collections.Counter[str] = collections.Counter()
+        #: Periods each law acted since construction (``reset`` keeps them), with a fallback:
+        #: the law's name, and the fallback's with `` (fallback)``.
+        self.acted: collections.Counter[str] = collections.Counter()
         self.reset()
 
     @staticmethod
@@ -250,7 +253,9 @@ class ControlCore:
 
         assert plant is not None  # _resolve_law has checked
         est = config.estimator
-        c_base = float(getattr(self.law, "c_base", 0.0))  # the law's; its fallback reads the same state
+        # One observer for the law and its fallback, around the base damping of whichever
+        # has one (lqr's; mpc has none): so the lqr fallback is the lqr law as measured.
+        c_base = float(getattr(self.law, "c_base", getattr(self.fallback, "c_base", 0.0)))
         regimes = (0, 1, -1) if config.sbds else (0,)
         plants = {r: plant.linear(sbds=config.sbds, c_base_n_s_per_m=c_base, regime=r) for r in regimes}
         noise = MeasurementNoise(est.travel_noise_m, est.stroke_noise_m, est.absorber_velocity_noise_m_s,
@@ -274,8 +279,7 @@ class ControlCore:
         from controller.damping import load_actuator_model  # lazy: another concern's module
 
         plant = None
-        fallback = config.fallback_params()
-        if config.law_params().needs_state or fallback is not None and fallback.needs_state:
+        if config.needs_plant():
             from controller.plant_model import load_plant_model  # lazy: scipy
 
             plant = load_plant_model(config.plant_model_path())
@@ -307,8 +311,14 @@ class ControlCore:
         self.last_command = CommandOut(Mode.PASSIVE, 0.0, self.modes.passive_damping_n_s_per_m, _NO_FAULT,
                                        ControllerState.INIT)
 
+    @property
+    def acting(self) -> Law:
+        """The law that acted last (or acts first): the law, or its fallback."""
+        return self._acting
+
     def _reset_laws(self) -> None:
-        """Forget what the laws carry between periods (mpc's plan); the law acts next."""
+        """Forget what the laws carry between periods (mpc's plan); the next period that
+        asks starts from the law (and hands over to the fallback at once if need be)."""
         self.law.reset()
         if self.fallback is not None:
             self.fallback.reset()
@@ -428,13 +438,38 @@ class ControlCore:
         """``est`` with the road ahead from now (every period, a new sample or not)."""
         assert self.preview is not None
         road = self.preview.velocities(self._now_s)
-        if road is None:
-            instead = (f"law {self.config.preview_fallback} acts until it comes" if self.fallback is not None
-                       else "the law acts with a flat road ahead")
-            self._log("preview_missing", logging.WARNING, "law %s takes %.3f s of road preview; no RoadPreview "
-                      "came for %.0f ms (a rig without sbds-firmware --preview-s?): %s", self.config.law,
-                      self.preview.periods * self.period_s, 1e3 * self.preview.timeout_s, instead)
+        if road is None and self.fallback is None:  # (with a fallback, the hand-over says so)
+            self._log("preview_missing", logging.WARNING, "law %s takes %.3f s of road preview; %s: the law "
+                      "acts with a flat road ahead", self.config.law, self.preview.periods * self.period_s,
+                      self._no_preview_text())
         return est._replace(road_preview=road)
+
+    def _no_preview_text(self) -> str:
+        assert self.preview is not None
+        return (f"no RoadPreview came for {1e3 * self.preview.timeout_s:.0f} ms (a rig without sbds-firmware "
+                f"--preview-s?)")
+
+    def _law_for(self, est: Estimate) -> Law:
+        """The law that acts this period: the fallback while the preview does not cover the
+        law's window (none yet, or only its far end after a gap), else the law; a law
+        taking over starts from a fresh plan, and the hand-over is logged."""
+        covered = self.fallback is None or (est.road_preview is not None and self.preview is not None
+                                            and self.preview.covers(self._now_s))
+        law = self.law if covered else self.fallback
+        assert law is not None
+        if law is not self._acting:  # what it carried from before it last acted is stale
+            law.reset()
+            self._acting = law
+            if law is self.fallback:
+                self._log("preview_missing", logging.WARNING, "law %s takes %.3f s of road preview; %s: "
+                          "law %s acts until a preview covers it", self.config.law, self.preview.periods * self.period_s,
+                          self._no_preview_text() if est.road_preview is None else "it does not cover that yet",
+                          self.config.preview_fallback)
+            else:
+                self._log("preview_back", logging.INFO, "the road preview covers the next %.3f s: law %s acts",
+                          self.preview.periods * self.period_s, self.config.law)
+        self.acted[self.config.law if covered else f"{self.config.preview_fallback} (fallback)"] += 1
+        return law
 
     def _observe(self, sample: SensorSample, v_abs: float) -> npt.NDArray[np.float64] | None:
         """Feed the observer this sample and the damper force of the last command.
@@ -480,11 +515,7 @@ class ControlCore:
                 state = ControllerState.PASSIVE if self._ever_ran else ControllerState.INIT
         else:
             est = self._estimate if self.preview is None else self._with_road_ahead(self._estimate)
-            law = self.fallback if self.fallback is not None and est.road_preview is None else self.law
-            if law is not self._acting:  # what it carried from before it last acted is stale
-                law.reset()
-                self._acting = law
-            target = law.target_damping(est)
+            target = self._law_for(est).target_damping(est)
             decision = self.modes.decide(target, fault_active=False, status=status,
                                          velocity_m_s=self._estimate.v_abs)
             state = ControllerState.RUN

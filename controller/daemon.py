@@ -693,6 +693,7 @@ def _body(args: argparse.Namespace) -> int:
                 log.info("stop", mode=cmd.mode.name, commands=link.commands_sent, frames=link.frames,
                          codec=dict(link.codec.counters), departures=dict(core.departures),
                          **({"previews": core.preview.taken} if core.preview is not None else {}),
+                         **({"acted": dict(core.acted)} if core.fallback is not None else {}),
                          **({"p99_us": round(stats.p99_s * 1e6, 1), "max_us": round(stats.max_s * 1e6, 1),
                              "overruns": stats.overruns} if stats else {}))
     return 0

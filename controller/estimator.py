@@ -298,6 +298,12 @@ class RoadPreview:
         self.taken += 1
         self._last_sample_s = sample_s
 
+    def covers(self, now_s: float) -> bool:
+        """Whether the heights kept reach back to ``now_s`` (within half a period), so the
+        whole window ahead is the rig's road: not so for a preview's first ``ahead_s``.
+        Read after :meth:`velocities`, which forgets a preview past its timeout."""
+        return bool(self._times) and self._times[0] <= now_s + 0.5 * self.period_s
+
     def velocities(self, now_s: float) -> npt.NDArray[np.float64] | None:
         """The mean road velocity of each of the next :attr:`periods` periods from
         ``now_s`` on [m/s]; None without a preview newer than :attr:`timeout_s`."""

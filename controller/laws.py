@@ -126,7 +126,8 @@ class Law:
 
     def reset(self) -> None:
         """Forget what the law carries between periods: nothing, but for the
-        receding-horizon law's warm start (the core calls this with the observer's reset)."""
+        receding-horizon law's warm start (the core calls this with the observer's reset,
+        and when the law takes over from its fallback or the fallback from it)."""
 
     def bounds(self) -> tuple[float, float]:
         """``(c_min, c_max)`` the law keeps to [N*s/m]."""
@@ -529,7 +530,8 @@ class RecedingHorizon(BoundedLaw):
     steps of a projected gradient from the last plan shifted by one period. The road
     velocity is ``Estimate.road_preview`` for the periods it covers and zero (its mean)
     after. That warm start is the one thing the law carries between periods; the core
-    clears it with the observer and whenever the law was not asked (:meth:`reset`), and
+    clears it with the observer, whenever the law was not asked and when it takes over
+    from its fallback (:meth:`reset`), and
     a run of the same estimates gives the same dampings. Without a state, unbound, or
     from a state whose plan cost is not finite, the law asks for ``c_reference``.
 

@@ -7,7 +7,7 @@ Per law: the best batch (the hot step, as on a quiet machine) and the median bat
 ``--batch`` consecutive steps over ``--steps`` steps, in microseconds per step.
 
     python scripts/bench_control_step.py [--laws skyhook,lqr] [--rate-hz 1000] [--steps 20000] [--batch 50]
-        [--preview-s 0.3]
+        [--preview-s 0.1] [--set laws.mpc.horizon_s=0.3]
 
 A law that takes a road preview (lqr, mpc) runs without one; with ``--preview-s`` it also
 runs with that preview, its samples bringing the road height that far ahead (the
@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preview-s", type=float, default=0.0,
                    help="also the laws that take a preview with this much of the road ahead [s]")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="a controller config value for every law (repeatable; e.g. laws.mpc.horizon_s=0.2)")
+                   help="a controller config value for every law (repeatable; e.g. laws.mpc.horizon_s=0.3)")
     add_debug_argument(p)
     return p
 

@@ -17,12 +17,12 @@ def _run(script: str, *args: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_control_step_checks_each_run_with_its_own_preview():
-    # A shorter mpc window is valid for the run without a preview (preview_s 0) and the one
-    # with 0.1 s; the shipped preview_s (0.3 s) is neither run's.
-    done = _run("bench_control_step.py", "--laws", "mpc", "--steps", "10", "--batch", "10", "--preview-s", "0.1",
-                "--set", "laws.mpc.horizon_s=0.2")
+    # A 0.05 s window is valid for the run without a preview (preview_s 0) and the one with
+    # 0.05 s; the shipped preview_s (0.1 s) is neither run's.
+    done = _run("bench_control_step.py", "--laws", "mpc", "--steps", "10", "--batch", "10", "--preview-s", "0.05",
+                "--set", "laws.mpc.horizon_s=0.05")
     assert done.returncode == 0, done.stderr
-    assert "mpc+preview0.1s" in done.stdout
+    assert "mpc+preview0.05s" in done.stdout
 
 
 @pytest.mark.parametrize("script, law", [("bench_control_step.py", ["--laws", "mpc"]),
@@ -32,4 +32,4 @@ def test_a_preview_beyond_the_window_is_told_before_any_run(script, law):
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "preview_s 0.25 s exceeds horizon_s 0.2 s" in lines[0], done.stderr
-    assert "frames" not in done.stdout  # no HIL, no law run
+    assert "frames" not in done.stdout and "median" not in done.stdout  # no HIL, no law run

@@ -6,6 +6,7 @@ Deterministic and fast: synthetic signals, no clock, no sleeps.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from pathlib import Path
 
@@ -852,7 +853,9 @@ def test_core_with_the_mpc_law_plans_and_forgets_the_plan_when_it_stops_asking(m
 
 def test_without_its_road_preview_the_preview_law_hands_over_to_the_fallback(model: ActuatorModel, plant,
                                                                              caplog) -> None:
-    # The shipped config: mpc with 0.1 s of preview, lqr acting while no RoadPreview comes.
+    # The shipped config: mpc with 0.1 s of preview, lqr acting while no preview covers that.
+    caplog.set_level(logging.INFO, logger="controller.core")
+
     def core(**flags: object) -> ControlCore:
         return ControlCore.from_config(load_config(None, environ={}, flags={"warmup_periods": 5, **flags}))
 
@@ -862,18 +865,26 @@ def test_without_its_road_preview_the_preview_law_hands_over_to_the_fallback(mod
     plain = [absorber_sample(k) for k in range(100)]
     out = run_offline(shipped, plain)
     assert all(o.state is ControllerState.RUN for o in out[6:])
-    assert shipped._acting is shipped.fallback and "law lqr acts until it comes" in caplog.text
-    # Not the mpc law's damping with a flat road ahead, which acts with no fallback.
+    assert shipped.acting is shipped.fallback and "law lqr acts until a preview covers it" in caplog.text
+    # The fallback is the lqr law as shipped, to the bit (one observer, around lqr's base
+    # damping); not the mpc law's damping with a flat road ahead, which acts with no fallback.
+    assert out == run_offline(core(law="lqr"), plain)
     flat = run_offline(core(preview_fallback=""), plain)
     assert [o.target_damping for o in out[6:]] != [o.target_damping for o in flat[6:]]
-    # The road ahead comes (a flat one): mpc acts again, from a fresh plan.
+    # The road ahead comes (a flat one): the fallback acts until the heights reach back to
+    # now, 0.1 s (50 periods) after the first; then mpc, from a fresh plan.
     cleared = []
     reset = shipped.law.reset
     object.__setattr__(shipped.law, "reset", lambda: (cleared.append(True), reset()))
-    ahead = [absorber_sample(k)._replace(road_height_ahead_m=0.0, road_ahead_s=0.1) for k in range(100, 130)]
-    tail = run_offline(shipped, ahead, start_s=100 * shipped.period_s)
-    assert shipped._acting is shipped.law and all(o.state is ControllerState.RUN for o in tail)
-    assert cleared == [True]  # once, when it took over
+    period = shipped.period_s
+    acting = []
+    for k in range(100, 180):
+        shipped.step(StepInputs(absorber_sample(k)._replace(road_height_ahead_m=0.0, road_ahead_s=0.1)), k * period)
+        acting.append(shipped.acting is shipped.law)
+    assert acting.index(True) in (49, 50, 51) and all(acting[acting.index(True):])
+    assert cleared == [True] and "the road preview covers the next 0.100 s: law mpc acts" in caplog.text
+    ran = sum(o.state is ControllerState.RUN for o in out)  # the periods the law was asked, first part
+    assert shipped.acted == {"lqr (fallback)": ran + acting.index(True), "mpc": 80 - acting.index(True)}
     # A law that takes no preview has no fallback; nor has a preview law with preview_fallback = "".
     assert core(law="lqr").fallback is None and core(preview_fallback="").fallback is None
     # The fallback takes no preview of its own, even where its table gives one.

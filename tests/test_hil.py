@@ -61,7 +61,7 @@ def test_lockstep_closed_loop_matches_one_process_run(law, duration, preview_s, 
     # The law really acted: the actuator left PASSIVE and the duty varied; so did the preview.
     assert np.mean(on["mode"] != 0) > 0.5 and np.std(on["duty"]) > 0.01
     if preview_s:  # ... to the good: the road ahead lowers the sprung acceleration after the first second
-        without = run_reference_loop(road.zr_m, law=law).log
+        without = run_reference_loop(road.zr_m, law=law, flags={f"laws.{law}.preview_s": 0.0}).log
         late = on["t_s"][:n] >= 1.0
         rms = [float(np.sqrt(np.mean(log["sprung_acc"][:n][late] ** 2))) for log in (on, without)]
         assert rms[0] < 0.99 * rms[1], rms

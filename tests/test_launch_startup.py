@@ -103,3 +103,10 @@ def test_the_hil_processes_start_without_python_cans_mdf4_support(tmp_path):
         assert set(pids) == {"bridge", "firmware", "controller"}
         maps = {name: Path(f"/proc/{pid}/maps").read_text() for name, pid in pids.items()}
     assert {name: "pandas" in text or "asammdf" in text for name, text in maps.items()} == dict.fromkeys(pids, False)
+
+
+def test_a_preview_beyond_what_a_law_takes_is_one_line_before_anything_starts(tmp_path, capsys):
+    code = launch.main(["--preview-s", "2", "--run-s", "1", "--workdir", str(tmp_path / "hil")])  # (no hang if it ran)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--preview-s: 2 s; allowed: 0 (none) .. 1 s" in err[0]
+    assert not (tmp_path / "hil").exists()  # no HIL started
