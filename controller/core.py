@@ -460,9 +460,10 @@ class ControlCore:
         if law is not self._acting:  # what it carried from before it last acted is stale
             law.reset()
             self._acting = law
-            if law is self.fallback:
-                self._log("preview_missing", logging.WARNING, "law %s takes %.3f s of road preview; %s: "
-                          "law %s acts until a preview covers it", self.config.law, self.preview.periods * self.period_s,
+            if law is self.fallback:  # a warning where none comes; a preview just begun is a rig's start
+                self._log("preview_missing", logging.WARNING if est.road_preview is None else logging.INFO,
+                          "law %s takes %.3f s of road preview; %s: law %s acts until a preview covers it",
+                          self.config.law, self.preview.periods * self.period_s,
                           self._no_preview_text() if est.road_preview is None else "it does not cover that yet",
                           self.config.preview_fallback)
             else:

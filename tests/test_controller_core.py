@@ -885,6 +885,13 @@ def test_without_its_road_preview_the_preview_law_hands_over_to_the_fallback(mod
     assert cleared == [True] and "the road preview covers the next 0.100 s: law mpc acts" in caplog.text
     ran = sum(o.state is ControllerState.RUN for o in out)  # the periods the law was asked, first part
     assert shipped.acted == {"lqr (fallback)": ran + acting.index(True), "mpc": 80 - acting.index(True)}
+    # A rig's start (a preview from the first sample): the fallback acts for the first 0.1 s,
+    # and that is no warning.
+    caplog.clear()
+    fresh = core()
+    run_offline(fresh, [absorber_sample(k)._replace(road_height_ahead_m=0.0, road_ahead_s=0.1) for k in range(80)])
+    assert fresh.acted["lqr (fallback)"] > 0 and fresh.acting is fresh.law
+    assert "it does not cover that yet" in caplog.text and all(r.levelno < logging.WARNING for r in caplog.records)
     # A law that takes no preview has no fallback; nor has a preview law with preview_fallback = "".
     assert core(law="lqr").fallback is None and core(preview_fallback="").fallback is None
     # The fallback takes no preview of its own, even where its table gives one.
