@@ -126,8 +126,9 @@ class ControllerConfig:
                                                           "the best law measured that reaches -15 %, "
                                                           "sbds-theory tune --check)")
     preview_fallback: str = bounded("lqr", choices=("", *_laws.LAW_NAMES),
-                                    doc="law acting, without a preview, while a preview law has no road ahead "
-                                        "(no RoadPreview frames); empty: that law itself, with a flat road ahead")
+                                    doc="law acting, without a preview, while the RoadPreview does not cover a "
+                                        "preview law's window (none comes, or it began less than that ago); "
+                                        "empty: that law itself, the road not seen counting as flat")
     laws: LawTables = dataclasses.field(default_factory=LawTables)
     estimator: EstimatorConfig = dataclasses.field(default_factory=EstimatorConfig)
     modes: ModeConfig = dataclasses.field(default_factory=ModeConfig)
