@@ -448,7 +448,8 @@ def test_the_preview_campaign_runs_its_preview_tests_on_a_rig_with_the_preview(p
     args = CampaignRunner._controller_args(runner, t, None)
     assert "laws.lqr.preview_s=0.3" in args and "laws.lqr.q_load=1.78564" in args
     plain = c.test("random_road_E40_seed2_lqr_sbds")
-    assert not any("preview_s" in a or "q_load" in a for a in CampaignRunner._controller_args(runner, plain, None))
+    plain_args = CampaignRunner._controller_args(runner, plain, None)  # a preview law takes the test's: none
+    assert "laws.lqr.preview_s=0.0" in plain_args and not any("q_load" in a for a in plain_args)
     # The preview is the rig's: its tests need a HIL of their own.
     assert CampaignRunner.session_key_of(params, t) != CampaignRunner.session_key_of(params, plain)
     mpc = c.test("random_road_E40_seed2_mpc_preview0.3s_sbds")  # the same rig as lqr's preview tests
