@@ -34,7 +34,7 @@ from bench.procedures.base import Drive
 from bench.recorder import CanLogger, Recorder, can_log_to_blf, git_revision, read_test_recording
 from bench.testdata import TestData
 from controller.damping import load_actuator_model
-from controller.laws import LAWS, PREVIEW_LAWS
+from controller.laws import LAWS, preview_flags
 from firmware_sim.physics.parameters import SuspensionParameters, write_parameters
 from protocols.daq_channels import CHANNELS, SPECIMEN_CHANNELS
 from protocols.errors import SbdsError, StreamError
@@ -144,8 +144,8 @@ class CampaignRunner:
             args += ["--set", f"laws.fixed.c={c!r}"]
         elif spec.harvest_weight:
             args += ["--set", f"laws.{law}.harvest_weight={spec.harvest_weight!r}"]
-        if law in PREVIEW_LAWS:  # the law takes the rig's preview: the test's, or none
-            args += ["--set", f"laws.{law}.preview_s={spec.preview_s!r}"]
+        for key, value in preview_flags(law, spec.preview_s).items():  # the test's preview, or none
+            args += ["--set", f"{key}={value!r}"]
         for name, value in spec.gains:
             args += ["--set", f"laws.{law}.{name}={value!r}"]
         return args

@@ -453,10 +453,11 @@ class ControlCore:
         """The law that acts this period: the fallback while the preview does not cover the
         law's window (none yet, or only its far end after a gap), else the law; a law
         taking over starts from a fresh plan, and the hand-over is logged."""
-        covered = self.fallback is None or (est.road_preview is not None and self.preview is not None
-                                            and self.preview.covers(self._now_s))
+        if self.fallback is None:
+            return self.law
+        assert self.preview is not None  # a fallback is only made for a law that takes a preview
+        covered = est.road_preview is not None and self.preview.covers(self._now_s)
         law = self.law if covered else self.fallback
-        assert law is not None
         if law is not self._acting:  # what it carried from before it last acted is stale
             law.reset()
             self._acting = law

@@ -664,6 +664,13 @@ PREVIEW_LAWS: tuple[str, ...] = tuple(name for name, law in LAWS.items()
                                       if "preview_s" in {f.name for f in dataclasses.fields(law)})
 
 
+def preview_flags(law: str, preview_s: float) -> dict[str, float]:
+    """The controller config keys (``--set`` style) by which ``law`` takes a rig's road
+    preview of ``preview_s`` (0: none, also where its config gives one); none for a law
+    that takes no preview."""
+    return {f"laws.{law}.preview_s": preview_s} if law in PREVIEW_LAWS else {}
+
+
 def parse_law(name: str, params: Mapping[str, Any] | None = None, *, file: str | None = None,
               text: str | None = None, prefix: str = "") -> Law:
     """Build law ``name`` from ``params``, bounds possibly unset (validation only).

@@ -30,7 +30,7 @@ from controller.config import load_config  # noqa: E402
 from controller.core import ControlCore, StepInputs  # noqa: E402
 from controller.daemon import parse_set_flags  # noqa: E402
 from controller.estimator import SensorSample  # noqa: E402
-from controller.laws import LAW_NAMES, MAX_LAW_PREVIEW_S, PREVIEW_LAWS  # noqa: E402
+from controller.laws import LAW_NAMES, MAX_LAW_PREVIEW_S, PREVIEW_LAWS, preview_flags  # noqa: E402
 from controller.modes import ActuatorStatus  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
 from runtime.cli import ArgumentParser, add_debug_argument, run_main  # noqa: E402
@@ -87,8 +87,8 @@ def _body(args: argparse.Namespace) -> int:
     if args.preview_s:
         runs += [(f"{law}+preview{args.preview_s:g}s", law, args.preview_s) for law in laws if law in PREVIEW_LAWS]
     # Every run's config first: a bad key or value is told before any law runs.
-    configs = [load_config(None, environ={}, flags={"law": law, "rate_hz": args.rate_hz, **extra, **(
-        {f"laws.{law}.preview_s": preview_s} if law in PREVIEW_LAWS else {})}) for _, law, preview_s in runs]
+    configs = [load_config(None, environ={}, flags={"law": law, "rate_hz": args.rate_hz, **extra,
+                                                    **preview_flags(law, preview_s)}) for _, law, preview_s in runs]
     print(f"control step, {args.rate_hz:g} Hz, {args.steps} steps in batches of {args.batch} [us per step]")
     for (label, _, preview_s), config in zip(runs, configs, strict=True):
         core = ControlCore.from_config(config)

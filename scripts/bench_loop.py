@@ -57,7 +57,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.launch import BusChoice, Hil  # noqa: E402
 from controller.config import load_config  # noqa: E402
 from controller.daemon import parse_set_flags  # noqa: E402
-from controller.laws import LAW_NAMES, MAX_LAW_PREVIEW_S, PREVIEW_LAWS  # noqa: E402
+from controller.laws import LAW_NAMES, MAX_LAW_PREVIEW_S, PREVIEW_LAWS, preview_flags  # noqa: E402
 from protocols.can_codec import Codec  # noqa: E402
 from protocols.errors import ConfigError  # noqa: E402
 from runtime.bus import BRIDGE_SERVERS, RemoteBridge  # noqa: E402
@@ -206,9 +206,7 @@ def tree_cpu_s(pid: int) -> float:
 
 def law_flags(args: argparse.Namespace) -> dict[str, object]:
     """The controller's law flags: ``--law``'s, which takes the rig's preview; none: as shipped."""
-    if not args.law:
-        return {}
-    return {"law": args.law, **({f"laws.{args.law}.preview_s": args.preview_s} if args.law in PREVIEW_LAWS else {})}
+    return {"law": args.law, **preview_flags(args.law, args.preview_s)} if args.law else {}
 
 
 def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: float, workdir: Path,
@@ -221,8 +219,9 @@ def run_one(bus: str, choice: BusChoice, bridge: RemoteBridge | None, rate_hz: f
     ct_args = ["--clock", "realtime", "--rate-hz", rate, "--timing-npz", str(trace_path)]
     if args.preview_s:
         fw_args += ["--preview-s", f"{args.preview_s!r}"]
-    for key, value in law_flags(args).items():
-        ct_args += ["--law", str(value)] if key == "law" else ["--set", f"{key}={value!r}"]
+    flags = law_flags(args)
+    if flags:
+        ct_args += ["--law", str(flags.pop("law")), *(f"--set={k}={v!r}" for k, v in flags.items())]
     for item in args.set:
         ct_args += ["--set", item]
     print(f"{bus} {rate} Hz{' with sbds-monitor' if live_monitor else ''}: {args.duration_s:g} s ...", flush=True)
